@@ -1,0 +1,154 @@
+r"""Nonlinear quarter-car suspension model (Kumar, Umathe, Kelkar 2024).
+
+A chassis (sprung mass :math:`M_s`) rides on a suspension made of a damper
+:math:`C` and a spring with a linear and a cubic term; the wheel (unsprung mass
+:math:`M_{us}`) rides on the road through a linear tyre spring :math:`K_t`.
+With :math:`z_1` the chassis and :math:`z_2` the wheel displacement (upward,
+from static equilibrium), the forces of paper eq. (2) are
+
+.. math::
+
+    F_C = C(\dot z_1 - \dot z_2), \qquad
+    F_K = K_{s1}(z_1 - z_2) + K_{s2}(z_1 - z_2)^3, \qquad
+    F_{K_t} = K_t(z_2 - r),
+
+and with the states of paper Table 1, :math:`x = (z_1, \dot z_1, z_2, \dot z_2)`,
+the first-order model of paper eq. (4) with the road height :math:`r` restored
+and an optional actuator force :math:`F` between chassis and wheel is
+
+.. math::
+
+    \dot x_1 &= x_2, \\
+    M_s \dot x_2 &= -C(x_2 - x_4) - K_{s1}(x_1 - x_3) - K_{s2}(x_1 - x_3)^3 + F, \\
+    \dot x_3 &= x_4, \\
+    M_{us} \dot x_4 &= C(x_2 - x_4) + K_{s1}(x_1 - x_3) + K_{s2}(x_1 - x_3)^3
+                       - K_t(x_3 - r) - F.
+
+Its linearization at the origin is
+
+.. math::
+
+    A = \begin{pmatrix}
+        0 & 1 & 0 & 0 \\
+        -K_{s1}/M_s & -C/M_s & K_{s1}/M_s & C/M_s \\
+        0 & 0 & 0 & 1 \\
+        K_{s1}/M_{us} & C/M_{us} & -(K_{s1} + K_t)/M_{us} & -C/M_{us}
+    \end{pmatrix}.
+
+Discrepancies in the paper (checked numerically; see ``docs/quarter_car.md``):
+
+(a) The printed eq. (4) multiplies the linear term by :math:`K_{s2}` and the
+    cubic one by :math:`K_{s1}`, the reverse of eq. (2) and of Table 2
+    (:math:`K_{s1}` = 5700 N/m linear, :math:`K_{s2}` = 100 N/m³ cubic).  This
+    module follows eq. (2) and Table 2.
+(b) The symbolic A of eq. (20) writes :math:`K_{s2}` where the linear
+    coefficient :math:`K_{s1}` is meant (the cubic term has zero slope at the
+    origin), and the extracted text lost its minus signs.
+(c) The numeric A of eq. (21) has -12.22 = -5700/466.5 and -0.6217 = -290/466.5
+    (Table 2's :math:`M_s`) but 114.5, 5.823 and -2825 imply
+    :math:`M_{us}` = 5700/114.5 = 49.78, 290/5.823 = 49.80 and
+    (135000 + 5700)/2825 = 49.81 kg, not Table 2's 60 kg (which gives 95.00,
+    4.833 and -2345).
+(d) The printed eigenvalues -2.935 ± 53.007i and -0.287 ± 3.355i belong to
+    neither matrix: Table 2 gives -2.441 ± 48.34i and -0.2863 ± 3.414i, the
+    printed A of eq. (21) gives -2.936 ± 53.04i and -0.2863 ± 3.414i.
+
+`quarter_car` uses Table 2 throughout.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from types import MappingProxyType
+
+import control as ct
+import numpy as np
+
+__all__ = ["DEFAULT_PARAMS", "STATE_NAMES", "quarter_car"]
+
+#: Paper Table 2: Ms (kg), C (N·s/m), Ks1 (N/m), Ks2 (N/m³), Mus (kg), Kt (N/m).
+DEFAULT_PARAMS: Mapping[str, float] = MappingProxyType(
+    {"Ms": 466.5, "C": 290.0, "Ks1": 5700.0, "Ks2": 100.0, "Mus": 60.0, "Kt": 135000.0})
+
+#: States of paper Table 1: x1 (m), x2 (m/s), x3 (m), x4 (m/s).
+STATE_NAMES: tuple[str, ...] = ("chassis_pos", "chassis_vel", "wheel_pos", "wheel_vel")
+
+_MASSES = ("Ms", "Mus")
+
+
+def _check_params(params: Mapping[str, float] | None) -> dict[str, float]:
+    """Table 2 defaults overridden by `params`, validated."""
+    params = dict(params or {})
+    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
+    if unknown:
+        raise ValueError(
+            f"unknown quarter-car parameter(s) {unknown}; known: {sorted(DEFAULT_PARAMS)}")
+    merged = {**DEFAULT_PARAMS, **params}
+    for name, value in merged.items():
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"parameter {name} must be a real number, got {value!r}") from None
+        if not math.isfinite(value):
+            raise ValueError(f"parameter {name} must be finite, got {value}")
+        if name in _MASSES and value <= 0.0:
+            raise ValueError(f"mass {name} must be positive, got {value}")
+        if value < 0.0:
+            raise ValueError(f"parameter {name} must be non-negative, got {value}")
+        merged[name] = value
+    return merged
+
+
+def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float]) -> np.ndarray:
+    """Right-hand side of eq. (4); x (4,) or (4, N), u (m,) or (m, N)."""
+    x1, x2, x3, x4 = np.asarray(x, float)
+    u = np.asarray(u, float)
+    r = u[0]
+    force = u[1] if u.shape[0] > 1 else 0.0
+    d = x1 - x3
+    # Suspension force pulling the chassis down and the wheel up when d > 0.
+    f_susp = params["C"] * (x2 - x4) + params["Ks1"] * d + params["Ks2"] * d**3
+    a_s = (force - f_susp) / params["Ms"]
+    a_u = (f_susp - params["Kt"] * (x3 - r) - force) / params["Mus"]
+    return np.stack(np.broadcast_arrays(x2, a_s, x4, a_u))
+
+
+def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
+                name: str = "quarter_car") -> ct.NonlinearIOSystem:
+    """Nonlinear quarter-car model of paper eq. (4), with road input.
+
+    The update function broadcasts: it accepts states of shape (4,) or (4, N)
+    and inputs of shape (m,) or (m, N).
+
+    Parameters
+    ----------
+    params : dict, optional
+        Overrides of the Table 2 defaults, any of ``Ms`` chassis (sprung) mass
+        (kg, default 466.5), ``C`` suspension damping (N·s/m, default 290),
+        ``Ks1`` linear suspension stiffness (N/m, default 5700), ``Ks2`` cubic
+        suspension stiffness (N/m³, default 100), ``Mus`` wheel (unsprung) mass
+        (kg, default 60), ``Kt`` tyre stiffness (N/m, default 135000).
+    active : bool, optional
+        If True, add a second input ``F``, an actuator force (N) acting upward
+        on the chassis and downward on the wheel.  Default False.
+    name : str, optional
+        System name.  Default ``"quarter_car"``.
+
+    Returns
+    -------
+    control.NonlinearIOSystem
+        States and outputs ``chassis_pos`` (m), ``chassis_vel`` (m/s),
+        ``wheel_pos`` (m), ``wheel_vel`` (m/s), in the order of paper Table 1;
+        inputs ``r`` road height (m) and, if `active`, ``F`` (N).
+
+    Raises
+    ------
+    ValueError
+        If a parameter name is unknown, a mass is not positive, or any value
+        is negative or not finite.
+    """
+    merged = _check_params(params)
+    inputs = ["r", "F"] if active else ["r"]
+    return ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
+                    states=list(STATE_NAMES), params=merged, name=name)
