@@ -117,9 +117,7 @@ def _rejection(n: int, ndim: int, propose: Callable[[int], FloatArray], what: st
 class Set(abc.ABC):
     """A closed set ``S = {x : g(x) <= 0}`` given by a level function ``g``.
 
-    Implementing a new set
-    ----------------------
-    A subclass must provide:
+    To implement a new set, subclass `Set` and provide:
 
     ndim : int
         The dimension of the space, as an attribute or a property.
