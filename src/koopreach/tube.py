@@ -88,10 +88,12 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
     Notes
     -----
     The states are integrated by DOP853 (relative tolerance 1e-10, absolute
-    1e-12 on the stacked state) and are accurate to about 1e-6 relative at
-    `timepts`.  The system is treated as autonomous: its update and output
-    functions are evaluated with t = 0.  Outputs are computed from the states
-    by the system's output function, batched where it broadcasts.
+    1e-12 on the stacked state).  At `timepts` their error is below 1e-6 of
+    each state's peak magnitude along its trajectory (about 2e-10 for the
+    quarter car, against per-trajectory solves at relative tolerance 1e-12).
+    The system is treated as autonomous: its update and output functions
+    are evaluated with t = 0.  Outputs are computed from the states by the
+    system's output function, batched where it broadcasts.
     """
     if not isinstance(n, numbers.Integral) or isinstance(n, bool):
         raise TypeError(f"n must be an integer, got {n!r}")
