@@ -25,8 +25,10 @@ __all__ = ["simulate_tube"]
 # DOP853 tolerances on the stacked state.  Its error norm is the RMS over all
 # trajectories, so they are set well below the 1e-6 relative accuracy
 # promised per trajectory (verified against per-trajectory solves at 1e-12).
-_RTOL = 1e-10
-_ATOL = 1e-12
+#: Relative tolerance of the tube integration.
+RTOL = 1e-10
+#: Absolute tolerance of the tube integration.
+ATOL = 1e-12
 
 
 class SampleableSet(Protocol):
@@ -124,7 +126,7 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
     if X0.shape != (n, sys.nstates):
         raise ValueError(f"initial_set.sample returned shape {X0.shape}, "
                          f"expected ({n}, {sys.nstates})")
-    states = flow(field, X0.T, timepts, rtol=_RTOL, atol=_ATOL)
+    states = flow(field, X0.T, timepts, rtol=RTOL, atol=ATOL)
 
     # One batched call of the output map on all (trace, time) pairs at once.
     nx, T = sys.nstates, timepts.size
