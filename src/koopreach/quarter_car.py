@@ -78,7 +78,18 @@ _MASSES = ("Ms", "Mus")
 
 
 def _check_params(params: Mapping[str, float] | None) -> dict[str, float]:
-    """Table 2 defaults overridden by `params`, validated."""
+    """Return the Table 2 defaults overridden by `params`, validated.
+
+    Parameters
+    ----------
+    params : dict or None
+        Overrides, by name (units as in `quarter_car`).
+
+    Returns
+    -------
+    dict
+        All six parameters as floats.
+    """
     params = dict(params or {})
     unknown = sorted(set(params) - set(DEFAULT_PARAMS))
     if unknown:
@@ -101,7 +112,24 @@ def _check_params(params: Mapping[str, float] | None) -> dict[str, float]:
 
 
 def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float]) -> np.ndarray:
-    """Right-hand side of eq. (4); x (4,) or (4, N), u (m,) or (m, N)."""
+    """Evaluate the right-hand side of eq. (4), for one state or a batch.
+
+    Parameters
+    ----------
+    t : float
+        Time (s); unused, the model is time invariant.
+    x : ndarray, shape (4,) or (4, N)
+        States (m, m/s, m, m/s).
+    u : ndarray, shape (m,) or (m, N)
+        Road height ``r`` (m) and, if present, actuator force ``F`` (N).
+    params : dict
+        ``Ms``, ``C``, ``Ks1``, ``Ks2``, ``Mus``, ``Kt`` (units as in `quarter_car`).
+
+    Returns
+    -------
+    ndarray, shape (4,) or (4, N)
+        Time derivatives (m/s, m/s², m/s, m/s²).
+    """
     x1, x2, x3, x4 = np.asarray(x, float)
     u = np.asarray(u, float)
     r = u[0]
