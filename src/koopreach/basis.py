@@ -45,6 +45,14 @@ def _legendre(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
     return P, dP
 
 
+def _product(F: list[np.ndarray]) -> np.ndarray:
+    """Elementwise product of equal-shape arrays (no stacked copy)."""
+    out = F[0].copy()
+    for f in F[1:]:
+        out *= f
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class LegendreBasis:
     """Products of Legendre polynomials of total degree <= `degree`.
@@ -85,37 +93,62 @@ class LegendreBasis:
         """Scaled coordinates s = (x − m)/h of states X (N, n)."""
         return (X - 0.5 * (self.upper + self.lower)) / self.halfwidth
 
-    def _tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-coordinate factors P_{α_j}(s_j), P'_{α_j}(s_j): (n, N, M) each."""
+    def _factors(self, X: np.ndarray, derivative: bool
+                 ) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
+        """Per-coordinate factors P_{α_j}(s_j) (and P'), each (N, M)."""
         P, dP = _legendre(self.scale(X), self.degree)  # (N, n, d+1)
-        j = np.arange(X.shape[1])
-        F = P[:, j[:, None], self.exponents.T]  # (N, n, M)
-        dF = dP[:, j[:, None], self.exponents.T]
-        return np.moveaxis(F, 1, 0), np.moveaxis(dF, 1, 0)
+        F = [P[:, j, a] for j, a in enumerate(self.exponents.T)]
+        dF = [dP[:, j, a] for j, a in enumerate(self.exponents.T)] if derivative else None
+        return F, dF
+
+    def _partials(self, F: list[np.ndarray], dF: list[np.ndarray]) -> list[np.ndarray]:
+        """∂ψ_α/∂x_j for each j, (N, M) each, by prefix and suffix products."""
+        n = len(F)
+        prefix = [None, F[0]]
+        for j in range(1, n - 1):
+            prefix.append(prefix[-1] * F[j])
+        out: list[np.ndarray] = [None] * n
+        suffix = None
+        for j in reversed(range(n)):
+            part = dF[j] * (1.0 / self.halfwidth[j])
+            if prefix[j] is not None:
+                part *= prefix[j]
+            if suffix is not None:
+                part *= suffix
+            out[j] = part
+            suffix = F[j] if suffix is None else suffix * F[j]
+        return out
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         """Basis values Ψ(X), shape (N, M)."""
-        F, _ = self._tables(X)
-        return np.prod(F, axis=0)
-
-    def values_and_jacobian(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ψ(X) of shape (N, M) and ∂Ψ/∂x of shape (N, M, n), in state units."""
-        F, dF = self._tables(X)
-        n = X.shape[1]
-        V = np.prod(F, axis=0)
-        J = np.empty(V.shape + (n,))
-        for j in range(n):
-            others = np.prod(np.delete(F, j, axis=0), axis=0) if n > 1 else 1.0
-            J[..., j] = dF[j] * others / self.halfwidth[j]
-        return V, J
+        return _product(self._factors(X, False)[0])
 
     def derivative_along(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ψ(X) and the Lie derivative ∂Ψ/∂x · f, both (N, M), for FX = f(X) (N, n)."""
-        F, dF = self._tables(X)
-        n = X.shape[1]
-        V = np.prod(F, axis=0)
-        G = np.zeros_like(V)
-        for j in range(n):
-            others = np.prod(np.delete(F, j, axis=0), axis=0) if n > 1 else 1.0
-            G += dF[j] * others * (FX[:, j:j + 1] / self.halfwidth[j])
+        F, dF = self._factors(X, True)
+        V = _product(F)
+        G = sum(Dj * FX[:, j:j + 1] for j, Dj in enumerate(self._partials(F, dF)))
         return V, G
+
+    def jacobian(self, X: np.ndarray) -> np.ndarray:
+        """∂Ψ/∂x (N, M, n) in state units."""
+        F, dF = self._factors(X, True)
+        return np.stack(self._partials(F, dF), axis=-1)
+
+    def evaluate(self, X: np.ndarray, coef: np.ndarray, jacobian: bool = False,
+                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray | None]:
+        """``Ψ(X) @ coef`` (N, k) and, if asked, its Jacobian (N, k, n).
+
+        Contracts with `coef` chunk by chunk, so the (N, M, n) tensor of basis
+        derivatives is never formed.
+        """
+        N, n = X.shape
+        out = np.empty((N, coef.shape[1]))
+        D = np.empty((N, coef.shape[1], n)) if jacobian else None
+        for a in range(0, N, chunk):
+            F, dF = self._factors(X[a:a + chunk], jacobian)
+            out[a:a + chunk] = _product(F) @ coef
+            if jacobian:
+                for j, Pj in enumerate(self._partials(F, dF)):
+                    D[a:a + chunk, :, j] = Pj @ coef
+        return out, D

@@ -96,7 +96,6 @@ def _interconnected(sys: ct.InterconnectedSystem, params: Mapping, t: float) -> 
     subs = sys.syslist
     sidx = np.cumsum([0] + [s.nstates for s in subs])
     iidx = np.cumsum([0] + [s.ninputs for s in subs])
-    oidx = np.cumsum([0] + [s.noutputs for s in subs])
     cmap, imap, omap = sys.connect_map, sys.input_map, sys.output_map
     noutputs = cmap.shape[1]
 

@@ -99,44 +99,49 @@ def _real_rows(W: np.ndarray, kinds: np.ndarray) -> np.ndarray:
     return np.where(kinds == 2, -W.imag, W.real)
 
 
-def _qp_least_squares(R: np.ndarray, s: np.ndarray, regularization: float,
-                      solver: str) -> np.ndarray:
-    """argmin ½‖R c − s‖² + ½ρ‖D c‖² through qpsolvers, D the column norms of R.
+def _qp_least_squares(H: np.ndarray, q: np.ndarray, regularization: float,
+                      solver: str) -> tuple[np.ndarray, float]:
+    """argmin ½cᵀHc + qᵀc + ½ρ‖Dc‖² through qpsolvers, ``D² = diag(H)``.
 
-    The Hessian ``H = R̃ᵀR̃ + ρI`` of the column-normalized problem is nearly
-    singular (the data admit near-eigenfunctions besides the principal ones),
-    which stalls first-order QP solvers such as OSQP.  The QP is therefore
-    posed in the variable ``y = Lᵀc̃`` with ``H = L Lᵀ`` (Cholesky), where its
-    Hessian is the identity; ρ is raised tenfold until H factors.
+    ``H = RᵀR`` and ``q = −Rᵀs`` are the normal equations of ``min ½‖Rc − s‖²``.
+    The column-normalized Hessian is nearly singular (the data admit
+    near-eigenfunctions besides the principal ones), which stalls first-order
+    QP solvers such as OSQP, so the QP is posed in ``y = Lᵀc̃`` with
+    ``H̃ + ρI = L Lᵀ`` (Cholesky), where its Hessian is the identity; ρ is
+    raised tenfold until the factorization succeeds.
+
+    Returns the minimizer and an estimate of the condition number of the
+    normalized R (the spread of the Cholesky diagonal, a lower bound).
     """
-    d = np.linalg.norm(R, axis=0)
+    d = np.sqrt(np.diag(H)).copy()
     d[d == 0.0] = 1.0
-    Rn = R / d
-    H = Rn.T @ Rn
-    q = -Rn.T @ s
+    Hn = H / np.outer(d, d)
+    qn = q / d
     rho = regularization
     while True:
         try:
-            L = scipy.linalg.cholesky(H + rho * np.eye(H.shape[0]), lower=True)
+            L = scipy.linalg.cholesky(Hn + rho * np.eye(Hn.shape[0]), lower=True)
             break
         except np.linalg.LinAlgError:
             rho *= 10.0
-    qy = scipy.linalg.solve_triangular(L, q, lower=True)
+    qy = scipy.linalg.solve_triangular(L, qn, lower=True)
     kwargs = {"eps_abs": 1e-13, "eps_rel": 1e-13, "polish": False} if solver == "osqp" else {}
     y = qpsolvers.solve_qp(scipy.sparse.identity(qy.size, format="csc"), qy,
                            solver=solver, **kwargs)
     if y is None or not np.all(np.isfinite(y)):
         raise RuntimeError(f"the QP solver {solver!r} returned no solution")
-    return scipy.linalg.solve_triangular(L.T, y, lower=False) / d
+    diag = np.abs(np.diag(L))
+    cond = float(diag.max() / max(diag.min(), 1e-300))
+    return scipy.linalg.solve_triangular(L.T, y, lower=False) / d, cond
 
 
 @dataclass(frozen=True, eq=False)
 class Eigenfunctions:
     """n principal eigenfunctions in real coordinates.
 
-    ``Φ(x) = Ψ(x) C + (x − x*) L + k``: Ψ the Legendre basis members of degree
-    >= 2, L and k the affine part (the linearization's left eigenvectors,
-    corrected so that Φ − Wᵀ(x − x*) vanishes to second order at x*).
+    ``Φ(x) = Ψ(x) C``: Ψ the whole Legendre basis (its constant and linear
+    members carry the affine part ``Wᵀ(x − x*)``, corrected so that the rest
+    vanishes to second order at x*).
 
     Attributes
     ----------
@@ -147,9 +152,9 @@ class Eigenfunctions:
     kinds : ndarray (n,) int
         0: real eigenvalue; 1, 2: real and imaginary part of a pair.
     basis : LegendreBasis
-        The polynomial basis (its members of degree >= 2 are used).
-    coef, lin, const : ndarray
-        C (M, n), L (n, n), k (n,).
+        The polynomial basis.
+    coef : ndarray (M, n)
+        Coefficients C of the real coordinates.
     """
 
     xeq: np.ndarray
@@ -157,57 +162,28 @@ class Eigenfunctions:
     kinds: np.ndarray
     basis: LegendreBasis
     coef: np.ndarray
-    lin: np.ndarray
-    const: np.ndarray
-
-    @property
-    def _nonlinear(self) -> slice:
-        return slice(1 + self.xeq.size, None)
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         """Φ(X) for states X (N, n): real coordinates (N, n)."""
-        V = self.basis(X)[:, self._nonlinear]
-        return V @ self.coef + (X - self.xeq) @ self.lin + self.const
+        return self.basis.evaluate(X, self.coef)[0]
 
     def values_and_jacobian(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Φ(X) (N, n) and DΦ(X) (N, n, n) with ``DΦ[k, i, j] = ∂φ_i/∂x_j``."""
-        V, J = self.basis.values_and_jacobian(X)
-        nl = self._nonlinear
-        P = V[:, nl] @ self.coef + (X - self.xeq) @ self.lin + self.const
-        D = np.einsum("mi,kmj->kij", self.coef, J[:, nl]) + self.lin.T
-        return P, D
+        return self.basis.evaluate(X, self.coef, jacobian=True)
 
     def evolution(self, t: float) -> np.ndarray:
         """E(t) (n, n) with ``Φ(s_t(x)) = E(t) Φ(x)`` in real coordinates."""
-        n = self.xeq.size
-        E = np.zeros((n, n))
-        i = 0
-        while i < n:
-            lam = self.eigenvalues[i]
-            if self.kinds[i] == 0:
-                E[i, i] = np.exp(lam.real * t)
-                i += 1
-            else:
-                a, b = lam.real, lam.imag
-                r = np.exp(a * t)
-                E[i:i + 2, i:i + 2] = r * np.array([[np.cos(b * t), -np.sin(b * t)],
-                                                    [np.sin(b * t), np.cos(b * t)]])
-                i += 2
-        return E
+        return scipy.linalg.expm(self.generator() * t)
 
     def generator(self) -> np.ndarray:
         """Λ in real coordinates: ``dΦ/dt = Λ_r Φ`` along trajectories."""
         n = self.xeq.size
         G = np.zeros((n, n))
-        i = 0
-        while i < n:
+        for i in range(n):
             lam = self.eigenvalues[i]
-            if self.kinds[i] == 0:
-                G[i, i] = lam.real
-                i += 1
-            else:
-                G[i:i + 2, i:i + 2] = [[lam.real, -lam.imag], [lam.imag, lam.real]]
-                i += 2
+            G[i, i] = lam.real
+            if self.kinds[i] == 1:
+                G[i, i + 1], G[i + 1, i] = -lam.imag, lam.imag
         return G
 
     def residual(self, X: np.ndarray, FX: np.ndarray) -> np.ndarray:
@@ -217,51 +193,75 @@ class Eigenfunctions:
         rhs = P @ self.generator().T
         return np.sqrt(np.mean((lhs - rhs) ** 2, axis=0) / np.mean(rhs ** 2, axis=0))
 
-    def inverse(self, P: np.ndarray, guess: np.ndarray, *, tol: float = 1e-11,
-                max_iter: int = 40) -> tuple[np.ndarray, np.ndarray]:
-        """Solve Φ(y) = P row by row by damped Newton from `guess`.
+    def inverse(self, P: np.ndarray, guess: np.ndarray, *, chord: np.ndarray | None = None,
+                tol: float = 1e-10, max_iter: int = 30) -> tuple[np.ndarray, np.ndarray]:
+        """Solve Φ(y) = P row by row: chord steps, then damped Newton.
 
-        Returns ``(Y, converged)``: Y (N, n) and a boolean mask of the rows
-        whose residual fell below ``tol`` times the scale of P.
+        From a good `guess`, a few chord steps ``y ← y − (Φ(y) − p) J̄⁻ᵀ`` with
+        a fixed matrix (``chord`` = J̄⁻¹, e.g. the inverse of the mean Jacobian
+        on the data) converge at the cost of evaluating Φ only; rows they do
+        not settle get full Newton steps.  Returns ``(Y, converged)``: Y (N, n)
+        and a boolean mask of the rows whose residual ``max_i |φ_i(y) − p_i|``
+        fell below ``tol`` times the scale of P.
         """
         Y = np.array(guess, float)
-        scale = np.maximum(np.abs(P).max(axis=1, initial=0.0), 1e-300)[:, None]
-        active = np.ones(Y.shape[0], bool)
-        res = np.full(Y.shape[0], np.inf)
-        for _ in range(max_iter):
-            idx = np.flatnonzero(active)
+        scale = np.abs(P).max() + 1e-300
+        R = self(Y) - P
+        r = np.abs(R).max(axis=1) / scale
+        idx = np.flatnonzero(r > tol)
+        for _ in range(4 if chord is not None else 0):
             if idx.size == 0:
                 break
+            Yt = Y[idx] - R[idx] @ chord.T
+            Rt = self(Yt) - P[idx]
+            rt = np.abs(Rt).max(axis=1) / scale
+            good = rt < 0.5 * r[idx]  # keep only clearly contracting steps
+            g = idx[good]
+            Y[g], R[g], r[g] = Yt[good], Rt[good], rt[good]
+            idx = idx[good & (rt > tol)].tolist() + idx[~good].tolist()
+            idx = np.array(sorted(idx), dtype=int)
+            if not good.any():
+                break
+        if idx.size:
             Pk, Dk = self.values_and_jacobian(Y[idx])
-            r = (Pk - P[idx]) / scale[idx]
-            rn = np.abs(r).max(axis=1)
-            res[idx] = rn
-            done = rn < tol
-            active[idx[done]] = False
-            idx, r, Dk, rn = idx[~done], r[~done], Dk[~done], rn[~done]
+        for _ in range(max_iter):
             if idx.size == 0:
                 break
-            try:
-                step = np.linalg.solve(Dk, (r * scale[idx])[..., None])[..., 0]
-            except np.linalg.LinAlgError:  # a singular Jacobian somewhere in the batch
-                step = (np.linalg.pinv(Dk) @ (r * scale[idx])[..., None])[..., 0]
-            # Backtracking: halve the step where the residual would grow.
-            t = np.ones(idx.size)
-            for _ in range(8):
-                Ytry = Y[idx] - t[:, None] * step
-                rtry = np.abs(self(Ytry) - P[idx]).max(axis=1) / scale[idx, 0]
-                worse = ~(rtry < rn)
-                if not worse.any():
+            step = _solve(Dk, Pk - P[idx])
+            damp = np.ones(idx.size)
+            todo = np.arange(idx.size)
+            Yn, Pn, Dn, rn = Y[idx], Pk, Dk, r[idx]
+            for _ in range(6):  # halve the step where the residual would grow
+                Yt = Y[idx[todo]] - damp[todo, None] * step[todo]
+                Pt, Dt = self.values_and_jacobian(Yt)
+                rt = np.abs(Pt - P[idx[todo]]).max(axis=1) / scale
+                good = rt < r[idx[todo]]
+                g = todo[good]
+                Yn[g], Pn[g], Dn[g], rn[g] = Yt[good], Pt[good], Dt[good], rt[good]
+                todo = todo[~good]
+                if todo.size == 0:
                     break
-                t[worse] *= 0.5
-            Y[idx] = Y[idx] - t[:, None] * step
-        return Y, res < tol * 10
+                damp[todo] *= 0.5
+            Y[idx], r[idx] = Yn, rn
+            if todo.size == idx.size:
+                break  # no row improves: stalled
+            keep = rn > tol
+            idx, Pk, Dk = idx[keep], Pn[keep], Dn[keep]
+        return Y, r <= tol * 10
+
+
+def _solve(D: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Batched D⁻¹ r, with a pseudo-inverse where a Jacobian is singular."""
+    try:
+        return np.linalg.solve(D, r[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return (np.linalg.pinv(D) @ r[..., None])[..., 0]
 
 
 def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.ndarray,
                        degree: int,
                        lower: np.ndarray, upper: np.ndarray, *, solver: str = "osqp",
-                       regularization: float = 1e-12) -> Eigenfunctions:
+                       regularization: float = 1e-12) -> tuple[Eigenfunctions, float]:
     """Fit the principal eigenfunctions on data X (L, n) with FX = f(X).
 
     Parameters
@@ -284,14 +284,16 @@ def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.nda
     Returns
     -------
     Eigenfunctions
+        The fitted eigenfunctions.
+    float
+        The largest condition number of the per-eigenvalue design matrices.
     """
     n = xeq.size
     lam, W, kinds = spectrum(A)
     basis = LegendreBasis(lower, upper, degree)
     nl = slice(1 + n, None)
     # Affine part of each member at x*: Υ = Ψ − Ψ(x*) − DΨ(x*)(x − x*).
-    V0, J0 = basis.values_and_jacobian(xeq[None, :])
-    a0, B = V0[0, nl], J0[0, nl]  # (M,), (M, n)
+    a0, B = basis(xeq[None, :])[0, nl], basis.jacobian(xeq[None, :])[0, nl]  # (M,), (M, n)
     V, G = basis.derivative_along(X, FX)
     dX = X - xeq
     U = V[:, nl] - a0 - dX @ B.T
@@ -300,19 +302,38 @@ def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.nda
     T = _real_rows(W, kinds)
     M = U.shape[1]
     C = np.zeros((M, n))
+    conds = []
+    UU = U.T @ U
     i = 0
     while i < n:
         w = W[:, i]
         s = -(N @ w)
         if kinds[i] == 0:
-            C[:, i] = _qp_least_squares(GU - lam[i].real * U, s.real, regularization, solver)
+            K = GU - lam[i].real * U
+            C[:, i], cond = _qp_least_squares(K.T @ K, -K.T @ s.real, regularization, solver)
+            conds.append(cond)
             i += 1
             continue
+        # R = [[K, bU], [−bU, K]] with K = G − aU; RᵀR and Rᵀs by blocks.
         a, b = lam[i].real, lam[i].imag
-        R = np.block([[GU - a * U, b * U], [-b * U, GU - a * U]])
-        c = _qp_least_squares(R, np.concatenate([s.real, s.imag]), regularization, solver)
+        K = GU - a * U
+        KK, KU = K.T @ K, K.T @ U
+        D1 = KK + b * b * UU
+        D2 = b * (KU - KU.T)
+        H = np.block([[D1, D2], [D2.T, D1]])
+        q = -np.concatenate([K.T @ s.real - b * (U.T @ s.imag),
+                             b * (U.T @ s.real) + K.T @ s.imag])
+        c, cond = _qp_least_squares(H, q, regularization, solver)
+        conds.append(cond)
         C[:, i], C[:, i + 1] = c[:M], c[M:]
         i += 2
+    # Φ(x) = Ψ_nl C + (x − x*) L + k, with L, k from the affine correction;
+    # x_j = m_j ψ_0 + h_j ψ_{e_j} folds the affine part into the basis.
     lin = T - B.T @ C
     const = -a0 @ C
-    return Eigenfunctions(xeq, lam, kinds, basis, C, lin, const)
+    mid = 0.5 * (basis.lower + basis.upper)
+    full = np.zeros((basis.size, n))
+    full[0] = const + (mid - xeq) @ lin
+    full[1:1 + n] = basis.halfwidth[:, None] * lin
+    full[nl] = C
+    return Eigenfunctions(xeq, lam, kinds, basis, full), max(conds)

@@ -1,0 +1,138 @@
+r"""Piecewise Koopman conjugacy of the flow along a tube of trajectories.
+
+On a region where the principal eigenfunctions Φ hold, the flow is conjugate
+to the linear one: ``Φ(s_τ(x)) = E(τ) Φ(x)`` with ``E(τ) = e^{Λτ}`` in real
+coordinates, so
+
+    s_τ(x) = Φ⁻¹(E(τ) Φ(x)),
+
+with Φ⁻¹ by Newton's method.  A polynomial Φ is accurate on a bounded region
+only; when one region for the whole horizon ``[0, T]`` would need too high a
+degree (strongly nonlinear systems over long horizons), the horizon is cut
+into segments ``0 = τ_0 < … < τ_K = T``, each with eigenfunctions fitted on
+the part of the tube it spans, and the flow map is the composition of the
+segments' conjugacies.  With one segment this is exactly the paper's
+construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .basis import LegendreBasis
+from .eigenfunctions import Eigenfunctions
+
+__all__ = ["Conjugacy", "Segment"]
+
+#: A point is inside a segment's fitted region when its scaled coordinates
+#: (the basis box is ±1 on the data plus 5 %) stay within this bound.
+REGION_LIMIT = 1.1
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """Eigenfunctions fitted on the part of the tube at times ``[start, stop]``.
+
+    Attributes
+    ----------
+    start, stop : float
+        Elapsed time from the base set (s), ``0 <= start < stop``.
+    ef : Eigenfunctions
+        The eigenfunctions on this segment's region.
+    inverse_basis : LegendreBasis
+        Legendre basis on the box of Φ(data).
+    inverse_coef : ndarray (M, n)
+        Least-squares polynomial ``x ≈ Ψ(Φ(x)) @ inverse_coef`` on the
+        segment's data: the initial guess of Newton's method, which then
+        only polishes it (most rows need no Newton step at all).
+    chord : ndarray (n, n)
+        Inverse of the mean Jacobian of Φ on the data, for chord steps.
+    """
+
+    start: float
+    stop: float
+    ef: Eigenfunctions
+    inverse_basis: LegendreBasis
+    inverse_coef: np.ndarray
+    chord: np.ndarray
+
+    @classmethod
+    def fit(cls, start: float, stop: float, ef: Eigenfunctions, X: np.ndarray) -> Segment:
+        """Add the least-squares inverse guess of `ef` on data X (L, n)."""
+        P = ef(X)
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        pad = 0.05 * (hi - lo) + 1e-12
+        basis = LegendreBasis(lo - pad, hi + pad, ef.basis.degree)
+        coef = np.linalg.lstsq(basis(P), X, rcond=None)[0]
+        chord = np.linalg.inv(ef.values_and_jacobian(X[::10])[1].mean(axis=0))
+        return cls(start, stop, ef, basis, coef, chord)
+
+    def flow(self, X: np.ndarray, tau: float, jacobian: bool = False
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Map states X (N, n) by the flow over signed time `tau`.
+
+        Returns ``(Y, ok, J)``: Y (N, n); ok, the rows that converged and
+        stayed in the fitted region; J (N, n, n) = ∂Y/∂X when asked.
+        """
+        E = self.ef.evolution(tau)
+        if jacobian:
+            P, D = self.ef.values_and_jacobian(X)
+        else:
+            P, D = self.ef(X), None
+        Pt = P @ E.T
+        Y, conv = self.ef.inverse(Pt, self.inverse_basis.evaluate(Pt, self.inverse_coef)[0],
+                                  chord=self.chord)
+        inside = (np.abs(self.ef.basis.scale(X)).max(axis=1) <= REGION_LIMIT) & (
+            np.abs(self.ef.basis.scale(Y)).max(axis=1) <= REGION_LIMIT)
+        J = None
+        if jacobian:
+            _, DY = self.ef.values_and_jacobian(Y)
+            J = np.linalg.solve(DY, E @ D)
+        return Y, conv & inside, J
+
+
+@dataclass(frozen=True, eq=False)
+class Conjugacy:
+    """The flow map along a tube, as a composition of segment conjugacies.
+
+    Attributes
+    ----------
+    sign : int
+        +1 when the tube runs forward in time from the base set (forward
+        reachable sets), −1 when it runs backward (backward sets).
+    segments : tuple of Segment
+        Consecutive segments covering ``[0, horizon]``.
+    """
+
+    sign: int
+    segments: tuple[Segment, ...]
+
+    @property
+    def horizon(self) -> float:
+        """Largest elapsed time covered (s)."""
+        return self.segments[-1].stop
+
+    def pullback(self, X: np.ndarray, t: float, jacobian: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Map states at elapsed time `t` back to the base set's time.
+
+        For a forward tube this is ``s_{−t}``; for a backward tube ``s_{+t}``.
+        Returns ``(X0, ok, J)`` as `Segment.flow`, composed over segments.
+        """
+        if t > self.horizon * (1 + 1e-12):
+            raise ValueError(f"t={t} exceeds the fitted horizon {self.horizon}")
+        Y = np.array(X, float)
+        ok = np.ones(Y.shape[0], bool)
+        J = np.broadcast_to(np.eye(Y.shape[1]), (Y.shape[0],) + (Y.shape[1],) * 2) \
+            if jacobian else None
+        for seg in reversed(self.segments):
+            if seg.start >= t:
+                continue
+            dt = min(t, seg.stop) - seg.start
+            Y, ok_k, Jk = seg.flow(Y, -self.sign * dt, jacobian)
+            ok &= ok_k
+            if jacobian:
+                J = Jk @ J
+        return Y, ok, J
