@@ -136,3 +136,20 @@ class Conjugacy:
             if jacobian:
                 J = Jk @ J
         return Y, ok, J
+
+    def pushforward(self, X0: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Map base-set states to elapsed time `t` (the inverse of `pullback`).
+
+        ``s_t`` for a forward tube, ``s_{−t}`` for a backward one.  Returns
+        ``(X, ok)``.
+        """
+        if t > self.horizon * (1 + 1e-12):
+            raise ValueError(f"t={t} exceeds the fitted horizon {self.horizon}")
+        Y = np.array(X0, float)
+        ok = np.ones(Y.shape[0], bool)
+        for seg in self.segments:
+            if seg.start >= t:
+                break
+            Y, ok_k, _ = seg.flow(Y, self.sign * (min(t, seg.stop) - seg.start))
+            ok &= ok_k
+        return Y, ok

@@ -143,6 +143,16 @@ class ReachableSet(Set):
         X0, ok, _ = self._fit.conjugacy.pullback(X, self.t)
         return X0, ok
 
+    def pushforward(self, X0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Images at this set's time of base-set states X0 (N, n).
+
+        ``s_t(X0)`` (forward) or ``s_{−t}(X0)`` (backward) through the fitted
+        conjugacy; the boundary of the base set maps onto this set's
+        boundary.  Returns ``(X, ok)`` as `pullback`.
+        """
+        X0 = self._check_points(X0)
+        return self._fit.conjugacy.pushforward(X0, self.t)
+
     def level(self, X: np.ndarray) -> np.ndarray:
         """Level function, <= 0 inside, for states X (N, n)."""
         X = self._check_points(X)
