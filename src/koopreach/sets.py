@@ -17,13 +17,16 @@ from __future__ import annotations
 import abc
 import dataclasses
 import operator
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
+
+if TYPE_CHECKING:
+    from .projection import ProjectedSet
 
 __all__ = ["Set", "Ball", "Box", "Ellipsoid", "LevelSet"]
 
@@ -225,6 +228,24 @@ class Set(abc.ABC):
             Whether each point lies in the (closed) set; False where ``g`` is NaN.
         """
         return self.level(X) <= 0.0
+
+    def projection(self, dims: Sequence[int]) -> ProjectedSet:
+        """Project the set onto the coordinates `dims`.
+
+        Parameters
+        ----------
+        dims : sequence of int
+            The coordinates kept, distinct, in ``[0, ndim)``, in the order of
+            the projected axes.
+
+        Returns
+        -------
+        ProjectedSet
+            ``{x[dims] : x in the set}``, level ``min over the other coordinates of g``.
+        """
+        from .projection import ProjectedSet  # projection imports this module
+
+        return ProjectedSet(self, dims)
 
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw points uniformly from the set.

@@ -1,0 +1,617 @@
+r"""Projections of sets onto a few coordinates.
+
+The reachable sets of a four-state system are drawn, as in the paper's
+Section 6, on the plane of two states.  The projection of ``S = {x : g(x) <= 0}``
+onto the coordinates ``d`` (the hidden ones ``h`` are the rest) is the set of
+``p`` such that some state with ``x_d = p`` lies in S; its level function is
+
+.. math::
+
+    g_d(p) = \min_{z \in [l_h, u_h]} g(p \oplus z),
+
+where ``p ⊕ z`` is the state with ``x_d = p`` and ``x_h = z`` and ``[l_h, u_h]``
+is the hidden part of ``S.bounds()``.  `ProjectedSet` evaluates it for a batch
+of points at once by warm-started, bound-constrained Newton iterations over
+the hidden coordinates; by the envelope (Danskin) theorem its gradient is
+``∇_d g(p ⊕ z*)`` at the minimizer ``z*``.  `ProjectedSet.contour` traces the
+zero level of a two-dimensional projection on an adaptively refined grid.
+"""
+
+from __future__ import annotations
+
+import operator
+import warnings
+from collections.abc import Sequence
+from functools import cached_property
+
+import contourpy
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import RegularGridInterpolator
+from scipy.spatial import cKDTree
+
+from ._warnings import AccuracyWarning
+from .reach import ReachableSet
+from .sets import SeedLike, Set, _check_count
+
+__all__ = ["ProjectedSet"]
+
+FloatArray = NDArray[np.float64]
+
+#: Newton iterations per point, at most.
+_MAX_ITER = 30
+#: Halvings of the step in the backtracking line search before giving up.
+_MAX_HALVINGS = 12
+#: Armijo constant of the line search (sufficient decrease).
+_ARMIJO = 1e-4
+#: A point has converged when the Newton decrement ``Gᵀ|H|⁻¹G``, twice the
+#: decrease the quadratic model predicts, is below this: the level is then
+#: within about 1e-10 of the local minimum (level functions are order one).
+_DECREMENT_TOL = 1e-10
+#: Forward-difference step of the Hessian, relative to the hidden box widths.
+#: Newton only needs an approximate Hessian; a step well above sqrt(eps)
+#: keeps the noise of a numerically inverted level function (reachable sets)
+#: from dominating it.
+_HESSIAN_STEP = 1e-5
+#: Relative floor of the Hessian's absolute eigenvalues (saddle-free Newton).
+_EIG_FLOOR = 1e-8
+#: Minima up to this level are evaluated once more with `AccuracyWarning`
+#: enabled: the ±5 % shell of a ball-shaped set (level 1.05² - 1 ≈ 0.1),
+#: where membership is decided.  Farther out a reachable set may extrapolate
+#: slightly beyond its data (it warns up to level 0.25 for its own queries)
+#: with no doubt about the sign.
+_TRUST_LEVEL = 0.1
+#: `contour` starts from a grid with at least this many nodes per axis and
+#: halves its spacing, level by level, in the cells the curve crosses.
+_COARSE_NODES = 12
+
+
+class ProjectedSet(Set):
+    r"""The projection of a set onto some of its coordinates.
+
+    A point ``p`` (shape ``(len(dims),)``) is inside when some state ``x`` of
+    `set` has ``x[dims] = p``.  The level function is the minimum of the
+    set's level over the hidden coordinates ``z`` (those not in `dims`),
+    within the hidden part ``[l_h, u_h]`` of ``set.bounds()``:
+
+    .. math::
+
+        g_d(p) = \min_{l_h \le z \le u_h} g(p \oplus z), \qquad
+        \nabla g_d(p) = \nabla_d g(p \oplus z^*(p)),
+
+    the gradient by the envelope theorem at the minimizer ``z*``.  Both are
+    exact for a convex ``g`` (an ellipsoid's projection is the ellipse
+    ``(p - c_d)ᵀ ((M⁻¹)_{dd})⁻¹ (p - c_d) <= 1``) up to the tolerance below.
+
+    The minimum is found for all query points at once.  Starting points are
+    the hidden coordinates of points of the set (anchors) nearest to ``p`` in
+    the projected plane (a `scipy.spatial.cKDTree` on coordinates scaled by
+    the box): for a `ReachableSet`, images of interior and boundary samples of
+    its base set under its flow map (`ReachableSet.pushforward`), which lie
+    in the set by construction; for other sets, `Set.sample`.  The best of
+    `n_starts` starts (lowest level) is refined by bound-constrained Newton
+    steps (Hessian by forward differences of ``∇g`` at the first step, BFGS
+    updates after; absolute eigenvalues so that every step descends;
+    variables held at a bound where the gradient pushes outward) with an
+    Armijo backtracking line search, until the Newton decrement is below
+    1e-10.  The result is a local minimum; a point of a
+    fibre ``{z : p ⊕ z ∈ S}`` with several components may be classified by a
+    component that is not the lowest, but never as inside when no start
+    reaches ``g <= 0``.
+
+    `AccuracyWarning` of a reachable set is silenced on the trial states of
+    the search; ``g`` is evaluated once more, warnings enabled, at the
+    minimizers whose level is ``<= 0.1`` (the ±5 % shell of a ball-shaped set,
+    where membership is decided), so it is issued when such a value rests on
+    untrusted states.
+
+    Parameters
+    ----------
+    set : Set
+        The set to project, of dimension ``set.ndim``.
+    dims : sequence of int
+        The coordinates kept, in the order of the projected axes: distinct
+        integers in ``[0, set.ndim)``, at least one.
+    n_anchors : int, optional
+        Number of anchor points (default 2000): more gives closer starts.
+    n_starts : int, optional
+        Anchors screened per query point (default 4).
+    seed : int, numpy.random.Generator or None, optional
+        Seed of the anchor sampling (default 0).
+
+    Attributes
+    ----------
+    set : Set
+        The projected set.
+    dims : tuple of int
+        The kept coordinates.
+    hidden : tuple of int
+        The coordinates minimized over, in increasing order.
+
+    Raises
+    ------
+    ValueError
+        If `dims` is empty, has repeated entries, non-integers or entries
+        outside ``[0, set.ndim)``, or `n_anchors` or `n_starts` is not positive.
+    TypeError
+        If `set` is not a `Set`.
+
+    Examples
+    --------
+    >>> import koopreach as kr
+    >>> disc = kr.Ball([0.0, 0.0, 0.0], 1.0).projection((0, 2))
+    >>> disc.contains([[0.6, 0.6], [0.8, 0.8]]).tolist()
+    [True, False]
+    """
+
+    def __init__(self, set: Set, dims: Sequence[int], *, n_anchors: int = 2000,
+                 n_starts: int = 4, seed: SeedLike = 0) -> None:
+        if not isinstance(set, Set):
+            raise TypeError(f"set must be a koopreach.Set, got {type(set).__name__}")
+        self._set = set
+        self._dims = _check_dims(dims, set.ndim)
+        self._hidden = tuple(i for i in range(set.ndim) if i not in self._dims)
+        if _check_count(n_anchors) < 1 or _check_count(n_starts) < 1:
+            raise ValueError(f"n_anchors and n_starts must be positive, got {n_anchors} "
+                             f"and {n_starts}")
+        self._n_anchors = int(n_anchors)
+        self._n_starts = int(n_starts)
+        self._seed = seed
+        lo, hi = (np.asarray(b, dtype=float) for b in set.bounds())
+        self._lower, self._upper = lo, hi
+
+    @property
+    def set(self) -> Set:
+        """The projected set."""
+        return self._set
+
+    @property
+    def dims(self) -> tuple[int, ...]:
+        """The kept coordinates, in the order of the projected axes."""
+        return self._dims
+
+    @property
+    def hidden(self) -> tuple[int, ...]:
+        """The coordinates minimized over."""
+        return self._hidden
+
+    @property
+    def ndim(self) -> int:
+        """The dimension of the projected space, ``len(dims)``."""
+        return len(self._dims)
+
+    def __repr__(self) -> str:
+        return f"ProjectedSet({self._set!r}, dims={self._dims})"
+
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Return the kept part of ``set.bounds()``; see `Set.bounds`."""
+        d = list(self._dims)
+        return self._lower[d].copy(), self._upper[d].copy()
+
+    def level(self, P: ArrayLike) -> FloatArray:
+        """Evaluate ``g_d(p) = min_z g(p ⊕ z)``; see `Set.level`.
+
+        Parameters
+        ----------
+        P : array_like, shape (N, len(dims)) or (len(dims),)
+            Points of the projected space, one per row.
+
+        Returns
+        -------
+        ndarray, shape (N,)
+            The projected level: ``<= 0`` inside the projection.
+        """
+        P = self._check_points(P)
+        return self._minimize(P, self._anchor_starts(P))[0]
+
+    def gradient(self, P: ArrayLike) -> FloatArray:
+        """Evaluate ``∇g_d(p) = ∇_d g(p ⊕ z*)`` (envelope theorem); see `Set.gradient`.
+
+        Exact where the minimizer ``z*`` is unique; where it is not, ``g_d``
+        may have a kink and this is one of its one-sided gradients.
+
+        Parameters
+        ----------
+        P : array_like, shape (N, len(dims)) or (len(dims),)
+            Points of the projected space, one per row.
+
+        Returns
+        -------
+        ndarray, shape (N, len(dims))
+            The gradient, one per row.
+        """
+        P = self._check_points(P)
+        Z = self._minimize(P, self._anchor_starts(P))[1]
+        return self._set.gradient(self._assemble(P, Z))[:, list(self._dims)]
+
+    def contains(self, P: ArrayLike) -> NDArray[np.bool_]:
+        """Test ``g_d(p) <= 0``, stopping each search once a start or step reaches it.
+
+        Parameters
+        ----------
+        P : array_like, shape (N, len(dims)) or (len(dims),)
+            Points of the projected space, one per row.
+
+        Returns
+        -------
+        ndarray of bool, shape (N,)
+            Whether each point lies in the projection.
+        """
+        P = self._check_points(P)
+        return self._minimize(P, self._anchor_starts(P), target=0.0)[0] <= 0.0
+
+    def contour(self, resolution: int | tuple[int, int] = 120, *,
+                margin: float = 0.05) -> list[FloatArray]:
+        """Zero-level curves of a two-dimensional projection.
+
+        The level is evaluated on a grid over ``bounds()`` widened by `margin`
+        on each side (so that curves touching the box stay closed) and the
+        curves are traced by `contourpy` (marching squares, linear
+        interpolation along cell edges).  The grid is refined adaptively: a
+        grid of at least 12 nodes per axis is evaluated everywhere, then, by
+        halving the spacing, only the nodes in cells the curve crosses (a
+        sign change among the known values, or a cell holding a point of the
+        set whose nodes are all outside); the other nodes take the bilinear
+        interpolant of the coarser values, whose sign is right there.  The
+        curves equal those of the full grid wherever each crossed cell is
+        detected; a part of the set that lies between the nodes of a coarse
+        cell and holds no anchor point can be missed.
+
+        Parameters
+        ----------
+        resolution : int or (int, int), optional
+            Number of grid nodes along each axis (or along x and y), ``>= 4``.
+            Default 120.
+        margin : float, optional
+            Widening of the box on each side, relative to its widths, ``>= 0``.
+            Default 0.05.
+
+        Returns
+        -------
+        list of ndarray, shape (K, 2)
+            The curves as points (first coordinate ``dims[0]``); a closed
+            curve repeats its first point at its end.
+
+        Raises
+        ------
+        ValueError
+            If the projection is not two-dimensional or an argument is invalid.
+        """
+        if self.ndim != 2:
+            raise ValueError(f"contour needs a 2-D projection, got dims={self._dims}")
+        nx, ny = (resolution, resolution) if np.ndim(resolution) == 0 else resolution
+        nx, ny = _check_count(nx), _check_count(ny)
+        if min(nx, ny) < 4:
+            raise ValueError(f"resolution must be at least 4, got {resolution!r}")
+        if not margin >= 0:
+            raise ValueError(f"margin must be non-negative, got {margin!r}")
+        lo, hi = self.bounds()
+        pad = margin * (hi - lo)
+        xs = np.linspace(lo[0] - pad[0], hi[0] + pad[0], nx)
+        ys = np.linspace(lo[1] - pad[1], hi[1] + pad[1], ny)
+        L = self._grid_level(xs, ys)
+        return contourpy.contour_generator(xs, ys, L).lines(0.0)
+
+    # -- internals -------------------------------------------------------------
+    def _grid_level(self, xs: FloatArray, ys: FloatArray) -> FloatArray:
+        """The level on the grid ``xs × ys``, shape (ny, nx), coarse to fine.
+
+        The coarsest grid (every ``2^K``-th node) is evaluated everywhere.
+        Then, level by level, the nodes of the next finer grid are evaluated
+        in the cells whose known values change sign, and also in a cell whose
+        edges, once evaluated from a neighbour, show a sign its corners do
+        not (the curve bulges in between); the other nodes take the bilinear
+        interpolant of the coarser values, whose sign is right there.
+        """
+        step = 1
+        while (min(xs.size, ys.size) - 1) / (2 * step) >= _COARSE_NODES - 1:
+            step *= 2
+        L = np.full((ys.size, xs.size), np.nan)
+        known = np.zeros(L.shape, bool)
+        solved_P, solved_Z = [], []
+
+        def evaluate(rows: NDArray[np.intp], cols: NDArray[np.intp]) -> None:
+            P = np.column_stack([xs[cols], ys[rows]])
+            if solved_P:
+                # Minimizers at the nearest solved nodes are the closest starts.
+                Ps = np.concatenate(solved_P)
+                near = cKDTree(Ps / scale).query(P / scale, k=min(2, Ps.shape[0]))[1]
+                starts = np.concatenate([np.concatenate(solved_Z)[near.reshape(len(P), -1)],
+                                         self._anchor_starts(P, 1)], axis=1)
+            else:
+                starts = self._anchor_starts(P)
+            L[rows, cols], Z = self._minimize(P, starts)
+            known[rows, cols] = True
+            solved_P.append(P)
+            solved_Z.append(Z)
+
+        scale = self._scale()
+        anchors = self._anchors[0].data * scale  # (kept coordinates of the anchors)
+        iy, ix = _every(ys.size, step), _every(xs.size, step)
+        evaluate(*(a.ravel() for a in np.meshgrid(iy, ix, indexing="ij")))
+        while step > 1:
+            step //= 2
+            fy, fx = _every(ys.size, step), _every(xs.size, step)
+            # Bilinear interpolation onto the finer grid (exact on the coarse
+            # nodes, so it only fills in the nodes not evaluated yet).
+            finer = RegularGridInterpolator((ys[iy], xs[ix]), L[np.ix_(iy, ix)])(
+                np.stack(np.meshgrid(ys[fy], xs[fx], indexing="ij"), axis=-1))
+            sub = L[np.ix_(fy, fx)]
+            L[np.ix_(fy, fx)] = np.where(known[np.ix_(fy, fx)], sub, finer)
+            on_level = np.zeros(L.shape, bool)
+            on_level[np.ix_(fy, fx)] = True
+            # A cell holding an anchor (a point of the set) is crossed when
+            # its nodes are all outside: thin parts between nodes are found.
+            filled = _cells_with(anchors, ys[iy], xs[ix])
+            cells = [(filled[a, b], (slice(iy[a], iy[a + 1] + 1), slice(ix[b], ix[b + 1] + 1)))
+                     for a in range(iy.size - 1) for b in range(ix.size - 1)]
+            while True:
+                crossed = [c for f, c in cells if _crossed(L[c][known[c]], f)]
+                if not crossed:
+                    break
+                mask = np.zeros(L.shape, bool)
+                for c in crossed:
+                    mask[c] = True
+                rows, cols = np.nonzero(mask & on_level & ~known)
+                if rows.size == 0:
+                    break
+                evaluate(rows, cols)
+                cells = [(f, c) for f, c in cells if not mask[c].all()]
+            iy, ix = fy, fx
+        return L
+
+    def _assemble(self, P: FloatArray, Z: FloatArray) -> FloatArray:
+        """States ``p ⊕ z`` from the kept (N, k) and hidden (N, m) coordinates."""
+        X = np.empty((P.shape[0], self._set.ndim))
+        X[:, list(self._dims)] = P
+        X[:, list(self._hidden)] = Z
+        return X
+
+    def _scale(self) -> FloatArray:
+        """Widths of the kept box, to compare distances across coordinates."""
+        lo, hi = self.bounds()
+        return np.where(hi > lo, hi - lo, 1.0)
+
+    @cached_property
+    def _anchors(self) -> tuple[cKDTree, FloatArray]:
+        """KD-tree of the anchors' kept coordinates (scaled) and their hidden ones."""
+        S, n = self._set, self._n_anchors
+        rng = np.random.default_rng(self._seed)
+        if isinstance(S, ReachableSet):
+            base = S.base_set
+            X0 = np.vstack([base.sample(n - n // 2, seed=rng),
+                            base.sample_boundary(n // 2, seed=rng)])
+            X, ok = S.pushforward(X0)
+            X = X[ok & np.all(np.isfinite(X), axis=1)]
+            if X.shape[0] == 0:
+                raise RuntimeError(f"no image of the base set of {S!r} stayed in its "
+                                   "fitted region")
+        else:
+            X = np.asarray(S.sample(n, seed=rng), dtype=float)
+        return cKDTree(X[:, list(self._dims)] / self._scale()), X[:, list(self._hidden)]
+
+    def _anchor_starts(self, P: FloatArray, k: int | None = None) -> FloatArray:
+        """Hidden coordinates of the ``k`` anchors nearest to each point, (N, k, m)."""
+        if not self._hidden:
+            return np.empty((P.shape[0], 1, 0))
+        tree, Z = self._anchors
+        k = min(self._n_starts if k is None else k, tree.n)
+        idx = tree.query(P / self._scale(), k=k)[1].reshape(P.shape[0], k)
+        return Z[idx]
+
+    def _quiet(self, method: str, X: FloatArray) -> FloatArray:
+        """``set.level`` or ``set.gradient`` on trial states, warnings silenced."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", AccuracyWarning)
+            with np.errstate(all="ignore"):
+                return getattr(self._set, method)(X)
+
+    def _minimize(self, P: FloatArray, starts: FloatArray, target: float | None = None
+                  ) -> tuple[FloatArray, FloatArray]:
+        """Minimize ``g(p ⊕ z)`` over ``z`` in the hidden box, for every row of P.
+
+        Bound-constrained Newton iterations, batched over the points still
+        active: the Hessian by forward differences of the gradient at the
+        first step (and after a failed quasi-Newton step), BFGS updates after
+        the others.
+
+        Parameters
+        ----------
+        P : ndarray, shape (N, k)
+            Points of the projected space.
+        starts : ndarray, shape (N, K, m)
+            Candidate starts; the one of lowest level is refined.
+        target : float, optional
+            Stop a point's search once its level is ``<= target`` (for
+            membership tests).  Default: minimize fully.
+
+        Returns
+        -------
+        g : ndarray, shape (N,)
+            The minimum (the level where the search stopped).
+        Z : ndarray, shape (N, m)
+            The minimizers.
+        """
+        N, K, m = starts.shape
+        if m == 0:
+            Z = np.empty((N, 0))
+            return self._set.level(self._assemble(P, Z)), Z
+        hid = list(self._hidden)
+        lo, hi = self._lower[hid], self._upper[hid]
+        width = np.where(hi > lo, hi - lo, 1.0)
+        starts = np.clip(starts, lo, hi)
+        gs = self._quiet("level", self._assemble(np.repeat(P, K, axis=0),
+                                                 starts.reshape(N * K, m))).reshape(N, K)
+        gs = np.where(np.isnan(gs), np.inf, gs)
+        best = np.argmin(gs, axis=1)
+        Z = starts[np.arange(N), best]
+        g = gs[np.arange(N), best]
+        H = np.full((N, m, m), np.nan)  # Hessian model; NaN: to be differenced
+        fresh = np.zeros(N, bool)  # H was differenced at the current point
+        Z_prev, G_prev = np.full((N, m), np.nan), np.full((N, m), np.nan)
+        active = np.isfinite(g) if target is None else np.isfinite(g) & (g > target)
+        h = _HESSIAN_STEP * width
+        for _ in range(_MAX_ITER):
+            i = np.flatnonzero(active)
+            if i.size == 0:
+                break
+            Graw = self._quiet("gradient", self._assemble(P[i], Z[i]))[:, hid]
+            H[i] = _bfgs(H[i], Z[i] - Z_prev[i], Graw - G_prev[i])
+            fresh[i] = False
+            # Variables at a bound whose gradient points out of the box are
+            # held there: zero gradient, identity row and column of H.
+            held = ((Z[i] <= lo) & (Graw > 0)) | ((Z[i] >= hi) & (Graw < 0))
+            G = np.where(held, 0.0, Graw)
+            go = ~(_decrement(H[i], G, held) <= _DECREMENT_TOL)
+            active[i[~go]] = False
+            i, Graw, G, held = i[go], Graw[go], G[go], held[go]
+            # Forward differences of the gradient, stepping into the box.
+            new = np.flatnonzero(~np.all(np.isfinite(H[i]), axis=(1, 2)))
+            if new.size:
+                j = i[new]
+                sgn = np.where(Z[j] + h <= hi, 1.0, -1.0)  # (n, m)
+                Zs = (Z[j][:, None, :] + (sgn * h)[:, :, None] * np.eye(m)).reshape(-1, m)
+                Gs = self._quiet("gradient", self._assemble(np.repeat(P[j], m, axis=0), Zs))
+                D = (Gs[:, hid].reshape(-1, m, m) - Graw[new][:, None, :]) / (sgn * h)[:, :, None]
+                H[j] = 0.5 * (D + np.swapaxes(D, 1, 2))
+                fresh[j] = True
+            d = _newton_direction(H[i], G, held)
+            go = ~(-np.sum(G * d, axis=1) <= _DECREMENT_TOL)  # the decrement with this H
+            active[i[~go]] = False
+            i, Graw, G, d = i[go], Graw[go], G[go], d[go]
+            # Steps longer than the box are cut to it (far from the set the
+            # quadratic model means little).
+            d *= np.minimum(1.0, np.min(width / np.maximum(np.abs(d), 1e-300), axis=1))[:, None]
+            Z_prev[i], G_prev[i] = Z[i], Graw
+            accept = self._line_search(P[i], Z, g, i, d, G, lo, hi)
+            # Without sufficient decrease along the Newton direction the point
+            # is at a minimum to the accuracy of g, unless a quasi-Newton H
+            # misled the step: then it is differenced afresh next time.
+            stuck = ~accept & fresh[i]
+            H[i[~accept]] = np.nan
+            active[i[stuck]] = False
+            if target is not None:
+                active[i] &= g[i] > target
+        # One evaluation outside the silenced search: a reachable set warns
+        # if the values that decide membership rest on states it cannot be
+        # trusted at.
+        near = np.flatnonzero(g <= _TRUST_LEVEL)
+        g[near] = self._set.level(self._assemble(P[near], Z[near]))
+        return g, Z
+
+    def _line_search(self, P: FloatArray, Z: FloatArray, g: FloatArray, i: NDArray[np.intp],
+                     d: FloatArray, G: FloatArray, lo: FloatArray, hi: FloatArray
+                     ) -> NDArray[np.bool_]:
+        """Armijo backtracking along ``d`` projected on the box; updates Z[i], g[i].
+
+        Returns, per row of ``i``, whether a step was accepted.
+        """
+        accept = np.zeros(i.size, bool)
+        alpha = np.ones(i.size)
+        trial = np.ones(i.size, bool)
+        for _ in range(_MAX_HALVINGS):
+            t = np.flatnonzero(trial)
+            if t.size == 0:
+                break
+            Zt = np.clip(Z[i[t]] + alpha[t, None] * d[t], lo, hi)
+            gt = self._quiet("level", self._assemble(P[t], Zt))
+            ok = gt <= g[i[t]] + _ARMIJO * np.sum(G[t] * (Zt - Z[i[t]]), axis=1)
+            Z[i[t[ok]]], g[i[t[ok]]] = Zt[ok], gt[ok]
+            accept[t[ok]] = True
+            trial[t[ok]] = False
+            alpha[t[~ok]] *= 0.5
+        return accept
+
+
+def _bfgs(H: FloatArray, s: FloatArray, y: FloatArray) -> FloatArray:
+    """BFGS update of the Hessian models H (N, m, m) by steps s and gradient changes y.
+
+    ``H + y yᵀ/(yᵀs) - H s sᵀ H/(sᵀH s)``; NaN (difference afresh) where the
+    curvature condition fails or there was no previous step.
+    """
+    Hs = np.einsum("nij,nj->ni", H, s)
+    sHs = np.sum(s * Hs, axis=1)
+    ys = np.sum(y * s, axis=1)
+    with np.errstate(all="ignore"):
+        out = (H + np.einsum("ni,nj->nij", y, y) / ys[:, None, None]
+               - np.einsum("ni,nj->nij", Hs, Hs) / sHs[:, None, None])
+    good = (sHs > 0) & (ys > 0)
+    return np.where(good[:, None, None], out, np.nan)
+
+
+def _decrement(H: FloatArray, G: FloatArray, held: NDArray[np.bool_]) -> FloatArray:
+    """Newton decrement ``Gᵀ |H|⁻¹ G`` (inf where H is unknown), shape (N,)."""
+    dec = np.full(G.shape[0], np.inf)
+    known = np.all(np.isfinite(H), axis=(1, 2))
+    if known.any():
+        d = _newton_direction(H[known], G[known], held[known])
+        dec[known] = -np.sum(G[known] * d, axis=1)
+    return dec
+
+
+def _newton_direction(H: FloatArray, G: FloatArray, held: NDArray[np.bool_]) -> FloatArray:
+    """Saddle-free Newton direction ``-|H_f|⁻¹ G`` on the free variables, (N, m).
+
+    ``|H_f|`` has the absolute eigenvalues of the Hessian restricted to the
+    free variables (floored relative to the largest), so the direction
+    descends wherever ``G ≠ 0``; held variables get zero.
+    """
+    m = G.shape[1]
+    free = ~held
+    mask = free[:, :, None] & free[:, None, :]
+    Hf = np.where(mask, H, 0.0) + np.where(held, 1.0, 0.0)[:, :, None] * np.eye(m)
+    lam, V = np.linalg.eigh(Hf)
+    lam = np.abs(lam)
+    lam = np.maximum(lam, _EIG_FLOOR * lam.max(axis=1, keepdims=True) + 1e-300)
+    d = -np.einsum("nij,nj->ni", V, np.einsum("nji,nj->ni", V, G) / lam)
+    return np.where(held, 0.0, d)
+
+
+def _check_dims(dims: Sequence[int], ndim: int) -> tuple[int, ...]:
+    """``dims`` as a tuple of distinct ints in ``[0, ndim)``, or ValueError."""
+    try:
+        items = list(dims)
+    except TypeError:
+        raise ValueError(f"dims must be a sequence of integers, got {dims!r}") from None
+    out = []
+    for d in items:
+        if isinstance(d, bool | np.bool_):
+            raise ValueError(f"dims must hold integers, got {d!r} in {dims!r}")
+        try:
+            out.append(operator.index(d))
+        except TypeError:
+            raise ValueError(f"dims must hold integers, got {d!r} in {dims!r}") from None
+    if not out:
+        raise ValueError("dims must not be empty")
+    if len(set(out)) != len(out):
+        raise ValueError(f"dims must not repeat coordinates, got {out}")
+    if min(out) < 0 or max(out) >= ndim:
+        raise ValueError(f"dims must lie in [0, {ndim}) for a set of dimension {ndim}, got {out}")
+    return tuple(out)
+
+
+def _crossed(values: FloatArray, filled: bool) -> bool:
+    """Whether the zero level crosses a cell with these known node values.
+
+    True when some values are ``<= 0`` and others ``> 0`` (NaN ignored), or
+    when the cell holds a point of the set (`filled`) and its values are all
+    ``> 0``.
+    """
+    outside = bool(np.any(values > 0))
+    return outside and (filled or bool(np.any(values <= 0)))
+
+
+def _cells_with(points: FloatArray, ys: FloatArray, xs: FloatArray) -> NDArray[np.bool_]:
+    """Cells of the grid ``ys × xs`` holding at least one of the points (x, y)."""
+    cells = np.zeros((ys.size - 1, xs.size - 1), bool)
+    inside = ((points[:, 0] >= xs[0]) & (points[:, 0] <= xs[-1])
+              & (points[:, 1] >= ys[0]) & (points[:, 1] <= ys[-1]))
+    a = np.clip(np.searchsorted(ys, points[inside, 1], side="right") - 1, 0, ys.size - 2)
+    b = np.clip(np.searchsorted(xs, points[inside, 0], side="right") - 1, 0, xs.size - 2)
+    cells[a, b] = True
+    return cells
+
+
+def _every(n: int, step: int) -> NDArray[np.intp]:
+    """Every `step`-th index of ``range(n)`` and the last one: nested for steps 2^k."""
+    return np.unique(np.append(np.arange(0, n, step), n - 1))
