@@ -125,7 +125,8 @@ def _qp_least_squares(H: np.ndarray, q: np.ndarray, regularization: float,
         except np.linalg.LinAlgError:
             rho *= 10.0
     qy = scipy.linalg.solve_triangular(L, qn, lower=True)
-    kwargs = {"eps_abs": 1e-13, "eps_rel": 1e-13, "polish": False} if solver == "osqp" else {}
+    kwargs = {"eps_abs": 1e-13, "eps_rel": 1e-13, "raise_error": False} if solver == "osqp" \
+        else {}
     y = qpsolvers.solve_qp(scipy.sparse.identity(qy.size, format="csc"), qy,
                            solver=solver, **kwargs)
     if y is None or not np.all(np.isfinite(y)):
@@ -204,6 +205,11 @@ class Eigenfunctions:
         and a boolean mask of the rows whose residual ``max_i |φ_i(y) − p_i|``
         fell below ``tol`` times the scale of P.
         """
+        with np.errstate(all="ignore"):  # diverging rows overflow; they are flagged
+            return self._inverse(P, guess, chord, tol, max_iter)
+
+    def _inverse(self, P: np.ndarray, guess: np.ndarray, chord: np.ndarray | None,
+                 tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
         Y = np.array(guess, float)
         scale = np.abs(P).max() + 1e-300
         R = self(Y) - P
@@ -247,7 +253,7 @@ class Eigenfunctions:
                 break  # no row improves: stalled
             keep = rn > tol
             idx, Pk, Dk = idx[keep], Pn[keep], Dn[keep]
-        return Y, r <= tol * 10
+        return Y, (r <= tol * 10) & np.all(np.isfinite(Y), axis=1)
 
 
 def _solve(D: np.ndarray, r: np.ndarray) -> np.ndarray:

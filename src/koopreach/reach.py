@@ -38,6 +38,7 @@ from .dynamics import VectorField, vector_field
 from .eigenfunctions import fit_eigenfunctions, spectrum
 from .flow import flow
 from .modes import ModeExpansion, fit_modes
+from .params import Interval
 from .sets import Set
 
 __all__ = ["KoopmanReach", "ReachableSet"]
@@ -410,6 +411,7 @@ class KoopmanReach:
         self.region_ = d["region"]
 
     def _fit_tube(self, model: _Model, S: Set, sign: int, horizon: float) -> _Fit:
+        """Sample, flow and fit a tube from S over ``[0, horizon]`` (s)."""
         n = model.xeq.size
         rng = np.random.default_rng(self.seed)
         degrees = self._degrees(n)
@@ -427,7 +429,7 @@ class KoopmanReach:
         Xv = S.sample_boundary(256, seed=rng)
         omega = float(np.max(np.abs(model.eigenvalues.imag), initial=0.0))
         rate = float(np.max(np.abs(model.eigenvalues)))
-        nt = int(max(21, math.ceil(horizon * max(omega, rate) / (2 * math.pi) * 12) + 1))
+        nt = int(max(33, math.ceil(horizon * max(omega, rate) / (2 * math.pi) * 16) + 1))
         times = np.linspace(0.0, horizon, nt)
         traj = flow(model.field, np.vstack([X0, Xv]).T, sign * times,
                     rtol=1e-10, atol=1e-12).transpose(2, 1, 0)  # (T, traj, n)
@@ -436,27 +438,29 @@ class KoopmanReach:
             raise ValueError("trajectories from the set diverge within the horizon; "
                              "shorten t or shrink the set")
         slices = np.stack([data.min(axis=1), data.max(axis=1)], axis=1)
-        if self.region is not None:
-            fit_data = [self.region.sample(20 * M, seed=rng)]
-            ladder = [(d, 1) for d in degrees]
-        else:
-            fit_data = None
-            ladder = [(d, 1) for d in degrees]
-            k = 2
-            while k <= self.max_segments:
-                ladder.append((degrees[-1], k))
-                k *= 2
+        fit_data = None if self.region is None else self.region.sample(25 * M, seed=rng)
+        tube = _Tube(model, data, valid, times, sign, fit_data)
+        # Refinement: raise the degree on one segment, then bisect the
+        # segments whose own error is largest until the composed boundary
+        # error meets tol (a fixed region admits one segment only).
         best = None
-        for deg, nseg in ladder:
-            conj, info = self._fit_segments(model, data, times, sign, deg, nseg, fit_data, rng)
-            err = _boundary_error(conj, S, valid, times, R)
-            info.update(degree=deg, n_segments=nseg, boundary_error=err)
-            if best is None or err < best[1]["boundary_error"]:
-                best = (conj, info)
-            if err <= self.tol:
+        for deg in degrees:
+            segs = [self._fit_segment(tube, 0, times.size - 1, deg, rng)]
+            best = _better(best, self._assess(tube, segs, S, R, deg))
+            if best[1]["boundary_error"] <= self.tol:
                 break
+        while (best[1]["boundary_error"] > self.tol and fit_data is None
+               and len(segs) < self.max_segments):
+            k = int(np.argmax([sg.local_error for sg in segs]))
+            a, b = segs[k].grid
+            if b - a < 2:
+                break
+            m = (a + b) // 2
+            segs[k:k + 1] = [self._fit_segment(tube, a, m, deg, rng),
+                             self._fit_segment(tube, m, b, deg, rng)]
+            best = _better(best, self._assess(tube, segs, S, R, deg))
         conj, info = best
-        allX = data.reshape(-1, n) if fit_data is None else fit_data[0]
+        allX = data.reshape(-1, n) if fit_data is None else fit_data
         info["region"] = (allX.min(axis=0), allX.max(axis=0))
         info["horizon"] = horizon
         if info["boundary_error"] > WARN_FACTOR * self.tol:
@@ -473,34 +477,43 @@ class KoopmanReach:
             modes = fit_modes(conj.segments[0].ef, S, X0, sign, self.order)
         return _Fit(S, sign, conj, times, slices, info, modes)
 
-    def _fit_segments(self, model: _Model, data: np.ndarray, times: np.ndarray, sign: int,
-                      degree: int, nseg: int, fit_data: list | None,
-                      rng: np.random.Generator) -> tuple[Conjugacy, dict]:
-        n = model.xeq.size
-        edges = np.linspace(0.0, times[-1], nseg + 1)
-        segments, residuals, conds = [], [], []
-        for a, b in zip(edges[:-1], edges[1:], strict=True):
-            if fit_data is not None:
-                X = fit_data[0]
-            else:
-                dt = times[1] - times[0]
-                sel = (times >= a - dt) & (times <= b + dt)
-                X = data[sel].reshape(-1, n)
-            # About 40 data points per basis function are plenty for the fit.
-            M = LegendreBasis(X.min(axis=0), X.max(axis=0) + 1e-12, degree).size
-            if X.shape[0] > 40 * M:
-                X = X[rng.choice(X.shape[0], 40 * M, replace=False)]
-            FX = model.field(X.T).T
-            hold = rng.random(X.shape[0]) < 0.15
-            lo, hi = X.min(axis=0), X.max(axis=0)
-            pad = 0.05 * (hi - lo) + 1e-12
-            ef, cond = fit_eigenfunctions(model.A, model.xeq, X[~hold], FX[~hold], degree,
-                                          lo - pad, hi + pad, solver=self.solver)
-            residuals.append(float(np.max(ef.residual(X[hold], FX[hold]))))
-            conds.append(cond)
-            segments.append(Segment.fit(float(a), float(b), ef, X))
-        return Conjugacy(sign, tuple(segments)), {"residual": max(residuals),
-                                                  "condition_number": max(conds)}
+    def _fit_segment(self, tube: _Tube, a: int, b: int, degree: int,
+                     rng: np.random.Generator) -> _Piece:
+        """Fit one segment on the tube's data between grid indices a < b."""
+        n = tube.model.xeq.size
+        if tube.fit_data is not None:
+            X = tube.fit_data
+        else:
+            X = tube.data[max(a - 1, 0):b + 2].reshape(-1, n)
+            # About 25 data points per basis function are plenty for the fit.
+            M = LegendreBasis(-np.ones(n), np.ones(n), degree).size
+            if X.shape[0] > 25 * M:
+                X = X[rng.choice(X.shape[0], 25 * M, replace=False)]
+        FX = tube.model.field(X.T).T
+        hold = rng.random(X.shape[0]) < 0.15
+        lo, hi = X.min(axis=0), X.max(axis=0)
+        pad = 0.05 * (hi - lo) + 1e-12
+        ef, cond = fit_eigenfunctions(tube.model.A, tube.model.xeq, X[~hold], FX[~hold],
+                                      degree, lo - pad, hi + pad, solver=self.solver)
+        seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)
+        # The segment's own error: validation states at its end mapped back
+        # over its length, against their true states at its start, in units
+        # of the spread of those states (≈ relative radial error on a ball).
+        Y, _, _ = seg.flow(tube.valid[b], -tube.sign * (seg.stop - seg.start))
+        spread = tube.valid[a].std(axis=0) + 1e-300
+        local = float(np.mean(np.linalg.norm((Y - tube.valid[a]) / spread, axis=1))) / 2
+        return _Piece(seg, (a, b), float(np.max(ef.residual(X[hold], FX[hold]))), cond,
+                      local if np.isfinite(local) else np.inf)
+
+    @staticmethod
+    def _assess(tube: _Tube, pieces: list[_Piece], S: Set, R: float,
+                degree: int) -> tuple[Conjugacy, dict]:
+        conj = Conjugacy(tube.sign, tuple(p.segment for p in pieces))
+        info = {"degree": degree, "n_segments": len(pieces),
+                "residual": max(p.residual for p in pieces),
+                "condition_number": max(p.condition for p in pieces),
+                "boundary_error": _boundary_error(conj, S, tube.valid, tube.times, R)}
+        return conj, info
 
     # -- queries ---------------------------------------------------------------
     def forward(self, initial_set: Set, t: float | Sequence[float],
@@ -550,27 +563,61 @@ class KoopmanReach:
     def _query(self, S: Set, t: float | Sequence[float], sign: int,
                params: Mapping[str, float] | None) -> ReachableSet | list[ReachableSet]:
         ts = self._times(t)
-        fit = self._get_fit(S, ts, sign, params)
         merged = {**self.params, **(params or {})}
+        if any(isinstance(v, Interval) for v in merged.values()):
+            from .union import union_query  # not at the top: union imports this module
+
+            sets = union_query(self, S, ts, sign, merged)
+            return sets if np.ndim(t) else sets[0]
+        fit = self._get_fit(S, ts, sign, params)
         sets = [ReachableSet(fit, tk, self.method, merged) for tk in ts]
         return sets if np.ndim(t) else sets[0]
+
+
+@dataclass(frozen=True, eq=False)
+class _Tube:
+    """Trajectories a fit is made from: data (T, L, n), validation (T, V, n)."""
+
+    model: _Model
+    data: np.ndarray
+    valid: np.ndarray
+    times: np.ndarray
+    sign: int
+    fit_data: np.ndarray | None  # explicit region samples instead of the tube
+
+
+@dataclass(frozen=True, eq=False)
+class _Piece:
+    """A fitted segment with its grid indices and diagnostics."""
+
+    segment: Segment
+    grid: tuple[int, int]
+    residual: float
+    condition: float
+    local_error: float
+
+
+def _better(best: tuple | None, cand: tuple) -> tuple:
+    """The fit with the smaller boundary error."""
+    if best is None or cand[1]["boundary_error"] < best[1]["boundary_error"]:
+        return cand
+    return best
 
 
 def _boundary_error(conj: Conjugacy, S: Set, valid: np.ndarray, times: np.ndarray,
                     R: float) -> float:
     """Mean relative distance from ∂S of boundary states pulled back from t.
 
-    Boundary states flowed accurately to each segment end and pulled back by
-    the conjugacy should land on ∂S; the distance ``|g|/|∇g|`` of where they
-    land, over the set's size R, is what decides membership near the
-    boundary.  The largest mean over the segment ends is returned.
+    Boundary states flowed accurately to time t and pulled back by the
+    conjugacy should land on ∂S; the distance ``|g|/|∇g|`` of where they land,
+    over the set's size R, is what decides membership near the boundary.  The
+    largest mean over t at a quarter, half, three quarters and all of the
+    horizon is returned; a state that fails to map back counts as R.
     """
     worst = 0.0
-    for seg in conj.segments:
-        k = int(np.argmin(np.abs(times - seg.stop)))
+    for k in sorted({(times.size - 1) * j // 4 for j in range(1, 5)}):
         X0, ok, _ = conj.pullback(valid[k], times[k])
-        g = S.level(X0)
-        dist = np.abs(g) / np.maximum(np.linalg.norm(S.gradient(X0), axis=1), 1e-300)
-        dist = np.where(ok & np.isfinite(dist), dist, R)  # lost points count fully
+        dist = np.abs(S.level(X0)) / np.maximum(np.linalg.norm(S.gradient(X0), axis=1), 1e-300)
+        dist = np.where(ok & np.isfinite(dist), dist, R)
         worst = max(worst, float(np.mean(dist)) / R)
     return worst

@@ -1,0 +1,212 @@
+"""Uncertain parameters, and running work over many parameter values.
+
+`Interval` is a parameter value known only to lie in ``[lo, hi]``; passing
+one to `KoopmanReach.forward` or `KoopmanReach.backward` (or to
+`koopreach.reach_union`) gives the union of the reachable sets over the
+interval, a `koopreach.UnionSet`.
+
+`run_tasks` is how every loop over parameter values in koopreach
+(`koopreach.sensitivity`, `koopreach.reach_union`,
+`koopreach.design_sweep`) runs: serially, or on any
+`concurrent.futures.Executor` (a process pool, a Dask cluster's
+``client.get_executor()``), with the same results in the same order either
+way.  Work crosses process boundaries by pickling, so the systems and sets
+must pickle: `koopreach.quarter_car` and the sets of `koopreach.sets` do; a
+`control.nlsys` pickles when its update function is a module-level
+function, not a lambda or a closure.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import inspect
+import math
+import numbers
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from tqdm.auto import tqdm
+
+__all__ = ["Interval", "reach_spec", "run_tasks", "split_params"]
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Interval:
+    """An uncertain parameter value: any number in the closed interval ``[lo, hi]``.
+
+    Immutable and hashable.  The units are those of the parameter it stands
+    for (e.g. N/m for the quarter car's ``Ks1``).
+
+    Parameters
+    ----------
+    lo : float
+        Lower end, finite.
+    hi : float
+        Upper end, finite and ``> lo`` (a fixed value is a plain float, not
+        an interval).
+
+    Raises
+    ------
+    ValueError
+        If an end is not a finite real number, or ``hi <= lo`` (empty,
+        reversed or degenerate interval).
+    """
+
+    lo: float
+    hi: float
+
+    def __post_init__(self) -> None:
+        for name in ("lo", "hi"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+                    or not math.isfinite(value):
+                raise ValueError(f"Interval {name} must be a finite real number, "
+                                 f"got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if not self.hi > self.lo:
+            raise ValueError(f"Interval({self.lo!r}, {self.hi!r}) is empty or reversed: "
+                             "it needs lo < hi (use a plain float for a fixed value)")
+
+    @property
+    def width(self) -> float:
+        """The length ``hi - lo``, in the parameter's units."""
+        return self.hi - self.lo
+
+    def at(self, u: float) -> float:
+        """Return the point ``lo + u (hi - lo)`` of the interval.
+
+        Computed as ``(1 - u) lo + u hi``, which gives ``lo`` and ``hi``
+        exactly at ``u = 0`` and ``u = 1``.
+
+        Parameters
+        ----------
+        u : float
+            Relative position, ``0 <= u <= 1``.
+
+        Returns
+        -------
+        float
+            The parameter value, in the parameter's units.
+        """
+        return (1.0 - u) * self.lo + u * self.hi
+
+
+def split_params(params: Mapping[str, Any] | None) -> tuple[dict[str, Any], dict[str, Interval]]:
+    """Separate fixed parameter values from `Interval` ones.
+
+    Parameters
+    ----------
+    params : dict or None
+        Parameter values by name; each a number or an `Interval`.
+
+    Returns
+    -------
+    fixed : dict
+        The entries that are not intervals.
+    intervals : dict
+        The `Interval` entries, in the order of `params`.
+    """
+    fixed: dict[str, Any] = {}
+    intervals: dict[str, Interval] = {}
+    for name, value in (params or {}).items():
+        (intervals if isinstance(value, Interval) else fixed)[name] = value
+    return fixed, intervals
+
+
+def reach_spec(reach: Any) -> dict[str, Any]:
+    """The constructor arguments of a `koopreach.KoopmanReach`, to rebuild it elsewhere.
+
+    A `KoopmanReach` does not pickle (its vector fields are closures), but
+    its constructor arguments do; ``KoopmanReach(**reach_spec(reach))`` is
+    a copy without the fitted caches, which makes the same fits (they are
+    seeded by ``reach.seed``).
+
+    Parameters
+    ----------
+    reach : KoopmanReach
+        The object to describe; every constructor argument is stored as the
+        attribute of the same name.
+
+    Returns
+    -------
+    dict
+        Constructor argument names and values.
+    """
+    names = list(inspect.signature(type(reach).__init__).parameters)[1:]
+    return {name: getattr(reach, name) for name in names}
+
+
+def _recording(fn: Callable[..., T], args: tuple) -> tuple[T, list[tuple[type, str]]]:
+    """Call ``fn(*args)``, recording its warnings as picklable (category, message) pairs."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = fn(*args)
+    return result, [(w.category, str(w.message)) for w in caught]
+
+
+def run_tasks(fn: Callable[..., T], tasks: Sequence[tuple], executor: Any = None,
+              progress: bool = True, desc: str | None = None) -> list[T]:
+    """Compute ``[fn(*args) for args in tasks]``, serially or on an executor.
+
+    The results come back in the order of `tasks` whatever the executor, and
+    the warnings issued inside each call (e.g. `koopreach.AccuracyWarning`
+    from a worker process) are re-issued here, in task order, so that
+    warning filters (``pytest -W error``) behave as in a serial run.  Thread
+    pools work but may attribute a warning to the wrong task, because the
+    warning filters are process-global.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level function (it is pickled by reference for process
+        pools and Dask).
+    tasks : sequence of tuple
+        Positional arguments of each call; they must pickle for process
+        pools and Dask.
+    executor : concurrent.futures.Executor, optional
+        Where to run the calls, e.g. ``ProcessPoolExecutor(2)`` or
+        ``distributed.Client(...).get_executor()``.  None (default): serially
+        in this process.
+    progress : bool
+        Show a tqdm progress bar over the calls (default True).
+    desc : str, optional
+        Label of the progress bar.
+
+    Returns
+    -------
+    list
+        The results, one per task, in order.
+
+    Raises
+    ------
+    TypeError
+        If `executor` is neither None nor a `concurrent.futures.Executor`.
+    """
+    if executor is not None and not isinstance(executor, concurrent.futures.Executor):
+        raise TypeError("executor must be a concurrent.futures.Executor or None, got "
+                        f"{type(executor).__name__}")
+    outcomes: list[tuple[T, list[tuple[type, str]]]] = []
+    with tqdm(total=len(tasks), desc=desc, disable=not progress, leave=False) as bar:
+        if executor is None:
+            for args in tasks:
+                outcomes.append(_recording(fn, args))
+                bar.update()
+        else:
+            futures = [executor.submit(_recording, fn, args) for args in tasks]
+            try:
+                for future in concurrent.futures.as_completed(futures):
+                    future.result()  # raise the first failure as soon as it happens
+                    bar.update()
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
+            outcomes = [future.result() for future in futures]
+    for _, caught in outcomes:
+        for category, message in caught:
+            warnings.warn(message, category, stacklevel=3)
+    return [result for result, _ in outcomes]

@@ -1,0 +1,457 @@
+r"""Reachable sets over uncertain parameters: unions over a parameter box.
+
+With parameters θ known only to lie in a box Θ (one `koopreach.Interval`
+per uncertain parameter), the reachable set at time t is the union
+
+    R_Θ(t) = ∪_{θ ∈ Θ} R_θ(t)
+
+of the reachable sets for fixed values.  `reach_union` (and
+`KoopmanReach.forward` / `KoopmanReach.backward` when a parameter value is
+an `Interval`) returns the union over a finite, adaptively chosen sample
+``θ_1, …, θ_N`` of Θ, as a `UnionSet` with level function
+``min_i g_i(x)``.
+
+What is claimed
+---------------
+* The result is the union over the finite sample, so (up to the fit error of
+  each member, see `KoopmanReach`) it lies inside the true union: refining
+  approaches ``R_Θ(t)`` from inside, never from outside.
+* The sample starts with the box's corners and centre and is refined by
+  bisection: a cell of the box is split into its 2^k halves (k uncertain
+  parameters), adding the midpoints of its edges, faces and its centre,
+  whenever one of the values new in the last round moved the union's
+  boundary outward by more than ``tol`` times the base set's size.  The
+  displacement is measured on `n_boundary` boundary states of each new member
+  (the base set's boundary pushed forward, at every requested time) as the
+  first-order distance ``g_U(x) / |∇g_U(x)|`` (state units) outside the union
+  ``U`` of the earlier members.  Refinement stops when no cell moves the
+  boundary by more than ``tol``; the union is then converged in this sense,
+  and `diagnostics` says so.  This is a convergence test, not a bound: a set
+  that bulges out between two sample values and not at the midpoint (a
+  feature narrower than the final cells) is missed.  When the member
+  budget runs out first, `koopreach.AccuracyWarning` is issued.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import numbers
+import warnings
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._warnings import AccuracyWarning
+from .params import reach_spec, run_tasks, split_params
+from .reach import KoopmanReach, ReachableSet, _set_size
+from .sets import SeedLike, Set, _check_count
+
+__all__ = ["UnionSet", "reach_union", "union_query"]
+
+#: Default convergence tolerance: outward movement of the union's boundary,
+#: relative to the base set's size (half the smallest side of its bounds).
+TOL = 0.005
+#: Default largest number of parameter values (members) in one union.
+MAX_MEMBERS = 64
+#: Default number of boundary states per member measuring the movement.
+N_BOUNDARY = 600
+
+Cell = tuple[tuple[float, ...], tuple[float, ...]]
+
+
+def boundary_points(S: Set, n: int, seed: SeedLike = 0) -> NDArray[np.float64]:
+    """States on the boundary of a set; exact and cheap for reachable sets.
+
+    For a `koopreach.ReachableSet` the base set's boundary samples are pushed
+    forward (the base set's boundary maps onto the reachable set's); rows
+    whose conjugacy solve failed are dropped, so fewer than `n` may return.
+    Other sets use their own `Set.sample_boundary`.
+
+    Parameters
+    ----------
+    S : Set
+        The set.
+    n : int
+        Number of base-set (or set) boundary samples, ``>= 0``.
+    seed : int, numpy.random.Generator or None
+        Seed of the samples.
+
+    Returns
+    -------
+    ndarray, shape (m, ndim)
+        The boundary states, ``m <= n``.
+    """
+    if isinstance(S, ReachableSet):
+        X, ok = S.pushforward(S.base_set.sample_boundary(n, seed=seed))
+        return X[ok]
+    return S.sample_boundary(n, seed=seed)
+
+
+class UnionSet(Set):
+    """The union of finitely many sets, ``{x : min_i g_i(x) <= 0}``.
+
+    Built by `reach_union` (see the module docstring for what it claims) as
+    the union of reachable sets over a sample of parameter values; any sets
+    of one dimension can be united directly.
+
+    Parameters
+    ----------
+    members : sequence of Set
+        The sets, at least one, all of the same dimension.
+    values : sequence of dict, optional
+        The parameter values of each member (by name, in the parameters'
+        units), or empty dicts.
+    params : dict, optional
+        The parameters the union is over, e.g. ``{"Ks1": Interval(4000, 7000)}``.
+    diagnostics : dict, optional
+        How the union was built: ``n_members``, ``rounds``, ``converged``,
+        ``excess`` (the last round's largest relative boundary movement),
+        ``tol``.
+
+    Attributes
+    ----------
+    members : tuple of Set
+    values : tuple of dict
+    params : dict
+    diagnostics : dict
+    t : float or None
+        Time (s) of the members when they are reachable sets at one time.
+    direction : {'forward', 'backward'} or None
+        Their direction, likewise.
+    base_set : Set or None
+        Their common initial (forward) or target (backward) set, likewise.
+    """
+
+    def __init__(self, members: Sequence[Set], values: Sequence[Mapping[str, float]] = (),
+                 params: Mapping[str, Any] | None = None,
+                 diagnostics: Mapping[str, Any] | None = None) -> None:
+        members = tuple(members)
+        if not members or not all(isinstance(m, Set) for m in members):
+            raise TypeError("members must be a non-empty sequence of koopreach.Set")
+        if len({m.ndim for m in members}) != 1:
+            raise ValueError(f"members must share one dimension, got "
+                             f"{sorted({m.ndim for m in members})}")
+        values = tuple(dict(v) for v in values) or tuple({} for _ in members)
+        if len(values) != len(members):
+            raise ValueError(f"values must have one dict per member ({len(members)}), "
+                             f"got {len(values)}")
+        self.members = members
+        self.values = values
+        self.params = dict(params or {})
+        self.diagnostics = dict(diagnostics or {})
+        self.ndim = members[0].ndim
+        common = {name: {getattr(m, name, None) for m in members}
+                  for name in ("t", "direction", "base_set")}
+        self.t, self.direction, self.base_set = (
+            next(iter(v)) if len(v) == 1 else None for v in common.values())
+
+    def __repr__(self) -> str:
+        return f"UnionSet({len(self.members)} members, params={self.params!r})"
+
+    def _levels(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Member levels at the rows of X, shape (n_members, N)."""
+        return np.stack([m.level(X) for m in self.members])
+
+    def level(self, X: ArrayLike) -> NDArray[np.float64]:
+        """Evaluate ``min_i g_i``, the smallest member level; see `Set.level`."""
+        return self._levels(self._check_points(X)).min(axis=0)
+
+    def gradient(self, X: ArrayLike) -> NDArray[np.float64]:
+        """Evaluate the gradient of the smallest member level (of the first one on ties).
+
+        ``min_i g_i`` is not differentiable where two members' levels are
+        equal; the gradient of one of them is returned there, an element of
+        the (Clarke) subdifferential, as for `koopreach.Box`.
+        """
+        X = self._check_points(X)
+        active = np.argmin(self._levels(X), axis=0)
+        G = np.empty_like(X)
+        for i, member in enumerate(self.members):
+            rows = active == i
+            if rows.any():
+                G[rows] = member.gradient(X[rows])
+        return G
+
+    def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Return the smallest box holding all the members' boxes; see `Set.bounds`."""
+        boxes = [m.bounds() for m in self.members]
+        return (np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
+
+    def sample_boundary(self, n: int, seed: SeedLike = 0) -> NDArray[np.float64]:
+        """Draw states on the union's boundary.
+
+        Boundary states of each member (`boundary_points`, exact for
+        reachable sets) are kept where every other member's level is
+        positive, i.e. where they lie on the union's boundary; `n` of them
+        are chosen at random.  They are not uniform on the boundary.
+
+        Parameters
+        ----------
+        n : int
+            Number of states, ``>= 0``.
+        seed : int, numpy.random.Generator or None
+            Seed of the samples.
+
+        Returns
+        -------
+        ndarray, shape (n, ndim)
+            The states.
+
+        Raises
+        ------
+        RuntimeError
+            If ten rounds of candidates do not give `n` boundary states.
+        """
+        n = _check_count(n)
+        rng = np.random.default_rng(seed)
+        per_member = max(64, math.ceil(2 * n / len(self.members)))
+        kept = [np.empty((0, self.ndim))]
+        count = drawn = 0
+        for _ in range(10):
+            if count >= n:
+                break
+            if drawn:  # size the next round by the fraction kept so far
+                per_member = min(max(per_member, math.ceil(
+                    1.2 * (n - count) * drawn / max(count, 1) / len(self.members))), 20 * n)
+            candidates = [boundary_points(m, per_member, rng) for m in self.members]
+            owner = np.concatenate([np.full(len(X), i) for i, X in enumerate(candidates)])
+            X = np.concatenate(candidates)
+            outside = np.ones(len(X), bool)
+            for i, member in enumerate(self.members):
+                rows = owner != i
+                outside[rows] &= member.level(X[rows]) > 0
+            kept.append(X[outside])
+            count += int(outside.sum())
+            drawn += len(X)
+        if count < n:
+            raise RuntimeError(f"found only {count} of {n} boundary states of {self!r}")
+        X = np.concatenate(kept)
+        return X[rng.choice(len(X), n, replace=False)]
+
+
+def _member(reach: KoopmanReach | dict, S: Set, ts: NDArray[np.float64], sign: int,
+            value: dict[str, float], boundary0: NDArray[np.float64]
+            ) -> tuple[list[ReachableSet], list[NDArray[np.float64]]]:
+    """Reachable sets for one parameter value, and their boundary states.
+
+    The work unit of `reach_union`: `reach` is the `KoopmanReach` itself
+    (serial runs, sharing its cache) or its `reach_spec` (executors).
+    Returns the sets at the times `ts` (s) and, per time, the images of the
+    base-set boundary states `boundary0` that the conjugacy mapped.
+    """
+    if not isinstance(reach, KoopmanReach):
+        reach = KoopmanReach(**reach)
+    query = reach.forward if sign > 0 else reach.backward
+    sets = query(S, ts, params=value)
+    boundary = []
+    for R in sets:
+        X, ok = R.pushforward(boundary0)
+        boundary.append(X[ok])
+    return sets, boundary
+
+
+def _excess(boundaries: list[list[NDArray[np.float64]]],
+            reference: list[list[ReachableSet]], size: float) -> list[float]:
+    """Largest outward distance of each new member's boundary from a union.
+
+    ``boundaries[j][k]`` are the boundary states of the j-th new member at
+    the k-th time, ``reference[i][k]`` the i-th member of the union at that
+    time.  The distance of a state outside the union is ``g / |∇g|`` of the
+    smallest member level ``g``.  Returns, per new member, the largest
+    distance over its states and the times, relative to `size`.
+    """
+    worst = np.zeros(len(boundaries))
+    for k in range(len(boundaries[0])):
+        owner = np.concatenate([np.full(len(b[k]), j) for j, b in enumerate(boundaries)])
+        X = np.concatenate([b[k] for b in boundaries])
+        union = UnionSet([sets[k] for sets in reference])
+        g = union.level(X)
+        out = g > 0
+        if out.any():
+            dist = g[out] / np.maximum(np.linalg.norm(union.gradient(X[out]), axis=1), 1e-300)
+            np.maximum.at(worst, owner[out], dist)
+    return list(worst / size)
+
+
+def _corners(cell: Cell) -> list[tuple[float, ...]]:
+    lo, hi = cell
+    return list(itertools.product(*zip(lo, hi, strict=True)))
+
+
+def _centre(cell: Cell) -> tuple[float, ...]:
+    lo, hi = cell
+    return tuple((a + b) / 2 for a, b in zip(lo, hi, strict=True))
+
+
+def _halves(cell: Cell) -> list[Cell]:
+    lo, hi = cell
+    mid = _centre(cell)
+    pieces = [((a, m), (m, b)) for a, m, b in zip(lo, mid, hi, strict=True)]
+    return [(tuple(p[0] for p in choice), tuple(p[1] for p in choice))
+            for choice in itertools.product(*pieces)]
+
+
+def _in_cell(u: tuple[float, ...], cell: Cell) -> bool:
+    lo, hi = cell
+    return all(a <= x <= b for x, a, b in zip(u, lo, hi, strict=True))
+
+
+def _build(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
+           params: Mapping[str, Any], tol: float, max_members: int, n_boundary: int,
+           executor: Any, progress: bool) -> list[UnionSet]:
+    """The adaptive union (see the module docstring), one `UnionSet` per time."""
+    fixed, intervals = split_params(params)
+    if not intervals:
+        raise ValueError("params has no Interval value: use KoopmanReach.forward or "
+                         "backward for fixed parameter values")
+    names = list(intervals)
+    k = len(names)
+    if max_members < 2**k + 1:
+        raise ValueError(f"max_members must be at least the {2**k + 1} corners and centre "
+                         f"of the box of {k} interval(s), got {max_members}")
+    boundary0 = S.sample_boundary(n_boundary, seed=reach.seed)
+    size = _set_size(S)
+    owner = reach if executor is None else reach_spec(reach)
+    members: dict[tuple[float, ...], tuple[list[ReachableSet], list]] = {}
+
+    def value(u: tuple[float, ...]) -> dict[str, float]:
+        return {**fixed, **{n: intervals[n].at(x) for n, x in zip(names, u, strict=True)}}
+
+    def evaluate(points: list[tuple[float, ...]]) -> None:
+        tasks = [(owner, S, ts, sign, value(u), boundary0) for u in points]
+        results = run_tasks(_member, tasks, executor, progress,
+                            desc=f"union over {', '.join(names)}")
+        members.update(zip(points, results, strict=True))
+
+    root: Cell = ((0.0,) * k, (1.0,) * k)
+    evaluate(_corners(root) + [_centre(root)])
+    new = [_centre(root)]
+    pending = [root]
+    history: list[float] = []
+    converged = True
+    while True:
+        reference = [members[u][0] for u in members if u not in new]
+        excess = dict(zip(new, _excess([members[u][1] for u in new], reference, size),
+                          strict=True))
+        history.append(max(excess.values()))
+        pending = [half for cell in pending
+                   if max(excess[u] for u in new if _in_cell(u, cell)) > tol
+                   for half in _halves(cell)]
+        if not pending:
+            break
+        new = list(dict.fromkeys(u for cell in pending for u in _corners(cell) + [_centre(cell)]
+                                 if u not in members))
+        if len(members) + len(new) > max_members:
+            converged = False
+            warnings.warn(
+                f"the union over {names} did not converge within {max_members} parameter "
+                f"values: the last refinement moved its boundary by {history[-1]:.2e} of the "
+                f"set's size (tol {tol:.1e}); it may be missing states near its boundary",
+                AccuracyWarning, stacklevel=4)
+            break
+        evaluate(new)
+    points = list(members)
+    diagnostics = {"n_members": len(points), "rounds": len(history), "converged": converged,
+                   "excess": history[-1], "history": history, "tol": tol}
+    values = [value(u) for u in points]
+    return [UnionSet([members[u][0][i] for u in points], values, params, diagnostics)
+            for i in range(ts.size)]
+
+
+def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
+                params: Mapping[str, Any], direction: str = "forward", *, tol: float = TOL,
+                max_members: int = MAX_MEMBERS, n_boundary: int = N_BOUNDARY,
+                executor: Any = None, progress: bool = True) -> UnionSet | list[UnionSet]:
+    """Union of the reachable sets over parameter intervals.
+
+    See the module docstring for the construction and what it claims.
+    ``reach.forward(S0, t, params={"Ks1": Interval(4000, 7000)})`` is the
+    same with the default options, serially and without a progress bar.
+
+    Parameters
+    ----------
+    reach : KoopmanReach
+        The system and fit options.  Serially its fits are cached and reused;
+        with an executor the fits are made in the workers (by copies of
+        `reach`, see `koopreach.params.reach_spec`) and not cached here.
+    S0 : Set
+        The initial (forward) or target (backward) set.
+    t : float or array_like
+        Time(s), s >= 0; one union per time, over one sample of parameter
+        values refined for all times at once.
+    params : dict
+        Parameter values by name: at least one `Interval` (several form a
+        box), the others fixed numbers, in the parameters' units.
+    direction : {'forward', 'backward'}
+        Forward or backward reachable sets.
+    tol : float
+        Convergence tolerance: the outward movement of the boundary, relative
+        to the size of `S0` (half the smallest side of its bounds), below
+        which a cell of the parameter box is not refined (default 0.005).
+    max_members : int
+        Largest number of parameter values (default 64).
+    n_boundary : int
+        Boundary states per member measuring the movement (default 600).
+    executor : concurrent.futures.Executor, optional
+        Runs the fits of each refinement round in parallel (see
+        `koopreach.params.run_tasks`); None (default) runs them serially.
+        The results are the same either way, unless `reach` already caches a
+        fit of `S0` over a longer horizon, which a serial run reuses.
+    progress : bool
+        Show a progress bar per refinement round (default True).
+
+    Returns
+    -------
+    UnionSet, or a list of them when t is an array.
+
+    Raises
+    ------
+    TypeError
+        If `reach` is not a `KoopmanReach` or `params` not a mapping.
+    ValueError
+        If `params` has no `Interval`, an unknown parameter name (raised by
+        the fit), or an option is out of range.
+    """
+    if not isinstance(reach, KoopmanReach):
+        raise TypeError(f"reach must be a koopreach.KoopmanReach, got {type(reach).__name__}")
+    if not isinstance(params, Mapping):
+        raise TypeError(f"params must be a dict of parameter values, got "
+                        f"{type(params).__name__}")
+    if not (isinstance(tol, numbers.Real) and tol > 0 and math.isfinite(tol)):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    for name, value in (("max_members", max_members), ("n_boundary", n_boundary)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 16:
+            raise ValueError(f"{name} must be an integer >= 16, got {value!r}")
+    sign = KoopmanReach._sign(direction)
+    sets = _build(reach, S0, KoopmanReach._times(t), sign, params, float(tol), max_members,
+                  n_boundary, executor, progress)
+    return sets if np.ndim(t) else sets[0]
+
+
+def union_query(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
+                params: Mapping[str, Any]) -> list[UnionSet]:
+    """`KoopmanReach` queries with `Interval` parameter values: the default `reach_union`.
+
+    Parameters
+    ----------
+    reach : KoopmanReach
+        The querying object.
+    S : Set
+        Initial (``sign = 1``) or target (``sign = -1``) set.
+    ts : ndarray, shape (T,)
+        Times (s), validated.
+    sign : int
+        +1 forward, -1 backward.
+    params : dict
+        The query's parameter values merged over the constructor's, some of
+        them intervals.
+
+    Returns
+    -------
+    list of UnionSet
+        One per time.
+    """
+    return _build(reach, S, ts, sign, params, TOL, MAX_MEMBERS, N_BOUNDARY, None, False)
