@@ -68,8 +68,9 @@ def spectrum(A: np.ndarray, *, hyperbolic_tol: float = 1e-9,
                 "imaginary axis (Assumption 1 of the method)")
     cond = np.linalg.cond(V)
     if not np.isfinite(cond) or cond > max_condition:
-        i, j = np.unravel_index(np.argmin(np.abs(lam[:, None] - lam[None, :])
-                                          + np.eye(lam.size) * np.inf), (lam.size,) * 2)
+        gaps = np.abs(lam[:, None] - lam[None, :])
+        np.fill_diagonal(gaps, np.inf)
+        i = np.unravel_index(np.argmin(gaps), gaps.shape)[0]
         raise ValueError(
             f"the linearization is not diagonalizable: eigenvalue {lam[i]:.6g} is repeated "
             f"(eigenvector condition number {cond:.3g})")

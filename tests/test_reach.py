@@ -1,0 +1,261 @@
+"""KoopmanReach against exact answers (linear systems) and accurate flows."""
+
+from __future__ import annotations
+
+import control as ct
+import numpy as np
+import pytest
+import scipy.linalg
+from truth import agreement, shell
+
+import koopreach as kr
+from koopreach.dynamics import vector_field
+
+PAPER_BALL = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+TIMES = [0.1, 0.3, 0.5]
+
+
+def _duffing(t, x, u, p):
+    return np.array([x[1], -p["k"] * x[0] - p["k3"] * x[0] ** 3 - p["c"] * x[1]])
+
+
+def _duffing_pointwise(t, x, u, p):
+    # float() rejects batches: this model only works point by point.
+    return [float(x[1]), -float(x[0]) - 2.0 * float(x[0]) ** 3 - 0.3 * float(x[1])]
+
+
+def duffing(k3: float = 2.0) -> ct.NonlinearIOSystem:
+    return ct.nlsys(_duffing, states=2, inputs=0, params={"k": 1.0, "k3": k3, "c": 0.3},
+                    name="duffing")
+
+
+def _skyhook(t, x, u, p):
+    return -p["csky"] * u[0] - p["kp"] * u[1]
+
+
+def closed_loop() -> ct.InterconnectedSystem:
+    car = kr.quarter_car(active=True, name="car")
+    ctrl = ct.nlsys(None, _skyhook, inputs=["v", "z"], outputs=["F"],
+                    params={"csky": 1500.0, "kp": 2000.0}, name="ctrl")
+    with pytest.warns(UserWarning, match="Unused output"):
+        return ct.interconnect([car, ctrl], connections=[
+            ["car.F", "ctrl.F"], ["ctrl.v", "car.chassis_vel"], ["ctrl.z", "car.chassis_pos"]],
+            inplist=["car.r"], outlist=["car.chassis_pos"])
+
+
+# -- linear systems: eigenfunctions and sets are exact -----------------------------------
+
+A_LIN = np.array([[0.0, 1.0, 0.0], [-4.0, -0.4, 1.0], [0.0, 0.0, -1.5]])
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_linear_sets_are_exact_ellipsoids(direction):
+    sys = ct.ss(A_LIN, np.zeros((3, 1)), np.eye(3), 0)
+    S = kr.Ball([1.0, 0.5, -0.5], 0.4)
+    reach = kr.KoopmanReach(sys)
+    t = 0.7
+    R = getattr(reach, direction)(S, t)
+    # Closed form: forward {x : |e^{-At}x − c|² <= r²}, backward with e^{+At}.
+    E = scipy.linalg.expm(-A_LIN * t if direction == "forward" else A_LIN * t)
+    X = R.bounds()[0] + np.random.default_rng(0).random((2000, 3)) * (
+        R.bounds()[1] - R.bounds()[0])
+    exact = S.level(X @ E.T)
+    np.testing.assert_allclose(R.level(X), exact, atol=1e-7)
+    # The nonlinear part of every eigenfunction vanishes (tolerance 1e-8 of
+    # the linear part).
+    for C in reach.coef_:
+        assert np.abs(C[1 + 3:]).max() <= 1e-8 * np.abs(C[1:4]).max()
+
+
+def test_linear_modes_route_is_exact():
+    sys = ct.ss(A_LIN, np.zeros((3, 1)), np.eye(3), 0)
+    S = kr.Ball([1.0, 0.5, -0.5], 0.4)
+    R = kr.KoopmanReach(sys, method="modes", order=2).forward(S, 0.5)
+    E = scipy.linalg.expm(-A_LIN * 0.5)
+    X = S.center + np.random.default_rng(1).normal(scale=0.5, size=(500, 3))
+    np.testing.assert_allclose(R.level(X), S.level(X @ E.T), atol=1e-6)
+
+
+def test_eigenvalues_are_the_linearizations():
+    sys = kr.quarter_car()
+    reach = kr.KoopmanReach(sys).fit(PAPER_BALL, 0.1)
+    lin = np.linalg.eigvals(sys.linearize(np.zeros(4), 0).A)
+    np.testing.assert_allclose(np.sort_complex(reach.eigenvalues_), np.sort_complex(lin),
+                               rtol=1e-6)
+    W = reach.left_eigenvectors_
+    A = reach.linearization_.A
+    np.testing.assert_allclose(W.T @ A, np.diag(reach.eigenvalues_) @ W.T, atol=1e-8)
+
+
+# -- accuracy against accurate flows ------------------------------------------------------
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_paper_scenario_agreement(direction):
+    """Table 2, ball (0.5, 0.5, 0, 0) r = 0.3: >= 99.5 % of a ±5 % shell."""
+    sys = kr.quarter_car()
+    reach = kr.KoopmanReach(sys)
+    sets = getattr(reach, direction)(PAPER_BALL, TIMES)
+    agree = agreement(sets, vector_field(sys), PAPER_BALL.center, 0.3, TIMES, direction)
+    assert min(agree) >= 0.995, agree
+    assert reach.boundary_error_ < reach.tol
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_duffing_agreement(direction):
+    """Damped cubic oscillator: >= 99 % of a ±5 % shell at t = 1, 2, 4 s."""
+    sys = duffing()
+    S = kr.Ball([1.0, 0.5], 0.3)
+    ts = [1.0, 2.0, 4.0]
+    sets = getattr(kr.KoopmanReach(sys), direction)(S, ts)
+    agree = agreement(sets, vector_field(sys), S.center, 0.3, ts, direction)
+    assert min(agree) >= 0.99, agree
+
+
+def test_closed_loop_agreement():
+    """ct.interconnect of the active quarter car and a skyhook/position feedback."""
+    sys = closed_loop()
+    reach = kr.KoopmanReach(sys)
+    sets = reach.forward(PAPER_BALL, TIMES)
+    agree = agreement(sets, vector_field(sys), PAPER_BALL.center, 0.3, TIMES, "forward")
+    assert min(agree) >= 0.99, agree
+
+
+def test_pointwise_user_system_matches_broadcasting_twin():
+    S = kr.Ball([1.0, 0.5], 0.3)
+    pointwise = ct.nlsys(_duffing_pointwise, states=2, inputs=0)
+    assert not vector_field(pointwise).broadcasts
+    a = kr.KoopmanReach(pointwise).forward(S, 1.0)
+    b = kr.KoopmanReach(duffing()).forward(S, 1.0)
+    X, _ = shell(S.center, 0.3, 400)
+    Y = b.pushforward(X)[0]
+    np.testing.assert_allclose(a.level(Y), b.level(Y), atol=1e-4)
+
+
+@pytest.mark.slow
+def test_forward_then_backward_recovers_the_set():
+    sys = kr.quarter_car()
+    reach = kr.KoopmanReach(sys)
+    F = reach.forward(PAPER_BALL, 0.3)
+    B = reach.backward(F, 0.3)
+    X, inside = shell(PAPER_BALL.center, 0.3, 4000)
+    assert np.mean(B.contains(X) == inside) >= 0.99
+
+
+def test_pushforward_is_inverse_of_pullback():
+    R = kr.KoopmanReach(kr.quarter_car()).forward(PAPER_BALL, 0.5)
+    X0 = PAPER_BALL.sample_boundary(300, seed=3)
+    X, ok = R.pushforward(X0)
+    assert ok.all()
+    np.testing.assert_allclose(R.pullback(X)[0], X0, atol=1e-7)
+    np.testing.assert_allclose(R.level(X), 0.0, atol=1e-6)
+
+
+def test_gradient_matches_finite_differences():
+    R = kr.KoopmanReach(kr.quarter_car()).backward(PAPER_BALL, 0.3)
+    X = R.pushforward(PAPER_BALL.sample(20, seed=4))[0]
+    G = R.gradient(X)
+    for j in range(4):
+        h = 1e-6 * max(1.0, float(np.abs(X[:, j]).max()))
+        step = np.zeros(4)
+        step[j] = h
+        fd = (R.level(X + step) - R.level(X - step)) / (2 * h)
+        np.testing.assert_allclose(G[:, j], fd, rtol=1e-4, atol=1e-6)
+
+
+# -- the API ------------------------------------------------------------------------------
+
+def test_issue_one_liner():
+    X = np.array([[0.0, 0.0, 0.0, 0.0], [0.1, -1.0, 0.0, 0.0]])
+    out = kr.KoopmanReach(kr.quarter_car()).forward(kr.Ball([0.5, 0.5, 0, 0], 0.3),
+                                                     0.5).contains(X)
+    assert out.dtype == bool and out.shape == (2,)
+
+
+def test_time_array_gives_one_set_per_time_from_one_fit(monkeypatch):
+    reach = kr.KoopmanReach(kr.quarter_car())
+    calls = []
+    original = kr.KoopmanReach._fit_tube
+    monkeypatch.setattr(kr.KoopmanReach, "_fit_tube",
+                        lambda self, *a: calls.append(a) or original(self, *a))
+    sets = reach.forward(PAPER_BALL, TIMES)
+    assert [S.t for S in sets] == TIMES and len(calls) == 1
+    reach.forward(PAPER_BALL, 0.2)  # inside the fitted horizon: cached
+    reach.forward(kr.Ball([0.5, 0.5, 0, 0], 0.3), 0.4)  # an equal set: cached
+    assert len(calls) == 1
+    reach.backward(PAPER_BALL, 0.2)
+    assert len(calls) == 2
+
+
+def test_accuracy_warning_when_the_fit_cannot_be_trusted():
+    # A degree-2 basis on one segment cannot represent the strongly cubic
+    # suspension's eigenfunctions: the set must come with a warning.
+    sys = kr.quarter_car(params={"Ks2": 20000.0})
+    reach = kr.KoopmanReach(sys, degree=2, max_segments=1)
+    with pytest.warns(kr.AccuracyWarning, match="boundary error"):
+        reach.forward(PAPER_BALL, 0.5)
+
+
+def test_paper_region_warns():
+    # The paper's fixed data region [-1, 1]^4 misses the wheel velocities
+    # (tens of m/s) that the tube reaches.
+    reach = kr.KoopmanReach(kr.quarter_car(), region=kr.Box(-np.ones(4), np.ones(4)))
+    with pytest.warns(kr.AccuracyWarning):
+        reach.forward(PAPER_BALL, 0.5)
+
+
+def test_query_far_outside_is_outside():
+    R = kr.KoopmanReach(kr.quarter_car()).forward(PAPER_BALL, 0.5)
+    assert not R.contains(np.array([[5.0, 5.0, 1.0, 1.0]]))[0]
+
+
+def test_non_origin_equilibrium_found():
+    # Shifted Duffing: equilibrium at x = (1, 0) from a constant input.
+    def f(t, x, u, p):
+        z = x[0] - 1.0
+        return np.array([x[1], -z - 2.0 * z ** 3 - 0.3 * x[1] + u[0]])
+    sys = ct.nlsys(f, states=2, inputs=1)
+    reach = kr.KoopmanReach(sys).fit(kr.Ball([1.5, 0.0], 0.2), 1.0)
+    np.testing.assert_allclose(reach.xeq_, [1.0, 0.0], atol=1e-8)
+
+
+@pytest.mark.parametrize("A, match", [
+    (np.array([[0.0, 1.0], [-1.0, 0.0]]), "not hyperbolic"),
+    (np.array([[-1.0, 1.0], [0.0, -1.0]]), "not diagonalizable"),
+])
+def test_bad_linearizations(A, match):
+    sys = ct.ss(A, np.zeros((2, 1)), np.eye(2), 0)
+    with pytest.raises(ValueError, match=match):
+        kr.KoopmanReach(sys).forward(kr.Ball([1.0, 0.0], 0.1), 1.0)
+
+
+def test_not_an_equilibrium():
+    with pytest.raises(ValueError, match="not an equilibrium"):
+        kr.KoopmanReach(kr.quarter_car(), xeq=[0.1, 0, 0, 0]).forward(PAPER_BALL, 0.1)
+
+
+@pytest.mark.parametrize("kwargs, exc, match", [
+    ({"method": "grid"}, ValueError, "method"),
+    ({"solver": "nosuchsolver"}, ValueError, "solver"),
+    ({"degree": 1}, ValueError, "degree"),
+    ({"tol": -1.0}, ValueError, "tol"),
+    ({"max_segments": 0}, ValueError, "max_segments"),
+    ({"region": "box"}, TypeError, "region"),
+    ({"bogus": 1}, TypeError, "bogus"),
+])
+def test_bad_constructor_arguments(kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        kr.KoopmanReach(kr.quarter_car(), **kwargs)
+
+
+def test_bad_query_arguments():
+    reach = kr.KoopmanReach(kr.quarter_car())
+    with pytest.raises(ValueError, match="t must be"):
+        reach.forward(PAPER_BALL, -0.1)
+    with pytest.raises(ValueError, match="dimension"):
+        reach.forward(kr.Ball([0.0, 0.0], 0.1), 0.1)
+    with pytest.raises(TypeError, match="koopreach.Set"):
+        reach.forward([0.5, 0.5, 0, 0], 0.1)
+    with pytest.raises(ValueError, match="unknown parameter 'Kx'"):
+        reach.forward(PAPER_BALL, 0.1, params={"Kx": 1.0})
+    with pytest.raises(TypeError):
+        kr.KoopmanReach("not a system")
