@@ -4,6 +4,7 @@ Use as ``import koopreach as kr``.
 """
 
 from ._warnings import AccuracyWarning
+from .plot import reachable_set_plot
 from .projection import ProjectedSet
 from .quarter_car import quarter_car
 from .reach import KoopmanReach, ReachableSet
@@ -12,5 +13,5 @@ from .tube import simulate_tube
 
 __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet",
            "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet",
-           "ProjectedSet"]
+           "ProjectedSet", "reachable_set_plot"]
 __version__ = "0.1.0"

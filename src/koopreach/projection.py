@@ -433,6 +433,8 @@ class ProjectedSet(Set):
             The minimizers.
         """
         N, K, m = starts.shape
+        if N == 0:
+            return np.empty(0), np.empty((0, m))
         if m == 0:
             Z = np.empty((N, 0))
             return self._set.level(self._assemble(P, Z)), Z
@@ -496,7 +498,8 @@ class ProjectedSet(Set):
         # if the values that decide membership rest on states it cannot be
         # trusted at.
         near = np.flatnonzero(g <= _TRUST_LEVEL)
-        g[near] = self._set.level(self._assemble(P[near], Z[near]))
+        if near.size:
+            g[near] = self._set.level(self._assemble(P[near], Z[near]))
         return g, Z
 
     def _line_search(self, P: FloatArray, Z: FloatArray, g: FloatArray, i: NDArray[np.intp],

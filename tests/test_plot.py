@@ -1,0 +1,179 @@
+"""Tests of koopreach.plot.reachable_set_plot (Agg backend, files only)."""
+
+from __future__ import annotations
+
+import control as ct
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.image  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+
+import koopreach as kr  # noqa: E402
+from koopreach.plot import QUARTER_CAR_LABELS  # noqa: E402
+
+CENTER = np.array([0.5, 0.5, 0.0, 0.0])
+RADIUS = 0.3
+TIMES = [0.1, 0.3, 0.5]
+RES = 40  # coarse contours keep the tests fast
+
+
+@pytest.fixture(autouse=True)
+def close_figures():
+    yield
+    plt.close("all")
+
+
+@pytest.fixture(scope="module")
+def linear():
+    A = np.array([[0, 1, 0, 0], [-4, -0.4, 1, 0], [0, 0, 0, 1], [0.5, 0, -9, -0.6]], float)
+    sys = ct.ss(A, np.zeros((4, 1)), np.eye(4), np.zeros((4, 1)))
+    B = kr.Ball(CENTER, RADIUS)
+    return sys, B, kr.KoopmanReach(sys).forward(B, TIMES)
+
+
+@pytest.fixture(scope="module")
+def quarter_car():
+    sys = kr.quarter_car()
+    B = kr.Ball(CENTER, RADIUS)
+    sets = kr.KoopmanReach(sys).forward(B, TIMES)
+    tube = kr.simulate_tube(sys, B, np.linspace(0.0, 0.5, 101), n=300)
+    return sets, tube
+
+
+def _extent(artists) -> tuple[np.ndarray, np.ndarray]:
+    pts = []
+    for a in artists:
+        if isinstance(a, LineCollection):
+            pts += [s for s in a.get_segments()]
+        else:
+            pts.append(np.asarray(a.get_xydata()))
+    pts = np.concatenate(pts)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    return pts.min(axis=0), pts.max(axis=0)
+
+
+def test_returns_control_plot_with_labelled_curves(linear):
+    _, _, sets = linear
+    cplt = kr.reachable_set_plot(sets, resolution=RES)
+    assert isinstance(cplt, ct.ControlPlot)
+    assert cplt.lines.shape == (4,) and cplt.axes.shape == (1, 1)
+    set_lines, base_lines, tube_lines, slices = cplt.lines
+    assert [line.get_label() for line in set_lines] == ["t = 0.1 s", "t = 0.3 s", "t = 0.5 s"]
+    assert len({line.get_color() for line in set_lines}) == 3
+    assert all(np.isfinite(line.get_xydata()).all(axis=1).sum() > 50 for line in set_lines)
+    # The initial set's projection: a dotted red circle of the ball's radius.
+    (base,) = base_lines
+    assert base.get_label() == "initial set" and base.get_linestyle() == ":"
+    assert matplotlib.colors.same_color(base.get_color(), "r")
+    r = np.linalg.norm(base.get_xydata() - CENTER[:2], axis=1)
+    np.testing.assert_allclose(r, RADIUS, atol=2e-3)
+    assert tube_lines == [] and slices == []
+    texts = [t.get_text() for t in cplt.legend.get_texts()]
+    assert texts == ["t = 0.1 s", "t = 0.3 s", "t = 0.5 s", "initial set"]
+    ax = cplt.axes[0, 0]
+    assert ax.get_title() == "Forward reachable sets"
+    assert ax.get_xlabel() == "$x_{1}$" and ax.get_ylabel() == "$x_{2}$"
+    assert cplt.figure is ax.figure
+
+
+def test_draws_on_the_given_axes_and_keeps_its_data_visible(linear):
+    _, _, sets = linear
+    fig, (left, right) = plt.subplots(1, 2)
+    right.plot([-5.0, 3.0], [4.0, -6.0])
+    cplt = kr.reachable_set_plot(sets[2], dims=(2, 3), ax=right, resolution=RES,
+                                 labels=["final"], base_set=False, title=False,
+                                 state_labels=["a", "b", "c", "d"], legend_loc="upper right")
+    assert cplt.axes[0, 0] is right and cplt.figure is fig
+    assert right.get_title() == "" and not left.has_data()
+    assert [line.get_label() for line in cplt.lines[0]] == ["final"]
+    assert cplt.lines[1] == []
+    assert (right.get_xlabel(), right.get_ylabel()) == ("c", "d")
+    assert right.get_xlim()[0] < -5 and right.get_xlim()[1] > 3
+    assert right.get_ylim()[0] < -6 and right.get_ylim()[1] > 4
+
+
+def test_backward_sets_have_a_dotted_blue_target(linear):
+    sys, B, _ = linear
+    sets = kr.KoopmanReach(sys).backward(B, [0.2, 0.4])
+    cplt = kr.reachable_set_plot(sets, resolution=RES, show_legend=False)
+    (base,) = cplt.lines[1]
+    assert base.get_label() == "target set"
+    assert matplotlib.colors.same_color(base.get_color(), "b")
+    assert cplt.legend is None
+    assert cplt.axes[0, 0].get_title() == "Backward reachable sets"
+
+
+def test_labels_name_the_parameters_that_differ(linear):
+    sys, B, _ = linear
+    # The linear system ignores its parameters; only the labels differ.
+    reach = kr.KoopmanReach(sys)
+    sets = [reach.forward(B, 0.5, params={"k": 1.0, "m": 2.0}),
+            reach.forward(B, 0.5, params={"k": 3.0, "m": 2.0})]
+    cplt = kr.reachable_set_plot(sets, resolution=24)
+    assert [line.get_label() for line in cplt.lines[0]] == ["t = 0.5 s, k = 1",
+                                                            "t = 0.5 s, k = 3"]
+    assert len(cplt.lines[1]) == 1  # one base set, drawn once
+
+
+def test_tube_overlay_quarter_car(quarter_car, tmp_path):
+    sets, tube = quarter_car
+    cplt = kr.reachable_set_plot(sets, tube=tube, n_cyan=7, resolution=RES)
+    set_lines, base_lines, (gray, cyan), slices = cplt.lines
+    assert len(gray.get_segments()) == 300 and len(cyan.get_segments()) == 7
+    ax = cplt.axes[0, 0]
+    # Units from the tube's state names.
+    assert (ax.get_xlabel(), ax.get_ylabel()) == QUARTER_CAR_LABELS[:2]
+    # The tube's states at t = 0.1, 0.3, 0.5 s (sample times) are marked, and
+    # lie in the projections they are drawn in.
+    assert len(slices) == 3
+    for S, dots in zip(sets, slices, strict=True):
+        pts = dots.get_offsets()
+        assert len(pts) == 300
+        assert np.mean(S.projection((0, 1)).contains(pts)) >= 0.99
+    # Nothing clipped: the limits hold every curve and trajectory.
+    lo, hi = _extent(set_lines + base_lines + [gray])
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert x0 < lo[0] and x1 > hi[0] and y0 < lo[1] and y1 > hi[1]
+    texts = [t.get_text() for t in cplt.legend.get_texts()]
+    assert texts[:2] == ["time-domain tube (300 trajectories)", "sample trajectories"]
+    path = tmp_path / "forward.png"
+    cplt.figure.savefig(path, dpi=80)
+    image = matplotlib.image.imread(path)
+    assert image.shape[0] > 200 and len(np.unique(image.reshape(-1, image.shape[-1]),
+                                                  axis=0)) > 50
+
+
+def test_tube_as_array_without_cyan(quarter_car):
+    sets, tube = quarter_car
+    cplt = kr.reachable_set_plot(sets[0], dims=(2, 3), tube=tube.states[:, :50], n_cyan=0,
+                                 resolution=RES, base_set=False)
+    (gray,) = cplt.lines[2]
+    assert len(gray.get_segments()) == 50
+    assert cplt.lines[3] == []  # no times: no slices
+    assert cplt.axes[0, 0].get_xlabel() == "$x_{3}$"
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"colour": "r"}, TypeError, "unrecognized"),
+    ({"dims": (0,)}, ValueError, "dims"),
+    ({"dims": (0, 4)}, ValueError, "dims"),
+    ({"dims": (1, 1)}, ValueError, "dims"),
+    ({"labels": ["a"]}, ValueError, "labels"),
+    ({"state_labels": ["a", "b"]}, ValueError, "state_labels"),
+    ({"tube": np.zeros((3, 5, 2))}, ValueError, "tube"),
+    ({"ax": "axes"}, TypeError, "ax"),
+])
+def test_invalid_arguments(linear, kwargs, error, match):
+    _, _, sets = linear
+    with pytest.raises(error, match=match):
+        kr.reachable_set_plot(sets, resolution=RES, **kwargs)
+
+
+def test_rejects_non_sets():
+    with pytest.raises(TypeError, match="koopreach.Set"):
+        kr.reachable_set_plot([np.zeros(4)])
