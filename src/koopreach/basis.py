@@ -32,16 +32,17 @@ def _exponents(n: int, degree: int) -> np.ndarray:
 def _legendre(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
     """P_k(s) and P'_k(s), k = 0..degree, by the three-term recurrences.
 
-    Returns arrays of shape ``s.shape + (degree + 1,)``.
+    Returns arrays of shape ``(degree + 1,) + s.shape`` (degree first, so each
+    step of the recurrence writes a contiguous block).
     """
-    P = np.empty(s.shape + (degree + 1,))
+    P = np.empty((degree + 1,) + s.shape)
     dP = np.empty_like(P)
-    P[..., 0], dP[..., 0] = 1.0, 0.0
+    P[0], dP[0] = 1.0, 0.0
     if degree >= 1:
-        P[..., 1], dP[..., 1] = s, 1.0
+        P[1], dP[1] = s, 1.0
     for k in range(1, degree):
-        P[..., k + 1] = ((2 * k + 1) * s * P[..., k] - k * P[..., k - 1]) / (k + 1)
-        dP[..., k + 1] = dP[..., k - 1] + (2 * k + 1) * P[..., k]
+        P[k + 1] = ((2 * k + 1) * s * P[k] - k * P[k - 1]) / (k + 1)
+        dP[k + 1] = dP[k - 1] + (2 * k + 1) * P[k]
     return P, dP
 
 
@@ -96,9 +97,9 @@ class LegendreBasis:
     def _factors(self, X: np.ndarray, derivative: bool
                  ) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
         """Per-coordinate factors P_{α_j}(s_j) (and P'), each (N, M)."""
-        P, dP = _legendre(self.scale(X), self.degree)  # (N, n, d+1)
-        F = [P[:, j, a] for j, a in enumerate(self.exponents.T)]
-        dF = [dP[:, j, a] for j, a in enumerate(self.exponents.T)] if derivative else None
+        P, dP = _legendre(self.scale(X).T, self.degree)  # (d+1, n, N)
+        F = [P[a, j].T for j, a in enumerate(self.exponents.T)]
+        dF = [dP[a, j].T for j, a in enumerate(self.exponents.T)] if derivative else None
         return F, dF
 
     def _partials(self, F: list[np.ndarray], dF: list[np.ndarray]) -> list[np.ndarray]:
@@ -135,20 +136,84 @@ class LegendreBasis:
         F, dF = self._factors(X, True)
         return np.stack(self._partials(F, dF), axis=-1)
 
-    def evaluate(self, X: np.ndarray, coef: np.ndarray, jacobian: bool = False,
-                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray | None]:
-        """``Ψ(X) @ coef`` (N, k) and, if asked, its Jacobian (N, k, n).
+    def polynomial(self, coef: np.ndarray) -> Polynomial:
+        """The vector polynomial ``x ↦ Ψ(x) @ coef`` (coef of shape (M, k))."""
+        return Polynomial(self, np.asarray(coef, float))
 
-        Contracts with `coef` chunk by chunk, so the (N, M, n) tensor of basis
-        derivatives is never formed.
-        """
+
+@dataclass(frozen=True, eq=False)
+class Polynomial:
+    """A vector polynomial ``p(x) = Ψ(x) @ coef``, evaluated by a split contraction.
+
+    The coordinates are split in two halves H₁, H₂; each basis member is
+    ``ψ_α = a_{α₁}(s_{H₁}) · b_{α₂}(s_{H₂})`` with a, b the products of Legendre
+    factors over each half.  So ``p_k(x) = Σ_u a_u(x) Σ_v b_v(x) C_k[v, u]``:
+    a small matrix product and a row-wise dot product, instead of forming
+    the N×M table of basis values — about an order of magnitude faster for
+    the large batches of the set queries.
+
+    Parameters
+    ----------
+    basis : LegendreBasis
+        The basis.
+    coef : ndarray (M, k)
+        Coefficients of the k components.
+    """
+
+    basis: LegendreBasis
+    coef: np.ndarray
+    _split: int = field(init=False, repr=False)
+    _u: tuple = field(init=False, repr=False)
+    _tensor: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        E = self.basis.exponents
+        h = (E.shape[1] + 1) // 2
+        u1, p = np.unique(E[:, :h], axis=0, return_inverse=True)
+        u2, q = np.unique(E[:, h:], axis=0, return_inverse=True)
+        k = self.coef.shape[1]
+        C = np.zeros((u2.shape[0], k, u1.shape[0]))
+        C[q.reshape(-1), :, p.reshape(-1)] = self.coef
+        object.__setattr__(self, "_split", h)
+        object.__setattr__(self, "_u", (u1, u2))
+        object.__setattr__(self, "_tensor", C.reshape(u2.shape[0], -1))
+
+    def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 16384
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Values (N, k) at states X (N, n) and, if asked, the Jacobian (N, k, n)."""
         N, n = X.shape
-        out = np.empty((N, coef.shape[1]))
-        D = np.empty((N, coef.shape[1], n)) if jacobian else None
+        k = self.coef.shape[1]
+        out = np.empty((N, k))
+        D = np.empty((N, k, n)) if jacobian else None
         for a in range(0, N, chunk):
-            F, dF = self._factors(X[a:a + chunk], jacobian)
-            out[a:a + chunk] = _product(F) @ coef
+            sl = slice(a, a + chunk)
+            P, dP = _legendre(self.basis.scale(X[sl]).T, self.basis.degree)  # (d+1, n, N)
+            halves = [_half(P, dP, u, j0, jacobian)
+                      for u, j0 in zip(self._u, (0, self._split), strict=True)]
+            (A1, dA1), (A2, dA2) = halves
+            B = (A2 @ self._tensor).reshape(A2.shape[0], k, -1)  # (N, k, U1)
+            out[sl] = np.matmul(B, A1[:, :, None])[..., 0]
             if jacobian:
-                for j, Pj in enumerate(self._partials(F, dF)):
-                    D[a:a + chunk, :, j] = Pj @ coef
+                for j, dA in enumerate(dA1):
+                    D[sl, :, j] = np.matmul(B, dA[:, :, None])[..., 0]
+                for j, dA in enumerate(dA2):
+                    dB = (dA @ self._tensor).reshape(dA.shape[0], k, -1)
+                    D[sl, :, self._split + j] = np.matmul(dB, A1[:, :, None])[..., 0]
+        if jacobian:
+            D /= self.basis.halfwidth
         return out, D
+
+
+def _half(P: np.ndarray, dP: np.ndarray, u: np.ndarray, j0: int, derivative: bool
+          ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Products over one half of the coordinates and their partials (scaled units)."""
+    F = [P[u[:, j], j0 + j].T for j in range(u.shape[1])]
+    if not F:
+        return np.ones((P.shape[2], 1)), []
+    A = _product(F)
+    if not derivative:
+        return A, []
+    dA = []
+    for j in range(len(F)):
+        dA.append(_product([dP[u[:, j], j0 + j].T] + F[:j] + F[j + 1:]))
+    return A, dA

@@ -21,14 +21,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .basis import LegendreBasis
+from .basis import LegendreBasis, Polynomial
 from .eigenfunctions import Eigenfunctions
 
 __all__ = ["Conjugacy", "Segment"]
 
 #: A point is inside a segment's fitted region when its scaled coordinates
-#: (the basis box is ±1 on the data plus 5 %) stay within this bound.
-REGION_LIMIT = 1.1
+#: (the basis box is ±1 on the data plus 5 %) stay within this bound: a
+#: polynomial fit extrapolates a little beyond its data, not far.
+REGION_LIMIT = 1.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,12 +42,10 @@ class Segment:
         Elapsed time from the base set (s), ``0 <= start < stop``.
     ef : Eigenfunctions
         The eigenfunctions on this segment's region.
-    inverse_basis : LegendreBasis
-        Legendre basis on the box of Φ(data).
-    inverse_coef : ndarray (M, n)
-        Least-squares polynomial ``x ≈ Ψ(Φ(x)) @ inverse_coef`` on the
-        segment's data: the initial guess of Newton's method, which then
-        only polishes it (most rows need no Newton step at all).
+    inverse : Polynomial
+        Least-squares polynomial ``x ≈ inverse(Φ(x))`` on the segment's data
+        (Legendre basis on the box of Φ(data)): the initial guess of Newton's
+        method, which then only polishes it (most rows need no step at all).
     chord : ndarray (n, n)
         Inverse of the mean Jacobian of Φ on the data, for chord steps.
     """
@@ -54,8 +53,7 @@ class Segment:
     start: float
     stop: float
     ef: Eigenfunctions
-    inverse_basis: LegendreBasis
-    inverse_coef: np.ndarray
+    inverse: Polynomial
     chord: np.ndarray
 
     @classmethod
@@ -67,7 +65,7 @@ class Segment:
         basis = LegendreBasis(lo - pad, hi + pad, ef.basis.degree)
         coef = np.linalg.lstsq(basis(P), X, rcond=None)[0]
         chord = np.linalg.inv(ef.values_and_jacobian(X[::10])[1].mean(axis=0))
-        return cls(start, stop, ef, basis, coef, chord)
+        return cls(start, stop, ef, basis.polynomial(coef), chord)
 
     def flow(self, X: np.ndarray, tau: float, jacobian: bool = False
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -82,8 +80,7 @@ class Segment:
         else:
             P, D = self.ef(X), None
         Pt = P @ E.T
-        Y, conv = self.ef.inverse(Pt, self.inverse_basis.evaluate(Pt, self.inverse_coef)[0],
-                                  chord=self.chord)
+        Y, conv = self.ef.inverse(Pt, self.inverse(Pt)[0], chord=self.chord)
         inside = (np.abs(self.ef.basis.scale(X)).max(axis=1) <= REGION_LIMIT) & (
             np.abs(self.ef.basis.scale(Y)).max(axis=1) <= REGION_LIMIT)
         J = None

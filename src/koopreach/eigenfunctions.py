@@ -31,13 +31,14 @@ rotation-scaling block ``e^{at} [[cos bt, −sin bt], [sin bt, cos bt]]``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import qpsolvers
 import scipy.linalg
 import scipy.sparse
 
-from .basis import LegendreBasis
+from .basis import LegendreBasis, Polynomial
 
 __all__ = ["Eigenfunctions", "fit_eigenfunctions", "spectrum"]
 
@@ -165,13 +166,17 @@ class Eigenfunctions:
     basis: LegendreBasis
     coef: np.ndarray
 
+    @cached_property
+    def _poly(self) -> Polynomial:
+        return self.basis.polynomial(self.coef)
+
     def __call__(self, X: np.ndarray) -> np.ndarray:
         """Φ(X) for states X (N, n): real coordinates (N, n)."""
-        return self.basis.evaluate(X, self.coef)[0]
+        return self._poly(X)[0]
 
     def values_and_jacobian(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Φ(X) (N, n) and DΦ(X) (N, n, n) with ``DΦ[k, i, j] = ∂φ_i/∂x_j``."""
-        return self.basis.evaluate(X, self.coef, jacobian=True)
+        return self._poly(X, jacobian=True)
 
     def evolution(self, t: float) -> np.ndarray:
         """E(t) (n, n) with ``Φ(s_t(x)) = E(t) Φ(x)`` in real coordinates."""
@@ -196,7 +201,7 @@ class Eigenfunctions:
         return np.sqrt(np.mean((lhs - rhs) ** 2, axis=0) / np.mean(rhs ** 2, axis=0))
 
     def inverse(self, P: np.ndarray, guess: np.ndarray, *, chord: np.ndarray | None = None,
-                tol: float = 1e-10, max_iter: int = 30) -> tuple[np.ndarray, np.ndarray]:
+                tol: float = 1e-9, max_iter: int = 30) -> tuple[np.ndarray, np.ndarray]:
         """Solve Φ(y) = P row by row: chord steps, then damped Newton.
 
         From a good `guess`, a few chord steps ``y ← y − (Φ(y) − p) J̄⁻ᵀ`` with

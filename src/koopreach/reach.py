@@ -424,7 +424,12 @@ class KoopmanReach:
         Xb = S.sample_boundary(nb, seed=rng)
         normal = S.gradient(Xb)
         normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-        Xb = Xb + normal * (MARGIN * R * rng.uniform(-1.0, 1.0, (nb, 1)))
+        # The shell's width along each normal scales with the set's extent in
+        # that direction (support function of the ellipsoid inscribed in the
+        # bounds), so elongated sets get a margin in every coordinate.
+        lo, hi = S.bounds()
+        width = np.sqrt(((0.5 * (hi - lo)) ** 2 * normal ** 2).sum(axis=1, keepdims=True))
+        Xb = Xb + normal * (MARGIN * width * rng.uniform(-1.0, 1.0, (nb, 1)))
         X0 = np.vstack([Xb, S.sample(n_traj - nb, seed=rng)])
         Xv = S.sample_boundary(256, seed=rng)
         omega = float(np.max(np.abs(model.eigenvalues.imag), initial=0.0))
