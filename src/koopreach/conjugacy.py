@@ -63,7 +63,12 @@ class Segment:
         lo, hi = P.min(axis=0), P.max(axis=0)
         pad = 0.05 * (hi - lo) + 1e-12
         basis = LegendreBasis(lo - pad, hi + pad, ef.basis.degree)
-        coef = np.linalg.lstsq(basis(P), X, rcond=None)[0]
+        V = basis(P)
+        G = V.T @ V
+        # Normal equations with a tiny ridge: LAPACK's SVD/QR least squares is
+        # an order of magnitude slower here and the guess only needs ~1e-8.
+        coef = np.linalg.solve(G + 1e-12 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]),
+                               V.T @ X)
         chord = np.linalg.inv(ef.values_and_jacobian(X[::10])[1].mean(axis=0))
         return cls(start, stop, ef, basis.polynomial(coef), chord)
 

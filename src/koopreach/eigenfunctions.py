@@ -122,7 +122,7 @@ def _qp_least_squares(H: np.ndarray, q: np.ndarray, regularization: float,
     rho = regularization
     while True:
         try:
-            L = scipy.linalg.cholesky(Hn + rho * np.eye(Hn.shape[0]), lower=True)
+            L = np.linalg.cholesky(Hn + rho * np.eye(Hn.shape[0]))
             break
         except np.linalg.LinAlgError:
             rho *= 10.0
