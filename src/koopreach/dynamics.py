@@ -146,6 +146,7 @@ class VectorField:
     params: dict
     broadcasts: bool
     _rhs: BatchFn = field(repr=False, compare=False)
+    _out: BatchFn = field(repr=False, compare=False)
 
     @property
     def nstates(self) -> int:
@@ -160,6 +161,12 @@ class VectorField:
         U = np.broadcast_to(self.u[:, None], (self.u.size, X2.shape[1]))
         F = self._rhs(X2, U)
         return F.reshape(-1) if flat else F
+
+    def output(self, X: np.ndarray) -> np.ndarray:
+        """Evaluate the system's outputs on states X (n, N); shape (noutputs, N)."""
+        X2 = np.asarray(X, float).reshape(self.nstates, -1)
+        U = np.broadcast_to(self.u[:, None], (self.u.size, X2.shape[1]))
+        return np.asarray(self._out(X2, U), float).reshape(-1, X2.shape[1])
 
     def jacobian(self, x: np.ndarray, rel_step: float = 1e-5) -> np.ndarray:
         """Jacobian Df(x), shape (n, n), by central differences in one batch.
@@ -206,4 +213,4 @@ def vector_field(sys: ct.NonlinearIOSystem, u: np.ndarray | None = None,
         raise ValueError(f"u must have {sys.ninputs} entries, got shape {np.shape(u)}")
     params = dict(params or {})
     node = _node(sys, params, float(t))
-    return VectorField(sys, u, params, node.broadcasts, node.rhs)
+    return VectorField(sys, u, params, node.broadcasts, node.rhs, node.out)

@@ -17,7 +17,7 @@ from typing import Protocol
 import control as ct
 import numpy as np
 
-from .dynamics import _node, vector_field
+from .dynamics import vector_field
 from .flow import flow
 
 __all__ = ["simulate_tube"]
@@ -131,9 +131,7 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
     # One batched call of the output map on all (trace, time) pairs at once.
     nx, T = sys.nstates, timepts.size
     U = np.broadcast_to(u[:, None, None], (sys.ninputs, n, T))
-    outputs = _node(sys, params, 0.0).out(
-        states.reshape(nx, n * T), U.reshape(sys.ninputs, n * T))
-    outputs = np.asarray(outputs, dtype=float).reshape(sys.noutputs, n, T)
+    outputs = field.output(states.reshape(nx, n * T)).reshape(sys.noutputs, n, T)
 
     return ct.TimeResponseData(
         time=timepts, outputs=outputs, states=states, inputs=U, issiso=sys.issiso(),
