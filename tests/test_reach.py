@@ -5,6 +5,7 @@ from __future__ import annotations
 import control as ct
 import numpy as np
 import pytest
+import qpsolvers
 import scipy.linalg
 from truth import agreement, shell
 
@@ -259,3 +260,12 @@ def test_bad_query_arguments():
         reach.forward(PAPER_BALL, 0.1, params={"Kx": 1.0})
     with pytest.raises(TypeError):
         kr.KoopmanReach("not a system")
+
+
+@pytest.mark.parametrize("solver", qpsolvers.available_solvers)
+def test_every_installed_qp_backend_gives_the_same_fit(solver):
+    S = kr.Ball([1.0, 0.5], 0.3)
+    ref = kr.KoopmanReach(duffing()).fit(S, 1.0)
+    other = kr.KoopmanReach(duffing(), solver=solver).fit(S, 1.0)
+    for a, b in zip(ref.coef_, other.coef_, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9 * np.abs(a).max())
