@@ -111,8 +111,8 @@ def test_ball_contour_is_the_circle():
     line = lines[0]
     np.testing.assert_array_equal(line[0], line[-1])  # closed
     r = np.linalg.norm(line - CENTER[[1, 2]], axis=1)
-    # Linear interpolation along grid edges: O(h²/R) with h = 1.1·2R/99.
-    assert np.max(np.abs(r - RADIUS)) < 2e-4
+    # Linear interpolation along grid edges: O(h²/R), h about 2.4R/99.
+    assert np.max(np.abs(r - RADIUS)) < 3e-4
     assert len(line) > 200
 
 

@@ -64,6 +64,8 @@ _TRUST_LEVEL = 0.1
 #: `contour` starts from a grid with at least this many nodes per axis and
 #: halves its spacing, level by level, in the cells the curve crosses.
 _COARSE_NODES = 12
+#: Times `contour` widens its grid when the curve reaches the grid's edge.
+_MAX_WIDEN = 3
 
 
 class ProjectedSet(Set):
@@ -241,30 +243,37 @@ class ProjectedSet(Set):
         return self._minimize(P, self._anchor_starts(P), target=0.0)[0] <= 0.0
 
     def contour(self, resolution: int | tuple[int, int] = 120, *,
-                margin: float = 0.05) -> list[FloatArray]:
-        """Zero-level curves of a two-dimensional projection.
+                margin: float = 0.1) -> list[FloatArray]:
+        r"""Zero-level curves of a two-dimensional projection.
 
-        The level is evaluated on a grid over ``bounds()`` widened by `margin`
-        on each side (so that curves touching the box stay closed) and the
-        curves are traced by `contourpy` (marching squares, linear
-        interpolation along cell edges).  The grid is refined adaptively: a
-        grid of at least 12 nodes per axis is evaluated everywhere, then, by
-        halving the spacing, only the nodes in cells the curve crosses (a
-        sign change among the known values, or a cell holding a point of the
-        set whose nodes are all outside); the other nodes take the bilinear
-        interpolant of the coarser values, whose sign is right there.  The
-        curves equal those of the full grid wherever each crossed cell is
-        detected; a part of the set that lies between the nodes of a coarse
-        cell and holds no anchor point can be missed.
+        The level is evaluated on a grid in the principal frame of the
+        anchors (points of the set, see the class): with their mean ``m`` and
+        covariance ``U diag(σ²) Uᵀ``, the grid's nodes are ``p = m + U diag(σ) w``
+        for ``w`` on a rectangular grid over the anchors' extent in ``w``,
+        widened by `margin` on each side.  A thin, slanted projection (the
+        backward sets of the wheel, paper Fig. 7) is thus as well resolved as
+        a round one.  Where the curve meets the edge of the grid, the grid is
+        widened by half and evaluated again (up to three times), so that the
+        curves are closed.  The curves are traced by `contourpy` (marching
+        squares, linear interpolation along cell edges).
+
+        The grid is refined adaptively: a grid of at least 12 nodes per axis
+        is evaluated everywhere, then, by halving the spacing, only the nodes
+        in cells the curve crosses (a sign change among the known values, or
+        a cell holding an anchor whose nodes are all outside); the other nodes
+        take the bilinear interpolant of the coarser values, whose sign is
+        right there.  The curves equal those of the full grid wherever each
+        crossed cell is detected; a part of the set that lies between the
+        nodes of a coarse cell and holds no anchor can be missed.
 
         Parameters
         ----------
         resolution : int or (int, int), optional
-            Number of grid nodes along each axis (or along x and y), ``>= 4``.
-            Default 120.
+            Number of grid nodes along each axis (or along the first and the
+            second principal axis), ``>= 4``.  Default 120.
         margin : float, optional
-            Widening of the box on each side, relative to its widths, ``>= 0``.
-            Default 0.05.
+            Widening of the anchors' extent on each side, relative to it,
+            ``>= 0``.  Default 0.1.
 
         Returns
         -------
@@ -279,72 +288,90 @@ class ProjectedSet(Set):
         """
         if self.ndim != 2:
             raise ValueError(f"contour needs a 2-D projection, got dims={self._dims}")
-        nx, ny = (resolution, resolution) if np.ndim(resolution) == 0 else resolution
-        nx, ny = _check_count(nx), _check_count(ny)
-        if min(nx, ny) < 4:
+        nu, nv = (resolution, resolution) if np.ndim(resolution) == 0 else resolution
+        nu, nv = _check_count(nu), _check_count(nv)
+        if min(nu, nv) < 4:
             raise ValueError(f"resolution must be at least 4, got {resolution!r}")
         if not margin >= 0:
             raise ValueError(f"margin must be non-negative, got {margin!r}")
-        lo, hi = self.bounds()
-        pad = margin * (hi - lo)
-        xs = np.linspace(lo[0] - pad[0], hi[0] + pad[0], nx)
-        ys = np.linspace(lo[1] - pad[1], hi[1] + pad[1], ny)
-        L = self._grid_level(xs, ys)
-        return contourpy.contour_generator(xs, ys, L).lines(0.0)
+        anchors = self._anchors[0].data * self._scale()  # kept coordinates
+        origin = anchors.mean(axis=0)
+        var, U = np.linalg.eigh(np.cov(anchors, rowvar=False))
+        frame = U * np.sqrt(np.maximum(var, 1e-12 * var.max()) + 1e-300)  # p = m + frame @ w
+        W = np.linalg.solve(frame, (anchors - origin).T).T
+        lo, hi = W.min(axis=0), W.max(axis=0)
+        lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
+        for _ in range(_MAX_WIDEN + 1):
+            us, vs = np.linspace(lo[0], hi[0], nu), np.linspace(lo[1], hi[1], nv)
+            L = self._grid_level(us, vs, origin, frame, W)
+            edge = np.concatenate([L[0], L[-1], L[:, 0], L[:, -1]])
+            if not np.any(edge <= 0):
+                break
+            mid, half = (lo + hi) / 2, (hi - lo) / 2
+            lo, hi = mid - 1.5 * half, mid + 1.5 * half
+        else:
+            warnings.warn(f"the zero level of {self!r} reaches the edge of its grid; "
+                          "the curves are cut there", stacklevel=2)
+        return [origin + c @ frame.T for c in contourpy.contour_generator(us, vs, L).lines(0.0)]
 
     # -- internals -------------------------------------------------------------
-    def _grid_level(self, xs: FloatArray, ys: FloatArray) -> FloatArray:
-        """The level on the grid ``xs × ys``, shape (ny, nx), coarse to fine.
+    def _grid_level(self, us: FloatArray, vs: FloatArray, origin: FloatArray,
+                    frame: FloatArray, anchors: FloatArray) -> FloatArray:
+        """The level at ``origin + frame @ (u, v)`` on the grid ``us × vs``, shape (nv, nu).
 
         The coarsest grid (every ``2^K``-th node) is evaluated everywhere.
         Then, level by level, the nodes of the next finer grid are evaluated
-        in the cells whose known values change sign, and also in a cell whose
-        edges, once evaluated from a neighbour, show a sign its corners do
-        not (the curve bulges in between); the other nodes take the bilinear
+        in the cells whose known values change sign, in a cell whose edges,
+        once evaluated from a neighbour, show a sign its corners do not (the
+        curve bulges in between), and in a cell holding one of the `anchors`
+        (grid coordinates of points of the set) whose known values are all
+        outside (a thin part of the set); the other nodes take the bilinear
         interpolant of the coarser values, whose sign is right there.
+        Values on edges the curve crosses are exact (`_minimize`).
         """
         step = 1
-        while (min(xs.size, ys.size) - 1) / (2 * step) >= _COARSE_NODES - 1:
+        while (min(us.size, vs.size) - 1) / (2 * step) >= _COARSE_NODES - 1:
             step *= 2
-        L = np.full((ys.size, xs.size), np.nan)
+        L = np.full((vs.size, us.size), np.nan)
         known = np.zeros(L.shape, bool)
-        solved_P, solved_Z = [], []
+        solved_W: list[FloatArray] = []
+        solved_Z: list[FloatArray] = []
+        solved_H: list[FloatArray] = []
 
         def evaluate(rows: NDArray[np.intp], cols: NDArray[np.intp]) -> None:
-            P = np.column_stack([xs[cols], ys[rows]])
-            if solved_P:
-                # Minimizers at the nearest solved nodes are the closest starts.
-                Ps = np.concatenate(solved_P)
-                near = cKDTree(Ps / scale).query(P / scale, k=min(2, Ps.shape[0]))[1]
-                starts = np.concatenate([np.concatenate(solved_Z)[near.reshape(len(P), -1)],
-                                         self._anchor_starts(P, 1)], axis=1)
-            else:
-                starts = self._anchor_starts(P)
-            L[rows, cols], Z = self._minimize(P, starts)
+            W = np.column_stack([us[cols], vs[rows]])
+            P = origin + W @ frame.T
+            starts, hessians = self._anchor_starts(P, 1 if solved_W else None), None
+            if solved_W:
+                # Minimizers (and Hessian models) at the nearest solved nodes
+                # are the closest starts.
+                Ws = np.concatenate(solved_W)
+                near = cKDTree(Ws).query(W, k=min(2, Ws.shape[0]))[1].reshape(len(W), -1)
+                m = starts.shape[2]
+                hessians = np.concatenate([np.concatenate(solved_H)[near],
+                                           np.full((len(W), 1, m, m), np.nan)], axis=1)
+                starts = np.concatenate([np.concatenate(solved_Z)[near], starts], axis=1)
+            L[rows, cols], Z, H = self._minimize(P, starts, hessians=hessians)
             known[rows, cols] = True
-            solved_P.append(P)
+            solved_W.append(W)
             solved_Z.append(Z)
+            solved_H.append(H)
 
-        scale = self._scale()
-        anchors = self._anchors[0].data * scale  # (kept coordinates of the anchors)
-        iy, ix = _every(ys.size, step), _every(xs.size, step)
-        evaluate(*(a.ravel() for a in np.meshgrid(iy, ix, indexing="ij")))
+        iv, iu = _every(vs.size, step), _every(us.size, step)
+        evaluate(*(a.ravel() for a in np.meshgrid(iv, iu, indexing="ij")))
         while step > 1:
             step //= 2
-            fy, fx = _every(ys.size, step), _every(xs.size, step)
+            fv, fu = _every(vs.size, step), _every(us.size, step)
             # Bilinear interpolation onto the finer grid (exact on the coarse
             # nodes, so it only fills in the nodes not evaluated yet).
-            finer = RegularGridInterpolator((ys[iy], xs[ix]), L[np.ix_(iy, ix)])(
-                np.stack(np.meshgrid(ys[fy], xs[fx], indexing="ij"), axis=-1))
-            sub = L[np.ix_(fy, fx)]
-            L[np.ix_(fy, fx)] = np.where(known[np.ix_(fy, fx)], sub, finer)
+            finer = RegularGridInterpolator((vs[iv], us[iu]), L[np.ix_(iv, iu)])(
+                np.stack(np.meshgrid(vs[fv], us[fu], indexing="ij"), axis=-1))
+            L[np.ix_(fv, fu)] = np.where(known[np.ix_(fv, fu)], L[np.ix_(fv, fu)], finer)
             on_level = np.zeros(L.shape, bool)
-            on_level[np.ix_(fy, fx)] = True
-            # A cell holding an anchor (a point of the set) is crossed when
-            # its nodes are all outside: thin parts between nodes are found.
-            filled = _cells_with(anchors, ys[iy], xs[ix])
-            cells = [(filled[a, b], (slice(iy[a], iy[a + 1] + 1), slice(ix[b], ix[b + 1] + 1)))
-                     for a in range(iy.size - 1) for b in range(ix.size - 1)]
+            on_level[np.ix_(fv, fu)] = True
+            filled = _cells_with(anchors, vs[iv], us[iu])
+            cells = [(filled[a, b], (slice(iv[a], iv[a + 1] + 1), slice(iu[b], iu[b + 1] + 1)))
+                     for a in range(iv.size - 1) for b in range(iu.size - 1)]
             while True:
                 crossed = [c for f, c in cells if _crossed(L[c][known[c]], f)]
                 if not crossed:
@@ -357,7 +384,7 @@ class ProjectedSet(Set):
                     break
                 evaluate(rows, cols)
                 cells = [(f, c) for f, c in cells if not mask[c].all()]
-            iy, ix = fy, fx
+            iv, iu = fv, fu
         return L
 
     def _assemble(self, P: FloatArray, Z: FloatArray) -> FloatArray:
@@ -406,14 +433,15 @@ class ProjectedSet(Set):
             with np.errstate(all="ignore"):
                 return getattr(self._set, method)(X)
 
-    def _minimize(self, P: FloatArray, starts: FloatArray, target: float | None = None
-                  ) -> tuple[FloatArray, FloatArray]:
+    def _minimize(self, P: FloatArray, starts: FloatArray, target: float | None = None,
+                  hessians: FloatArray | None = None
+                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Minimize ``g(p ⊕ z)`` over ``z`` in the hidden box, for every row of P.
 
         Bound-constrained Newton iterations, batched over the points still
         active: the Hessian by forward differences of the gradient at the
-        first step (and after a failed quasi-Newton step), BFGS updates after
-        the others.
+        first step (unless the start brings one) and after a failed
+        quasi-Newton step, BFGS updates after the others.
 
         Parameters
         ----------
@@ -424,6 +452,10 @@ class ProjectedSet(Set):
         target : float, optional
             Stop a point's search once its level is ``<= target`` (for
             membership tests).  Default: minimize fully.
+        hessians : ndarray, shape (N, K, m, m), optional
+            Hessian models at the starts (NaN where unknown), e.g. those of
+            neighbouring points' minima: the first step then needs no
+            differencing.
 
         Returns
         -------
@@ -431,13 +463,15 @@ class ProjectedSet(Set):
             The minimum (the level where the search stopped).
         Z : ndarray, shape (N, m)
             The minimizers.
+        H : ndarray, shape (N, m, m)
+            The last Hessian models (NaN where none).
         """
         N, K, m = starts.shape
         if N == 0:
-            return np.empty(0), np.empty((0, m))
+            return np.empty(0), np.empty((0, m)), np.empty((0, m, m))
         if m == 0:
             Z = np.empty((N, 0))
-            return self._set.level(self._assemble(P, Z)), Z
+            return self._set.level(self._assemble(P, Z)), Z, np.empty((N, 0, 0))
         hid = list(self._hidden)
         lo, hi = self._lower[hid], self._upper[hid]
         width = np.where(hi > lo, hi - lo, 1.0)
@@ -448,7 +482,8 @@ class ProjectedSet(Set):
         best = np.argmin(gs, axis=1)
         Z = starts[np.arange(N), best]
         g = gs[np.arange(N), best]
-        H = np.full((N, m, m), np.nan)  # Hessian model; NaN: to be differenced
+        # Hessian models; NaN: to be differenced.
+        H = np.full((N, m, m), np.nan) if hessians is None else hessians[np.arange(N), best]
         fresh = np.zeros(N, bool)  # H was differenced at the current point
         Z_prev, G_prev = np.full((N, m), np.nan), np.full((N, m), np.nan)
         active = np.isfinite(g) if target is None else np.isfinite(g) & (g > target)
@@ -458,7 +493,9 @@ class ProjectedSet(Set):
             if i.size == 0:
                 break
             Graw = self._quiet("gradient", self._assemble(P[i], Z[i]))[:, hid]
-            H[i] = _bfgs(H[i], Z[i] - Z_prev[i], Graw - G_prev[i])
+            stepped = np.isfinite(Z_prev[i, 0])  # rows with a previous step
+            H[i[stepped]] = _bfgs(H[i[stepped]], Z[i[stepped]] - Z_prev[i[stepped]],
+                                  Graw[stepped] - G_prev[i[stepped]])
             fresh[i] = False
             # Variables at a bound whose gradient points out of the box are
             # held there: zero gradient, identity row and column of H.
@@ -500,7 +537,7 @@ class ProjectedSet(Set):
         near = np.flatnonzero(g <= _TRUST_LEVEL)
         if near.size:
             g[near] = self._set.level(self._assemble(P[near], Z[near]))
-        return g, Z
+        return g, Z, H
 
     def _line_search(self, P: FloatArray, Z: FloatArray, g: FloatArray, i: NDArray[np.intp],
                      d: FloatArray, G: FloatArray, lo: FloatArray, hi: FloatArray
@@ -530,7 +567,7 @@ def _bfgs(H: FloatArray, s: FloatArray, y: FloatArray) -> FloatArray:
     """BFGS update of the Hessian models H (N, m, m) by steps s and gradient changes y.
 
     ``H + y yᵀ/(yᵀs) - H s sᵀ H/(sᵀH s)``; NaN (difference afresh) where the
-    curvature condition fails or there was no previous step.
+    curvature condition fails (also for a zero step or an unknown H).
     """
     Hs = np.einsum("nij,nj->ni", H, s)
     sHs = np.sum(s * Hs, axis=1)
