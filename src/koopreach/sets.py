@@ -247,6 +247,28 @@ class Set(abc.ABC):
 
         return ProjectedSet(self, dims)
 
+    def support(self, c: ArrayLike, return_state: bool = False
+                ) -> float | tuple[float, FloatArray]:
+        """Largest value of the linear output ``cᵀx`` over the set.
+
+        See `koopreach.safety.support` (exact for balls, boxes and
+        ellipsoids, numeric otherwise).
+
+        Parameters
+        ----------
+        c : array_like, shape (ndim,)
+            The output's coefficients.
+        return_state : bool
+            Also return a maximizing state (default False).
+
+        Returns
+        -------
+        float, or (float, ndarray of shape (ndim,)) if `return_state`
+        """
+        from .safety import support  # safety imports this module
+
+        return support(self, c, return_state)
+
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw points uniformly from the set.
 

@@ -20,16 +20,30 @@ What is claimed
   bisection: a cell of the box is split into its 2^k halves (k uncertain
   parameters), adding the midpoints of its edges, faces and its centre,
   whenever one of the values new in the last round moved the union's
-  boundary outward by more than ``tol`` times the base set's size.  The
-  displacement is measured on `n_boundary` boundary states of each new member
+  boundary outward by more than ``tol`` times the base set's size (half
+  the smallest side of its bounds).  Boundary criterion (default): the
+  movement is measured on `n_boundary` boundary states of each new member
   (the base set's boundary pushed forward, at every requested time) as the
-  first-order distance ``g_U(x) / |∇g_U(x)|`` (state units) outside the union
-  ``U`` of the earlier members.  Refinement stops when no cell moves the
-  boundary by more than ``tol``; the union is then converged in this sense,
-  and `diagnostics` says so.  This is a convergence test, not a bound: a set
-  that bulges out between two sample values and not at the midpoint (a
-  feature narrower than the final cells) is missed.  When the member
-  budget runs out first, `koopreach.AccuracyWarning` is issued.
+  first-order distance ``g_U(x) / |∇g_U(x)|`` (state units) outside the
+  union ``U`` of the earlier members.  Support criterion (``directions``
+  given): the movement is how far the new member's support ``max cᵀx``
+  exceeds the union's, divided by ``|c|``, for each direction c; this is
+  what output bounds need, and much cheaper.
+* Refinement stops when no cell moves the boundary by more than ``tol``;
+  the union is then converged in this sense, and `diagnostics` says so.
+  This is a convergence test, not a bound: a set that bulges out between
+  two sample values and not at the midpoint (a feature narrower than the
+  final cells, e.g. an oscillation phase that wraps around) is missed.
+  When the member budget runs out first, `koopreach.AccuracyWarning` is
+  issued.
+
+Cost: each member is one Koopman fit.  Sets that sweep through the state
+space by more than their own thickness need many: the quarter car's forward
+set at t = 0.5 s over Ks1 in [4000, 7000] N/m moves by about its own width
+in x1, and its union needs about 30 members for 99 % agreement with a dense
+time-domain truth near its boundary (``tol = 0.02``).  A thread-parallel
+BLAS oversubscribes the cores when several fits run at once; set
+``OMP_NUM_THREADS=1`` for process pools.
 """
 
 from __future__ import annotations
@@ -53,13 +67,14 @@ __all__ = ["UnionSet", "reach_union", "union_query"]
 
 #: Default convergence tolerance: outward movement of the union's boundary,
 #: relative to the base set's size (half the smallest side of its bounds).
-TOL = 0.005
+TOL = 0.01
 #: Default largest number of parameter values (members) in one union.
 MAX_MEMBERS = 64
 #: Default number of boundary states per member measuring the movement.
 N_BOUNDARY = 600
 
 Cell = tuple[tuple[float, ...], tuple[float, ...]]
+FloatArray = NDArray[np.float64]
 
 
 def boundary_points(S: Set, n: int, seed: SeedLike = 0) -> NDArray[np.float64]:
@@ -143,6 +158,8 @@ class UnionSet(Set):
         self.params = dict(params or {})
         self.diagnostics = dict(diagnostics or {})
         self.ndim = members[0].ndim
+        #: Supports (value, state) of each member by direction, kept by `reach_union`.
+        self._supports: dict[tuple[float, ...], list[tuple[float, FloatArray]]] = {}
         common = {name: {getattr(m, name, None) for m in members}
                   for name in ("t", "direction", "base_set")}
         self.t, self.direction, self.base_set = (
@@ -232,48 +249,82 @@ class UnionSet(Set):
         return X[rng.choice(len(X), n, replace=False)]
 
 
-def _member(reach: KoopmanReach | dict, S: Set, ts: NDArray[np.float64], sign: int,
-            value: dict[str, float], boundary0: NDArray[np.float64]
-            ) -> tuple[list[ReachableSet], list[NDArray[np.float64]]]:
-    """Reachable sets for one parameter value, and their boundary states.
+def _member(reach: KoopmanReach | dict, S: Set, ts: FloatArray, sign: int,
+            value: dict[str, float], boundary0: FloatArray | None,
+            directions: FloatArray | None) -> tuple[list[ReachableSet], list]:
+    """Reachable sets for one parameter value, and what measures their novelty.
 
     The work unit of `reach_union`: `reach` is the `KoopmanReach` itself
     (serial runs, sharing its cache) or its `reach_spec` (executors).
-    Returns the sets at the times `ts` (s) and, per time, the images of the
-    base-set boundary states `boundary0` that the conjugacy mapped.
+    Returns the sets at the times `ts` (s) and, per time, either the images
+    of the base-set boundary states `boundary0` that the conjugacy mapped
+    (boundary criterion) or the supports ``(value, state)`` in each of the
+    `directions` (support criterion).
     """
     if not isinstance(reach, KoopmanReach):
         reach = KoopmanReach(**reach)
     query = reach.forward if sign > 0 else reach.backward
     sets = query(S, ts, params=value)
-    boundary = []
+    if directions is not None:
+        from .safety import support  # not at the top: safety imports this module
+
+        return sets, [[support(R, c, return_state=True) for c in directions] for R in sets]
+    measure = []
     for R in sets:
         X, ok = R.pushforward(boundary0)
-        boundary.append(X[ok])
-    return sets, boundary
+        measure.append(X[ok])
+    return sets, measure
 
 
-def _excess(boundaries: list[list[NDArray[np.float64]]],
-            reference: list[list[ReachableSet]], size: float) -> list[float]:
-    """Largest outward distance of each new member's boundary from a union.
+def _boundary_excess(new: list[list[FloatArray]], reference: list[list[ReachableSet]]
+                     ) -> FloatArray:
+    """Largest outward distance (state units) of each new member's boundary from a union.
 
-    ``boundaries[j][k]`` are the boundary states of the j-th new member at
-    the k-th time, ``reference[i][k]`` the i-th member of the union at that
-    time.  The distance of a state outside the union is ``g / |∇g|`` of the
-    smallest member level ``g``.  Returns, per new member, the largest
-    distance over its states and the times, relative to `size`.
+    ``new[j][k]`` are the boundary states of the j-th new member at the k-th
+    time, ``reference[i][k]`` the i-th member of the union at that time.
+    The distance of a state outside the union is ``g / |∇g|`` of the
+    smallest member level ``g``; the largest over the states and times is
+    returned per new member.
     """
-    worst = np.zeros(len(boundaries))
-    for k in range(len(boundaries[0])):
-        owner = np.concatenate([np.full(len(b[k]), j) for j, b in enumerate(boundaries)])
-        X = np.concatenate([b[k] for b in boundaries])
+    worst = np.zeros(len(new))
+    for k in range(len(new[0])):
+        owner = np.concatenate([np.full(len(b[k]), j) for j, b in enumerate(new)])
+        X = np.concatenate([b[k] for b in new])
         union = UnionSet([sets[k] for sets in reference])
         g = union.level(X)
         out = g > 0
         if out.any():
             dist = g[out] / np.maximum(np.linalg.norm(union.gradient(X[out]), axis=1), 1e-300)
             np.maximum.at(worst, owner[out], dist)
-    return list(worst / size)
+    return worst
+
+
+def _support_scores(cells: list[Cell], supports: dict[tuple[float, ...], list],
+                    directions: FloatArray) -> list[float]:
+    """Support criterion: how much each cell may still add to the union's supports.
+
+    ``supports[u][k][d]`` is the ``(value, state)`` support at parameter
+    point u, time k, direction d; values are divided by ``|c_d|`` (distances
+    along c_d).  For a cell, the unresolved variation ``e`` is how far the
+    value at its centre is from the mean of its corners (the multilinear
+    interpolation there), and the possible gain ``max over the cell's points
+    + e - (largest value over all points)``.  The cell's score is the
+    largest over times and directions of ``min(e, gain)`` (state units): it
+    needs refining only when the values are not resolved there *and* could
+    exceed the current maximum.
+    """
+    norms = np.maximum(np.linalg.norm(directions, axis=1), 1e-300)
+    V = {u: np.array([[h for h, _ in row] for row in rows]) / norms
+         for u, rows in supports.items()}  # (times, directions)
+    top = np.max(list(V.values()), axis=0)
+    scores = []
+    for cell in cells:
+        corners = np.array([V[u] for u in _corners(cell)])
+        centre = V[_centre(cell)]
+        e = np.abs(centre - corners.mean(axis=0))
+        gain = np.maximum(corners.max(axis=0), centre) + e - top
+        scores.append(float(np.max(np.minimum(e, gain), initial=0.0)))
+    return scores
 
 
 def _corners(cell: Cell) -> list[tuple[float, ...]]:
@@ -299,8 +350,8 @@ def _in_cell(u: tuple[float, ...], cell: Cell) -> bool:
     return all(a <= x <= b for x, a, b in zip(u, lo, hi, strict=True))
 
 
-def _build(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
-           params: Mapping[str, Any], tol: float, max_members: int, n_boundary: int,
+def _build(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int, params: Mapping[str, Any],
+           tol: float, max_members: int, n_boundary: int, directions: FloatArray | None,
            executor: Any, progress: bool) -> list[UnionSet]:
     """The adaptive union (see the module docstring), one `UnionSet` per time."""
     fixed, intervals = split_params(params)
@@ -312,7 +363,8 @@ def _build(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
     if max_members < 2**k + 1:
         raise ValueError(f"max_members must be at least the {2**k + 1} corners and centre "
                          f"of the box of {k} interval(s), got {max_members}")
-    boundary0 = S.sample_boundary(n_boundary, seed=reach.seed)
+    boundary0 = None if directions is not None else S.sample_boundary(n_boundary,
+                                                                      seed=reach.seed)
     size = _set_size(S)
     owner = reach if executor is None else reach_spec(reach)
     members: dict[tuple[float, ...], tuple[list[ReachableSet], list]] = {}
@@ -321,7 +373,7 @@ def _build(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
         return {**fixed, **{n: intervals[n].at(x) for n, x in zip(names, u, strict=True)}}
 
     def evaluate(points: list[tuple[float, ...]]) -> None:
-        tasks = [(owner, S, ts, sign, value(u), boundary0) for u in points]
+        tasks = [(owner, S, ts, sign, value(u), boundary0, directions) for u in points]
         results = run_tasks(_member, tasks, executor, progress,
                             desc=f"union over {', '.join(names)}")
         members.update(zip(points, results, strict=True))
@@ -333,12 +385,16 @@ def _build(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
     history: list[float] = []
     converged = True
     while True:
-        reference = [members[u][0] for u in members if u not in new]
-        excess = dict(zip(new, _excess([members[u][1] for u in new], reference, size),
-                          strict=True))
-        history.append(max(excess.values()))
-        pending = [half for cell in pending
-                   if max(excess[u] for u in new if _in_cell(u, cell)) > tol
+        if directions is None:
+            old = [u for u in members if u not in new]
+            gain = _boundary_excess([members[u][1] for u in new], [members[u][0] for u in old])
+            excess = dict(zip(new, gain, strict=True))
+            scores = [max(excess[u] for u in new if _in_cell(u, cell)) for cell in pending]
+        else:
+            scores = _support_scores(pending, {u: m[1] for u, m in members.items()}, directions)
+        scores = [score / size for score in scores]
+        history.append(max(scores))
+        pending = [half for cell, score in zip(pending, scores, strict=True) if score > tol
                    for half in _halves(cell)]
         if not pending:
             break
@@ -355,16 +411,29 @@ def _build(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
         evaluate(new)
     points = list(members)
     diagnostics = {"n_members": len(points), "rounds": len(history), "converged": converged,
-                   "excess": history[-1], "history": history, "tol": tol}
+                   "excess": history[-1], "history": history, "tol": tol,
+                   "criterion": "boundary" if directions is None else "support"}
     values = [value(u) for u in points]
-    return [UnionSet([members[u][0][i] for u in points], values, params, diagnostics)
-            for i in range(ts.size)]
+    unions = []
+    for i in range(ts.size):
+        union = UnionSet([members[u][0][i] for u in points], values, params, diagnostics)
+        if directions is not None:
+            union._supports = {tuple(c.tolist()): [members[u][1][i][d] for u in points]
+                               for d, c in enumerate(directions)}
+        unions.append(union)
+    return unions
+
+
+def _check_count_at_least(name: str, value: Any, least: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < least:
+        raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
 
 
 def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
                 params: Mapping[str, Any], direction: str = "forward", *, tol: float = TOL,
-                max_members: int = MAX_MEMBERS, n_boundary: int = N_BOUNDARY,
-                executor: Any = None, progress: bool = True) -> UnionSet | list[UnionSet]:
+                directions: ArrayLike | None = None, max_members: int = MAX_MEMBERS,
+                n_boundary: int = N_BOUNDARY, executor: Any = None,
+                progress: bool = True) -> UnionSet | list[UnionSet]:
     """Union of the reachable sets over parameter intervals.
 
     See the module docstring for the construction and what it claims.
@@ -388,9 +457,15 @@ def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
     direction : {'forward', 'backward'}
         Forward or backward reachable sets.
     tol : float
-        Convergence tolerance: the outward movement of the boundary, relative
-        to the size of `S0` (half the smallest side of its bounds), below
-        which a cell of the parameter box is not refined (default 0.005).
+        Convergence tolerance: the outward movement of the boundary (or of
+        the supports), relative to the size of `S0` (half the smallest side
+        of its bounds), below which a cell of the parameter box is not
+        refined (default 0.01).
+    directions : array_like, shape (m, n), optional
+        Refine on the supports ``max cᵀx`` in these directions instead of the
+        whole boundary (support criterion): enough for output bounds
+        (`koopreach.check_bounds`), and usually far fewer parameter values.
+        The supports are kept, so `koopreach.support` on the result is free.
     max_members : int
         Largest number of parameter values (default 64).
     n_boundary : int
@@ -420,18 +495,24 @@ def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
     if not isinstance(params, Mapping):
         raise TypeError(f"params must be a dict of parameter values, got "
                         f"{type(params).__name__}")
-    if not (isinstance(tol, numbers.Real) and tol > 0 and math.isfinite(tol)):
+    if isinstance(tol, bool) or not (isinstance(tol, numbers.Real) and tol > 0
+                                     and math.isfinite(tol)):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
-    for name, value in (("max_members", max_members), ("n_boundary", n_boundary)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 16:
-            raise ValueError(f"{name} must be an integer >= 16, got {value!r}")
+    _check_count_at_least("max_members", max_members, 2)
+    _check_count_at_least("n_boundary", n_boundary, 16)
+    if directions is not None:
+        directions = np.array(directions, dtype=float, ndmin=2)
+        if directions.ndim != 2 or directions.shape[1] != S0.ndim or directions.shape[0] == 0 \
+                or not np.all(np.isfinite(directions)):
+            raise ValueError(f"directions must be a finite (m, {S0.ndim}) array, got "
+                             f"shape {directions.shape}")
     sign = KoopmanReach._sign(direction)
     sets = _build(reach, S0, KoopmanReach._times(t), sign, params, float(tol), max_members,
-                  n_boundary, executor, progress)
+                  n_boundary, directions, executor, progress)
     return sets if np.ndim(t) else sets[0]
 
 
-def union_query(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
+def union_query(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int,
                 params: Mapping[str, Any]) -> list[UnionSet]:
     """`KoopmanReach` queries with `Interval` parameter values: the default `reach_union`.
 
@@ -454,4 +535,4 @@ def union_query(reach: KoopmanReach, S: Set, ts: NDArray[np.float64], sign: int,
     list of UnionSet
         One per time.
     """
-    return _build(reach, S, ts, sign, params, TOL, MAX_MEMBERS, N_BOUNDARY, None, False)
+    return _build(reach, S, ts, sign, params, TOL, MAX_MEMBERS, N_BOUNDARY, None, None, False)

@@ -1,0 +1,465 @@
+r"""Safety checks on reachable sets: support functions and linear output bounds.
+
+The support function of a set S in the direction c is
+
+    h_S(c) = max_{x ∈ S} cᵀx,
+
+the largest value of the linear output ``cᵀx`` over the set; a bound
+``cᵀx <= upper`` holds on S exactly when the margin ``upper - h_S(c)`` is
+non-negative.  For the quarter car (states x1 chassis displacement m, x2
+chassis velocity m/s, x3 wheel displacement m, x4 wheel velocity m/s, road
+height r = 0) suspension travel is ``x1 - x3`` (``c = (1, 0, -1, 0)``) and
+tyre deflection ``x3 - r`` (``c = (0, 0, 1, 0)``).
+
+`support` is exact for `koopreach.Ball`, `koopreach.Box` and
+`koopreach.Ellipsoid`, and numeric otherwise: for a
+`koopreach.ReachableSet`, the image ``s(S0)`` of its base set under the
+fitted flow map, the maximum of ``cᵀ s(x0)`` is searched over the base set
+(it is attained on the base set's boundary, which the flow maps onto the
+reachable set's boundary) from many boundary samples, then refined locally
+by SLSQP; for other sets (`koopreach.LevelSet`) ``cᵀx`` is maximized by
+SLSQP subject to ``g(x) <= 0`` from the best boundary samples.  A
+`koopreach.UnionSet` takes the largest support of its members.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import control as ct
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import minimize
+
+from .params import Interval, run_tasks, split_params
+from .reach import KoopmanReach, ReachableSet
+from .sets import Ball, Box, Ellipsoid, Set
+from .union import TOL, UnionSet, reach_union
+
+__all__ = ["Bound", "BoundCheck", "DesignPoint", "check_bounds", "design_sweep", "support"]
+
+#: Boundary samples scored to pick the starting points of the local search.
+N_CANDIDATES = 4000
+#: Local searches from the best candidates, at least this far apart (relative
+#: to the set's size) in the space they are searched in.
+N_STARTS = 6
+START_SEPARATION = 0.25
+#: Central-difference step of the flow map's derivative, relative to the size
+#: of the base set.
+FD_STEP = 1e-6
+
+FloatArray = NDArray[np.float64]
+
+
+def _direction(c: ArrayLike, ndim: int) -> FloatArray:
+    """``c`` as a finite float vector of shape (ndim,), or ValueError."""
+    try:
+        c = np.array(c, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"c must be an array of {ndim} numbers, got {c!r}") from None
+    if c.shape != (ndim,) or not np.all(np.isfinite(c)):
+        raise ValueError(f"c must be a finite array of shape ({ndim},), got {c!r}")
+    return c
+
+
+def _size(S: Set) -> float:
+    """Half the largest side of the set's bounds (a length scale for steps)."""
+    lo, hi = S.bounds()
+    return float(0.5 * np.max(hi - lo))
+
+
+def _starts(X: FloatArray, scores: FloatArray, scale: float) -> FloatArray:
+    """The best-scoring rows of X, greedily kept at least ``0.25 scale`` apart."""
+    chosen: list[FloatArray] = []
+    for i in np.argsort(-scores):
+        if all(np.linalg.norm(X[i] - x) >= START_SEPARATION * scale for x in chosen):
+            chosen.append(X[i])
+            if len(chosen) == N_STARTS:
+                break
+    return np.array(chosen)
+
+
+def _constraints(S: Set) -> dict[str, Any]:
+    """SLSQP arguments keeping a point in S: box bounds, or ``g(x) <= 0``."""
+    if isinstance(S, Box):
+        return {"bounds": list(zip(S.lower, S.upper, strict=True))}
+    return {"constraints": [{"type": "ineq", "fun": lambda x: -S.level(x),
+                             "jac": lambda x: -S.gradient(x)}]}
+
+
+def _image_support(R: ReachableSet, c: FloatArray) -> tuple[float, FloatArray]:
+    """``max cᵀ R.pushforward(x0)`` over the base set, and the maximizing state."""
+    base = R.base_set
+    X0 = base.sample_boundary(N_CANDIDATES, seed=0)
+    X, ok = R.pushforward(X0)
+    X0, X = X0[ok], X[ok]
+    if len(X) == 0:
+        raise RuntimeError(f"the flow map of {R!r} failed on every boundary sample")
+    best = int(np.argmax(X @ c))
+    value, state = float(X[best] @ c), X[best]
+    step = FD_STEP * _size(base)
+    n = base.ndim
+
+    def objective(x0: FloatArray) -> tuple[float, FloatArray]:
+        P = np.vstack([x0, x0 + step * np.eye(n), x0 - step * np.eye(n)])
+        Y = R.pushforward(P)[0] @ c
+        return -Y[0], -(Y[1:n + 1] - Y[n + 1:]) / (2 * step)
+
+    for x0 in _starts(X0, X @ c, _size(base)):
+        res = minimize(objective, x0, jac=True, method="SLSQP",
+                       options={"ftol": 1e-12, "maxiter": 100}, **_constraints(base))
+        Y, ok1 = R.pushforward(res.x)
+        if ok1[0] and base.level(res.x)[0] <= 1e-9 and float(Y[0] @ c) > value:
+            value, state = float(Y[0] @ c), Y[0]
+    return value, state
+
+
+def _level_support(S: Set, c: FloatArray) -> tuple[float, FloatArray]:
+    """``max cᵀx`` subject to ``S.level(x) <= 0`` by SLSQP from boundary samples."""
+    X = S.sample_boundary(N_CANDIDATES // 4, seed=0)
+    best = int(np.argmax(X @ c))
+    value, state = float(X[best] @ c), X[best]
+    for x in _starts(X, X @ c, _size(S)):
+        res = minimize(lambda y: (-float(y @ c), -c), x, jac=True, method="SLSQP",
+                       options={"ftol": 1e-12, "maxiter": 100}, **_constraints(S))
+        if S.level(res.x)[0] <= 1e-9 and float(res.x @ c) > value:
+            value, state = float(res.x @ c), res.x
+    return value, state
+
+
+def _support(S: Set, c: FloatArray) -> tuple[float, FloatArray, int | None]:
+    """Support, maximizing state and (for unions) the index of the maximizing member."""
+    if isinstance(S, UnionSet):
+        found = S._supports.get(tuple(c.tolist())) or [_support(m, c)[:2] for m in S.members]
+        i = int(np.argmax([h for h, _ in found]))
+        return found[i][0], found[i][1], i
+    if isinstance(S, Ball):
+        norm = float(np.linalg.norm(c))
+        u = c / norm if norm > 0 else np.zeros_like(c)
+        return float(c @ S.center) + S.radius * norm, S.center + S.radius * u, None
+    if isinstance(S, Box):
+        x = np.where(c > 0, S.upper, np.where(c < 0, S.lower, (S.lower + S.upper) / 2))
+        return float(c @ x), x, None
+    if isinstance(S, Ellipsoid):
+        w = np.linalg.solve(S.matrix, c)  # M⁻¹c
+        q = math.sqrt(max(float(c @ w), 0.0))
+        x = S.center + (w / q if q > 0 else 0.0)
+        return float(c @ S.center) + q, x, None
+    if isinstance(S, ReachableSet):
+        return (*_image_support(S, c), None)
+    return (*_level_support(S, c), None)
+
+
+def support(S: Set, c: ArrayLike, return_state: bool = False
+            ) -> float | tuple[float, FloatArray]:
+    """Largest value of the linear output ``cᵀx`` over a set.
+
+    Exact for `Ball` (``cᵀx_c + r|c|``), `Box` (the best corner) and
+    `Ellipsoid` (``cᵀx_c + sqrt(cᵀM⁻¹c)``).  For a `ReachableSet` the flow
+    map is maximized over the base set's boundary: the best of 4000 boundary
+    samples, then SLSQP (central-difference derivatives of the flow map)
+    from the best six samples at least a quarter of the set's size apart;
+    other sets are searched likewise with ``cᵀx`` under ``g(x) <= 0``.  The
+    numeric value is a lower bound of the exact support of the (fitted) set,
+    and a local search cannot exclude a better, narrower maximum elsewhere.
+    A `UnionSet` gives the largest support of its members.
+
+    Parameters
+    ----------
+    S : Set
+        The set.
+    c : array_like, shape (ndim,)
+        The output's coefficients (the output's units per state unit).
+    return_state : bool
+        Also return a state attaining the maximum (default False).
+
+    Returns
+    -------
+    float
+        ``max cᵀx`` over S, in the output's units.
+    ndarray, shape (ndim,)
+        The maximizing state, if `return_state`.
+
+    Raises
+    ------
+    TypeError
+        If S is not a `koopreach.Set`.
+    ValueError
+        If c is not a finite vector of the set's dimension.
+    """
+    if not isinstance(S, Set):
+        raise TypeError(f"S must be a koopreach.Set, got {type(S).__name__}")
+    value, state, _ = _support(S, _direction(c, S.ndim))
+    return (value, state) if return_state else value
+
+
+@dataclass(frozen=True)
+class Bound:
+    """A bound ``cᵀx <= upper`` on a linear output of the state.
+
+    Parameters
+    ----------
+    c : array_like, shape (n,)
+        The output's coefficients, e.g. ``(1, 0, -1, 0)`` for the quarter
+        car's suspension travel ``x1 - x3`` (m).
+    upper : float
+        The largest admissible output value, in the output's units.
+    name : str
+        A label for reports (default ``""``).
+    """
+
+    c: tuple[float, ...]
+    upper: float
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        c = np.array(self.c, dtype=float) if np.ndim(self.c) == 1 else None
+        if c is None or c.size == 0 or not np.all(np.isfinite(c)):
+            raise ValueError(f"Bound c must be a non-empty finite 1-D array, got {self.c!r}")
+        if not math.isfinite(float(self.upper)):
+            raise ValueError(f"Bound upper must be finite, got {self.upper!r}")
+        object.__setattr__(self, "c", tuple(c.tolist()))
+        object.__setattr__(self, "upper", float(self.upper))
+
+    @classmethod
+    def symmetric(cls, c: ArrayLike, limit: float, name: str = "") -> tuple[Bound, Bound]:
+        """The two bounds of ``|cᵀx| <= limit``: ``cᵀx <= limit`` and ``-cᵀx <= limit``.
+
+        Parameters
+        ----------
+        c : array_like, shape (n,)
+            The output's coefficients.
+        limit : float
+            The largest admissible magnitude, ``> 0``, in the output's units.
+        name : str
+            A label; the bounds are named ``name + " (upper)"`` and ``" (lower)"``.
+
+        Returns
+        -------
+        tuple of Bound
+        """
+        if not float(limit) > 0:
+            raise ValueError(f"limit must be positive, got {limit!r}")
+        c = np.asarray(c, dtype=float)
+        return cls(c, limit, f"{name} (upper)".strip()), cls(-c, limit, f"{name} (lower)".strip())
+
+
+@dataclass(frozen=True)
+class BoundCheck:
+    """The outcome of `check_bounds` for one bound.
+
+    Attributes
+    ----------
+    bound : Bound
+        The bound checked.
+    support : float
+        ``max cᵀx`` over the set (the output's units).
+    margin : float
+        ``upper - support``: negative when the bound is violated.
+    witness : ndarray, shape (n,)
+        A state of the set attaining `support`.
+    witness_params : dict
+        Parameter values of the member set containing the witness, for a
+        `UnionSet` (the set's own ``params`` for a `ReachableSet`, else empty).
+    """
+
+    bound: Bound
+    support: float
+    margin: float
+    witness: FloatArray = field(repr=False)
+    witness_params: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def satisfied(self) -> bool:
+        """Whether the bound holds on the set (``margin >= 0``)."""
+        return self.margin >= 0
+
+
+def _as_bounds(bounds: Sequence[Bound | tuple], ndim: int) -> list[Bound]:
+    """Validate bounds given as `Bound` or ``(c, upper)`` pairs."""
+    if isinstance(bounds, Bound):
+        bounds = [bounds]
+    out = []
+    for b in bounds:
+        if not isinstance(b, Bound):
+            try:
+                b = Bound(*b)
+            except TypeError:
+                raise ValueError(f"a bound must be a Bound or a (c, upper) pair, got "
+                                 f"{b!r}") from None
+        if len(b.c) != ndim:
+            raise ValueError(f"bound {b!r} has {len(b.c)} coefficients, the set {ndim} states")
+        out.append(b)
+    if not out:
+        raise ValueError("bounds must not be empty")
+    return out
+
+
+def check_bounds(S: Set, bounds: Sequence[Bound | tuple]) -> list[BoundCheck]:
+    """Margins of linear output bounds ``cᵀx <= upper`` over a set.
+
+    For fixed parameters pass a `ReachableSet`; for `Interval` parameters
+    pass the `UnionSet` from `reach_union` (best built with
+    ``directions=[b.c for b in bounds]``, which refines the parameter
+    sample where the supports, rather than the whole boundary, still grow):
+    the maximum over the union is the largest of the member sets' supports.
+
+    Parameters
+    ----------
+    S : Set
+        The set, e.g. a reachable set at one time.
+    bounds : sequence of Bound or (c, upper)
+        The bounds; a single `Bound` is accepted too.
+
+    Returns
+    -------
+    list of BoundCheck
+        One per bound, in order: support, margin (negative = violated),
+        witness state and its parameter values.
+
+    Raises
+    ------
+    TypeError
+        If S is not a `koopreach.Set`.
+    ValueError
+        If a bound is malformed or does not match the set's dimension.
+    """
+    if not isinstance(S, Set):
+        raise TypeError(f"S must be a koopreach.Set, got {type(S).__name__}")
+    checks = []
+    for b in _as_bounds(bounds, S.ndim):
+        value, state, member = _support(S, np.array(b.c))
+        if member is not None:
+            params = dict(S.values[member])
+        else:
+            params = dict(getattr(S, "params", {}) or {})
+        checks.append(BoundCheck(b, value, b.upper - value, state, params))
+    return checks
+
+
+@dataclass(frozen=True)
+class DesignPoint:
+    """The bound checks of one design in `design_sweep`.
+
+    Attributes
+    ----------
+    params : dict
+        The design's parameter values (the parameters' units).
+    times : ndarray, shape (T,)
+        The times checked (s).
+    checks : list of list of BoundCheck
+        ``checks[k][j]``: bound j at time ``times[k]``.
+    """
+
+    params: dict[str, float]
+    times: FloatArray = field(repr=False)
+    checks: list[list[BoundCheck]] = field(repr=False)
+
+    @property
+    def margins(self) -> FloatArray:
+        """Margins, shape (T, n_bounds), in the outputs' units."""
+        return np.array([[ch.margin for ch in row] for row in self.checks])
+
+    @property
+    def margin(self) -> float:
+        """The smallest margin over all times and bounds."""
+        return float(self.margins.min())
+
+    @property
+    def satisfied(self) -> bool:
+        """Whether every bound holds at every time."""
+        return self.margin >= 0
+
+
+def _design_point(sys: ct.NonlinearIOSystem, S0: Set, ts: FloatArray, sign: int,
+                  bounds: list[Bound], value: dict[str, float],
+                  uncertain: dict[str, Interval], tol: float,
+                  reach_options: dict[str, Any]) -> DesignPoint:
+    """The work unit of `design_sweep`: check the bounds for one design value."""
+    reach = KoopmanReach(sys, **reach_options)
+    params = {**reach.params, **value, **uncertain}
+    direction = "forward" if sign > 0 else "backward"
+    if uncertain:
+        sets = reach_union(reach, S0, ts, params, direction, tol=tol,
+                           directions=[b.c for b in bounds], progress=False)
+    else:
+        sets = (reach.forward if sign > 0 else reach.backward)(S0, ts, params=params)
+    return DesignPoint(value, ts, [check_bounds(R, bounds) for R in sets])
+
+
+def design_sweep(sys: ct.NonlinearIOSystem, initial_set: Set, t: float | Sequence[float],
+                 bounds: Sequence[Bound | tuple], design: Mapping[str, Sequence[float]],
+                 uncertain: Mapping[str, Interval] | None = None,
+                 direction: str = "forward", *, tol: float = TOL,
+                 reach_options: Mapping[str, Any] | None = None, executor: Any = None,
+                 progress: bool = True) -> list[DesignPoint]:
+    """Check output bounds on the reachable sets for every value of a design grid.
+
+    For each combination of design values (the Cartesian product of the
+    grids, the last parameter varying fastest), the reachable sets at the
+    times `t` are computed for that design — over the union of the
+    `uncertain` intervals if any (`reach_union` refined on the bounds'
+    supports) — and `check_bounds` gives the margins.  Each design is one
+    work unit, so `executor` runs designs in parallel.
+
+    Parameters
+    ----------
+    sys : control.NonlinearIOSystem
+        The system; it must pickle to use a process pool or Dask.
+    initial_set : Set
+        Initial (forward) or target (backward) set.
+    t : float or array_like
+        Time(s) at which the bounds must hold (s).
+    bounds : sequence of Bound or (c, upper)
+        The output bounds.
+    design : dict of sequence of float
+        Design parameters and the values to try (the parameters' units).
+    uncertain : dict of Interval, optional
+        Parameters known only to lie in an interval; the bounds must hold
+        for all of them.
+    direction : {'forward', 'backward'}
+        Forward or backward reachable sets.
+    tol : float
+        Convergence tolerance of the unions (see `reach_union`).
+    reach_options : dict, optional
+        Keyword arguments of `KoopmanReach` (e.g. ``{"degree": 5}``).
+    executor : concurrent.futures.Executor, optional
+        Runs the designs in parallel; None (default): serially.  The results
+        are the same either way.
+    progress : bool
+        Show a progress bar over the designs (default True).
+
+    Returns
+    -------
+    list of DesignPoint
+        One per design, in grid order.
+
+    Raises
+    ------
+    TypeError
+        If `reach_options` has an unknown keyword or `design` is not a mapping.
+    ValueError
+        If a grid is empty, a value in `uncertain` is not an `Interval`, or a
+        parameter name or other argument is invalid.
+    """
+    if not isinstance(design, Mapping) or not design:
+        raise TypeError("design must be a non-empty dict of parameter grids")
+    grids = {name: [float(v) for v in np.atleast_1d(values)] for name, values in design.items()}
+    if not all(grids.values()):
+        raise ValueError(f"every design grid must have at least one value, got {design!r}")
+    fixed, uncertain = split_params(uncertain)
+    if fixed:
+        raise ValueError(f"uncertain values must be Interval, got {fixed!r}")
+    reach_options = dict(reach_options or {})
+    probe = KoopmanReach(sys, **reach_options)  # validates the options here
+    sign = probe._sign(direction)
+    ts = probe._times(t)
+    bounds = _as_bounds(bounds, sys.nstates)
+    tasks = [(sys, initial_set, ts, sign, bounds, dict(zip(grids, combo, strict=True)),
+              uncertain, tol, reach_options)
+             for combo in itertools.product(*grids.values())]
+    return run_tasks(_design_point, tasks, executor, progress, desc="designs")

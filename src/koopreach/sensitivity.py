@@ -1,0 +1,207 @@
+r"""Sensitivity of reachable sets to parameters (paper Section 6.2, Table 3).
+
+For each uncertain parameter, the reachable set at time t is computed at
+the two ends of its range and at the base value (the system's own
+``params``), all other parameters at their base values, and projected onto
+a plane of two states (the paper: chassis displacement x1 and velocity x2).
+The sensitivity of the parameter is the Hausdorff distance between the
+projection at an end of the range and the projection at the base value —
+the larger of the two ends.
+
+Hausdorff distances between projections are computed from filled point
+clouds: a reachable set is the image of its base set under the flow map,
+so mapping uniform interior samples and boundary samples of the base set
+(`koopreach.ReachableSet.pushforward`, or the accurate flow for
+``method="simulation"``) and dropping the hidden coordinates gives points
+filling the projection, including its outer boundary.  The Hausdorff
+distance of two filled regions is then approximated by that of the clouds,
+through nearest-neighbour distances (`scipy.spatial.cKDTree`).  Its error is
+of the order of the sample spacing near the regions' boundaries (with the
+default 20 000 + 20 000 samples, about 0.5 % of a projection's diameter);
+both clouds are images of the same base-set samples, which keeps the noise
+in the difference small.  Distances are in the plane's units (for the
+quarter car's (x1, x2): m and m/s treated as one Euclidean plane).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from typing import Any
+
+import control as ct
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from ._warnings import AccuracyWarning
+from .dynamics import vector_field
+from .flow import flow
+from .params import Interval, run_tasks
+from .reach import KoopmanReach
+from .sets import Set
+
+__all__ = ["SensitivityTable", "hausdorff", "sensitivity"]
+
+#: Largest fraction of base-set samples the fitted flow map may fail on
+#: before a cloud is reported as untrustworthy.
+MAX_LOST = 0.01
+
+
+def hausdorff(A: ArrayLike, B: ArrayLike) -> float:
+    """Hausdorff distance between two finite point sets.
+
+    ``max(max_a min_b |a - b|, max_b min_a |a - b|)`` through k-d trees.
+
+    Parameters
+    ----------
+    A, B : array_like, shape (N, d) and (M, d)
+        The points, one per row, in the same units.
+
+    Returns
+    -------
+    float
+        The distance, in the points' units.
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    return float(max(cKDTree(B).query(A)[0].max(), cKDTree(A).query(B)[0].max()))
+
+
+def _cloud(sys: ct.NonlinearIOSystem, reach_options: dict[str, Any], S: Set, t: float,
+           sign: int, value: dict[str, float], plane: tuple[int, int], n_samples: int,
+           seed: int, method: str) -> NDArray[np.float64]:
+    """The work unit of `sensitivity`: the projected filled cloud for one parameter value."""
+    X0 = np.vstack([S.sample(n_samples, seed=seed), S.sample_boundary(n_samples, seed=seed + 1)])
+    if method == "koopman":
+        reach = KoopmanReach(sys, **reach_options)
+        R = (reach.forward if sign > 0 else reach.backward)(S, t, params=value)
+        X, ok = R.pushforward(X0)
+        lost = 1.0 - float(ok.mean())
+        if lost > MAX_LOST:
+            warnings.warn(f"the fitted flow map failed on {100 * lost:.1f} % of the samples of "
+                          f"the {R.direction} set at t={t:g} for {value}", AccuracyWarning,
+                          stacklevel=2)
+        X = X[ok]
+    else:
+        params = {**reach_options.get("params", {}), **value}
+        field = vector_field(sys, reach_options.get("ueq"), params)
+        X = flow(field, X0.T, [0.0, sign * t])[:, :, -1].T
+    return X[:, list(plane)]
+
+
+class SensitivityTable(list):
+    """The rows of `sensitivity`, one dict per parameter; prints as a Markdown table.
+
+    Each row has ``parameter``, ``lower``, ``base``, ``upper`` (the
+    parameter's units), ``hausdorff_lower``, ``hausdorff_upper`` and
+    ``hausdorff`` (their maximum, the plane's units).
+    """
+
+    def __str__(self) -> str:
+        lines = ["| parameter | lower | base | upper | d_H lower | d_H upper | d_H |",
+                 "|---|---:|---:|---:|---:|---:|---:|"]
+        for r in self:
+            lines.append(f"| {r['parameter']} | {r['lower']:g} | {r['base']:g} | "
+                         f"{r['upper']:g} | {r['hausdorff_lower']:.4f} | "
+                         f"{r['hausdorff_upper']:.4f} | {r['hausdorff']:.4f} |")
+        return "\n".join(lines)
+
+
+def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
+                ranges: Mapping[str, Interval | tuple[float, float]],
+                direction: str = "forward", plane: tuple[int, int] = (0, 1), *,
+                method: str = "koopman", n_samples: int = 20000, seed: int = 0,
+                reach_options: Mapping[str, Any] | None = None, executor: Any = None,
+                progress: bool = True) -> SensitivityTable:
+    """Hausdorff distance of projected reachable sets at the ends of parameter ranges.
+
+    See the module docstring for the procedure and its accuracy.  One work
+    unit per distinct parameter value (the base value once, two per
+    parameter), so `executor` runs them in parallel; the results do not
+    depend on it.
+
+    Parameters
+    ----------
+    sys : control.NonlinearIOSystem
+        The system; its ``params`` (overridden by ``reach_options["params"]``)
+        are the base values.  It must pickle to use a process pool or Dask.
+    initial_set : Set
+        The initial (forward) or target (backward) set.
+    t : float
+        Time (s), > 0.
+    ranges : dict
+        Parameter name -> `Interval` or ``(lower, upper)`` pair, in the
+        parameter's units, e.g. paper Table 3's ``{"Ks1": (4000, 7000)}``.
+    direction : {'forward', 'backward'}
+        Forward or backward reachable sets.
+    plane : tuple of int
+        The two state indices projected onto (default (0, 1): x1, x2).
+    method : {'koopman', 'simulation'}
+        ``'koopman'`` (default): map the samples by the fitted Koopman flow
+        map (`KoopmanReach`); ``'simulation'``: by the accurate DOP853 flow of
+        the system, the time-domain ground truth.
+    n_samples : int
+        Interior and boundary samples of the base set, each (default 20 000).
+    seed : int
+        Seed of the samples (default 0).
+    reach_options : dict, optional
+        Keyword arguments of `KoopmanReach` (e.g. ``{"degree": 5}``);
+        ``params`` and ``ueq`` also apply to ``method='simulation'``.
+    executor : concurrent.futures.Executor, optional
+        Runs the work units in parallel; None (default): serially.
+    progress : bool
+        Show a progress bar (default True).
+
+    Returns
+    -------
+    SensitivityTable
+        One row per parameter, in the order of `ranges`.
+
+    Raises
+    ------
+    TypeError
+        If `reach_options` has an unknown keyword or `ranges` is not a mapping.
+    ValueError
+        If a parameter has no base value, a range is empty or reversed, or
+        another argument is out of range.
+    """
+    if not isinstance(ranges, Mapping) or not ranges:
+        raise TypeError("ranges must be a non-empty dict of parameter ranges")
+    if method not in ("koopman", "simulation"):
+        raise ValueError(f"method must be 'koopman' or 'simulation', got {method!r}")
+    if isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 10:
+        raise ValueError(f"n_samples must be an integer >= 10, got {n_samples!r}")
+    if isinstance(t, bool) or not np.isscalar(t) or not float(t) > 0 or not np.isfinite(t):
+        raise ValueError(f"t must be a positive time (s), got {t!r}")
+    plane = tuple(plane)
+    if len(plane) != 2 or not all(isinstance(i, int | np.integer) and 0 <= i < sys.nstates
+                                  for i in plane) or plane[0] == plane[1]:
+        raise ValueError(f"plane must be two distinct state indices in [0, {sys.nstates}), "
+                         f"got {plane!r}")
+    reach_options = dict(reach_options or {})
+    probe = KoopmanReach(sys, **reach_options)  # validates the options here
+    sign = probe._sign(direction)
+    base = {**sys.params, **probe.params}
+    intervals = {}
+    for name, rng in ranges.items():
+        if name not in base:
+            raise ValueError(f"parameter {name!r} has no base value: {sys.name!r} has "
+                             f"parameters {sorted(base)}")
+        intervals[name] = rng if isinstance(rng, Interval) else Interval(*rng)
+    values: dict[tuple, dict[str, float]] = {(): {}}
+    for name, iv in intervals.items():
+        for v in (iv.lo, iv.hi):
+            if v != base[name]:
+                values[(name, v)] = {name: v}
+    tasks = [(sys, reach_options, initial_set, float(t), sign, value, plane, n_samples, seed,
+              method) for value in values.values()]
+    clouds = dict(zip(values, run_tasks(_cloud, tasks, executor, progress,
+                                        desc=f"sensitivity ({method})"), strict=True))
+    table = SensitivityTable()
+    for name, iv in intervals.items():
+        d = [hausdorff(clouds.get((name, v), clouds[()]), clouds[()]) for v in (iv.lo, iv.hi)]
+        table.append({"parameter": name, "lower": iv.lo, "base": float(base[name]),
+                      "upper": iv.hi, "hausdorff_lower": d[0], "hausdorff_upper": d[1],
+                      "hausdorff": max(d)})
+    return table
