@@ -454,8 +454,11 @@ class KoopmanReach:
             best = _better(best, self._assess(tube, segs, S, R, deg))
             if best[1]["boundary_error"] <= self.tol:
                 break
+        history = [best[1]["boundary_error"]]
         while (best[1]["boundary_error"] > self.tol and fit_data is None
-               and len(segs) < self.max_segments):
+               and len(segs) < self.max_segments
+               # stop when three bisections did not gain 20 %: more will not help
+               and not (len(history) > 3 and history[-1] > 0.8 * history[-4])):
             k = int(np.argmax([sg.local_error for sg in segs]))
             a, b = segs[k].grid
             if b - a < 2:
@@ -464,6 +467,7 @@ class KoopmanReach:
             segs[k:k + 1] = [self._fit_segment(tube, a, m, deg, rng),
                              self._fit_segment(tube, m, b, deg, rng)]
             best = _better(best, self._assess(tube, segs, S, R, deg))
+            history.append(best[1]["boundary_error"])
         conj, info = best
         allX = data.reshape(-1, n) if fit_data is None else fit_data
         info["region"] = (allX.min(axis=0), allX.max(axis=0))
@@ -473,7 +477,8 @@ class KoopmanReach:
                 f"the eigenfunction fit cannot be trusted: mean boundary error "
                 f"{info['boundary_error']:.2e} of the set's size over t <= {horizon:g} s "
                 f"(target {self.tol:.1e}; degree {info['degree']}, {info['n_segments']} "
-                f"segment(s), PDE residual {info['residual']:.2e}); expect about "
+                f"segment(s), PDE residual {info['residual']:.2e}; the tube reaches "
+                f"|x| up to {np.round(np.abs(data).max(axis=(0, 1)), 3).tolist()}); expect about "
                 f"{100 * min(1.0, info['boundary_error'] / 0.1):.1f} % of the states in a "
                 "±5 % shell around the boundary to be misclassified",
                 AccuracyWarning, stacklevel=4)
