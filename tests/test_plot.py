@@ -108,12 +108,15 @@ def test_backward_sets_have_a_dotted_blue_target(linear):
     assert cplt.axes[0, 0].get_title() == "Backward reachable sets"
 
 
-def test_labels_name_the_parameters_that_differ(linear):
-    sys, B, _ = linear
-    # The linear system ignores its parameters; only the labels differ.
+def test_labels_name_the_parameters_that_differ():
+    def oscillator(t, x, u, params):  # a damped linear oscillator of stiffness k
+        return np.stack([x[1], -params["k"] * x[0] - params["c"] * x[1]])
+
+    sys = ct.nlsys(oscillator, None, states=2, inputs=0, params={"k": 1.0, "c": 0.5})
     reach = kr.KoopmanReach(sys)
-    sets = [reach.forward(B, 0.5, params={"k": 1.0, "m": 2.0}),
-            reach.forward(B, 0.5, params={"k": 3.0, "m": 2.0})]
+    B = kr.Ball([0.5, 0.5], RADIUS)
+    sets = [reach.forward(B, 0.5, params={"k": 1.0, "c": 0.5}),
+            reach.forward(B, 0.5, params={"k": 3.0, "c": 0.5})]
     cplt = kr.reachable_set_plot(sets, resolution=24)
     assert [line.get_label() for line in cplt.lines[0]] == ["t = 0.5 s, k = 1",
                                                             "t = 0.5 s, k = 3"]
