@@ -269,3 +269,9 @@ def test_every_installed_qp_backend_gives_the_same_fit(solver):
     other = kr.KoopmanReach(duffing(), solver=solver).fit(S, 1.0)
     for a, b in zip(ref.coef_, other.coef_, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9 * np.abs(a).max())
+
+
+def test_empty_batch():
+    R = kr.KoopmanReach(kr.quarter_car()).forward(PAPER_BALL, 0.5)
+    assert R.level(np.zeros((0, 4))).shape == (0,)
+    assert R.gradient(np.zeros((0, 4))).shape == (0, 4)

@@ -217,7 +217,7 @@ class Eigenfunctions:
     def _inverse(self, P: np.ndarray, guess: np.ndarray, chord: np.ndarray | None,
                  tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
         Y = np.array(guess, float)
-        scale = np.abs(P).max() + 1e-300
+        scale = np.abs(P).max(initial=0.0) + 1e-300
         R = self(Y) - P
         r = np.abs(R).max(axis=1) / scale
         idx = np.flatnonzero(r > tol)

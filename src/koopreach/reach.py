@@ -58,6 +58,14 @@ def _set_size(S: Set) -> float:
     return float(0.5 * np.min(hi - lo))
 
 
+def _known_params(sys: ct.InputOutputSystem) -> set[str]:
+    """Parameter names a system declares, its subsystems' included."""
+    names = set(getattr(sys, "params", {}) or {})
+    for sub in getattr(sys, "syslist", []):
+        names |= _known_params(sub)
+    return names
+
+
 def _params_key(params: Mapping[str, Any]) -> tuple:
     return tuple(sorted((k, float(v)) for k, v in params.items()))
 
@@ -299,9 +307,10 @@ class KoopmanReach:
     # -- model ---------------------------------------------------------------
     def _model(self, params: Mapping[str, float] | None) -> _Model:
         merged = {**self.params, **(params or {})}
-        unknown = sorted(set(merged) - set(self.sys.params)) if self.sys.params else []
-        if unknown and not isinstance(self.sys, ct.InterconnectedSystem):
-            raise ValueError(f"unknown parameter {unknown[0]!r} for system {self.sys.name!r}")
+        unknown = sorted(set(merged) - _known_params(self.sys))
+        if unknown:
+            raise ValueError(f"unknown parameter {unknown[0]!r} for system {self.sys.name!r}; "
+                             f"known: {sorted(_known_params(self.sys))}")
         key = _params_key(merged)
         if key in self._models:
             return self._models[key]
