@@ -1,0 +1,74 @@
+"""The ``koopreach`` command.
+
+``koopreach paper --out DIR`` reproduces the paper's Section 6 (Figures 4-17,
+eigenvalues, Table 3) into DIR; see `koopreach.paper`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+
+def _count(least: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= `least`."""
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < least:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {least}, got {value}")
+        return value
+
+    return parse
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="koopreach", description="Koopman-spectrum reachable sets of python-control "
+                                      "systems.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    paper = commands.add_parser(
+        "paper", help="reproduce the paper's Figures 4-17 and Table 3",
+        description="Reproduce Kumar, Umathe & Kelkar (Machines 2024) Section 6: Figures "
+                    "4-17 as PNGs, report.md and report.json (eigenvalues, agreement with "
+                    "the ground truth, timing, Table 3 sensitivity).")
+    paper.add_argument("--out", type=Path, required=True, help="output directory")
+    paper.add_argument("--n", type=_count(10), default=None,
+                       help="trajectories per tube of Figures 4-7 (default 10000, 1000 with "
+                            "--quick); Figures 8-17 use n/5 per parameter value")
+    paper.add_argument("--quick", action="store_true",
+                       help="small samples everywhere: a smoke run of a few seconds")
+    paper.add_argument("--figures", type=int, nargs="+", metavar="N", choices=range(4, 18),
+                       help="only these paper figure numbers (4-17; default all)")
+    paper.add_argument("--jobs", type=_count(1), default=min(2, os.cpu_count() or 1),
+                       help="worker processes (default: min(2, CPUs))")
+    paper.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``koopreach`` command.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments (default ``sys.argv[1:]``).  Invalid ones exit through
+        argparse with status 2.
+
+    Returns
+    -------
+    int
+        Exit status, 0.
+    """
+    args = _parser().parse_args(argv)
+    from .paper import Settings, run  # the job's imports only when it runs
+
+    n = args.n if args.n is not None else (1000 if args.quick else 10000)
+    report = run(args.out, Settings.for_run(n, args.quick), figures=args.figures,
+                 jobs=args.jobs, progress=not args.no_progress)
+    worst = report["agreement"]["shell_agreement"]
+    print(f"wrote {len(report['figures'])} figures, report.md and report.json to {args.out} "
+          f"in {report['timing']['total_s']:.1f} s; worst shell agreement "
+          f"{100 * worst['value']:.2f} % (figure {worst['figure']})")
+    return 0

@@ -1,0 +1,639 @@
+"""Reproduction of the paper's Section 6: Figures 4-17, eigenvalues and Table 3.
+
+`run` writes into a directory:
+
+* ``figNN_*.png`` — Figures 4-7 (Table 2 parameters; forward and backward
+  sets at t = 0.1, 0.3, 0.5 s on the (x1, x2) and (x3, x4) planes, over a
+  time-domain tube) and Figures 8-17 (each Table 3 parameter at its two range
+  ends and its base value; forward and backward sets at t = 0.5 s on
+  (x1, x2), over one tube per parameter value);
+* ``report.json`` and ``report.md`` — the linearization's eigenvalues against
+  the paper's printed ones, the agreement of every set with the ground truth
+  measured in the same run, the time of the Koopman route and of the
+  time-domain route, and the Table 3 sensitivity with a conclusion computed
+  from the numbers.
+
+Ground truth: states in a ±5 % shell around the ball (radius 0.3 about
+(0.5, 0.5, 0, 0), the initial or target set) are flowed by
+`koopreach.flow.flow` (DOP853, rtol 1e-10); the image of a shell state is in
+the forward (backward) set at time t exactly when the shell state is in the
+ball.  ``shell_agreement`` is the fraction of images the Koopman set
+classifies so, ``tube_inside`` the fraction of tube states at time t inside
+the Koopman set (1 for an exact set).  The drawn curves are checked in the
+plane: ``contour_inside`` is the fraction of tube states whose projection is
+inside the drawn curve, ``contour_gap`` the largest distance from the curve
+to the nearest projected true state (tube states and shell images inside
+the set), relative to the extent of those states on each axis; it is of the
+order of the spacing of the true states (a few per cent), larger where the
+curve overshoots.
+
+The backward tube is made of trajectories from the target set integrated
+backward in time.  Run from the command line as ``koopreach paper --out DIR``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import math
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.path import Path as PolygonPath
+from scipy.spatial import cKDTree
+
+from .dynamics import vector_field
+from .flow import flow
+from .params import run_tasks
+from .plot import QUARTER_CAR_LABELS, reachable_set_plot
+from .quarter_car import DEFAULT_PARAMS, quarter_car
+from .reach import KoopmanReach, ReachableSet
+from .sensitivity import hausdorff, sensitivity
+from .sets import Ball
+from .tube import simulate_tube
+
+__all__ = ["FIGURES", "RANGES", "FigureSpec", "Settings", "run"]
+
+#: The initial (forward) and target (backward) set of Section 6.1.
+CENTER: tuple[float, ...] = (0.5, 0.5, 0.0, 0.0)
+RADIUS = 0.3
+#: Times of Figures 4-7 (s).
+TIMES: tuple[float, ...] = (0.1, 0.3, 0.5)
+#: Time of Figures 8-17 and of Table 3 (s).
+T_PARAMETERS = 0.5
+#: Paper Table 3: range ends of the uncertain parameters.
+RANGES: Mapping[str, tuple[float, float]] = MappingProxyType({
+    "Ks1": (4000.0, 7000.0), "C": (200.0, 400.0), "Mus": (20.0, 80.0),
+    "Ms": (300.0, 500.0), "Kt": (70000.0, 200000.0)})
+UNITS: Mapping[str, str] = MappingProxyType(
+    {"Ks1": "N/m", "C": "N·s/m", "Mus": "kg", "Ms": "kg", "Kt": "N/m"})
+#: Eigenvalues printed in Section 6 (upper half plane).
+PRINTED_EIGENVALUES: tuple[complex, ...] = (-2.935 + 53.007j, -0.287 + 3.355j)
+#: The numeric A of eq. (21), signs restored.
+PRINTED_A: tuple[tuple[float, ...], ...] = (
+    (0.0, 1.0, 0.0, 0.0), (-12.22, -0.6217, 12.22, 0.6217),
+    (0.0, 0.0, 0.0, 1.0), (114.5, 5.823, -2825.0, -5.823))
+#: The paper's conclusion "Ks1 and Kt have a significantly larger impact than
+#: C, Ms, Mus" is taken to hold when the smaller sensitivity of Ks1 and Kt is
+#: at least this many times the largest of C, Ms and Mus.
+CLAIM_FACTOR = 2.0
+#: Parameters within this fraction of the largest sensitivity dominate.
+DOMINANT_FRACTION = 0.5
+#: Half-width of the shell of test states, relative to the radius.
+SHELL_WIDTH = 0.05
+#: Grid nodes per axis of the sets' curves (`koopreach.ProjectedSet.contour`).
+CONTOUR_RESOLUTION = 80
+_DIRECTIONS = ("forward", "backward")
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    """One figure of the paper.
+
+    Attributes
+    ----------
+    number : int
+        The paper's figure number.
+    direction : {'forward', 'backward'}
+    dims : (int, int)
+        The states on the axes.
+    parameter : str or None
+        The Table 3 parameter varied, or None for the Table 2 values.
+    """
+
+    number: int
+    direction: str
+    dims: tuple[int, int]
+    parameter: str | None = None
+
+    @property
+    def filename(self) -> str:
+        """The PNG's name, e.g. ``fig04_forward_x1x2.png``."""
+        plane = f"x{self.dims[0] + 1}x{self.dims[1] + 1}"
+        what = f"_{self.parameter}" if self.parameter else ""
+        return f"fig{self.number:02d}_{self.direction}{what}_{plane}.png"
+
+
+#: Figures 4-17 in the paper's order.
+FIGURES: tuple[FigureSpec, ...] = (
+    FigureSpec(4, "forward", (0, 1)), FigureSpec(5, "forward", (2, 3)),
+    FigureSpec(6, "backward", (0, 1)), FigureSpec(7, "backward", (2, 3)),
+    *(FigureSpec(8 + 2 * i + j, direction, (0, 1), name)
+      for i, name in enumerate(RANGES) for j, direction in enumerate(_DIRECTIONS)))
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Sample sizes of a run.
+
+    Attributes
+    ----------
+    n : int
+        Trajectories of the tubes of Figures 4-7.
+    n_parameter : int
+        Trajectories of each tube of Figures 8-17 (one per parameter value).
+    n_shell : int
+        Shell test states of Figures 4-7 (per direction).
+    n_shell_parameter : int
+        Shell test states per parameter value of Figures 8-17.
+    n_sensitivity : int
+        Interior and boundary samples of `koopreach.sensitivity`, each.
+    n_times : int
+        Output times of the tubes over [0, 0.5] s.
+    """
+
+    n: int = 10000
+    n_parameter: int = 2000
+    n_shell: int = 10000
+    n_shell_parameter: int = 2000
+    n_sensitivity: int = 5000
+    n_times: int = 201
+
+    @classmethod
+    def for_run(cls, n: int = 10000, quick: bool = False) -> Settings:
+        """The settings of a run with `n` trajectories per tube of Figures 4-7.
+
+        Parameters
+        ----------
+        n : int
+            Trajectories of the fixed-parameter tubes, >= 10; those of
+            Figures 8-17 are ``n // 5`` (at least 10).
+        quick : bool
+            Smaller shells, sensitivity samples and time grids: a smoke run.
+
+        Returns
+        -------
+        Settings
+        """
+        if isinstance(n, bool) or not isinstance(n, int) or n < 10:
+            raise ValueError(f"n must be an integer >= 10, got {n!r}")
+        if quick:
+            return cls(n, max(10, n // 5), 2000, 1000, 1000, 101)
+        return cls(n, max(10, n // 5))
+
+
+def run(out: str | Path, settings: Settings | None = None,
+        figures: Sequence[int] | None = None, jobs: int = 1,
+        progress: bool = True) -> dict[str, Any]:
+    """Reproduce the paper's Section 6 into the directory `out`.
+
+    Parameters
+    ----------
+    out : str or Path
+        Directory for the figures and reports (created if missing).
+    settings : Settings, optional
+        Sample sizes (default ``Settings()``: 10 000 trajectories per tube of
+        Figures 4-7, 2 000 per parameter value of Figures 8-17).
+    figures : sequence of int, optional
+        Paper figure numbers to make (default all, 4-17).  The eigenvalues and
+        the Table 3 sensitivity are always computed.
+    jobs : int
+        Worker processes (default 1: everything in this process).
+    progress : bool
+        Show tqdm progress bars (default True).
+
+    Returns
+    -------
+    dict
+        The report, as written to ``report.json``.
+
+    Raises
+    ------
+    ValueError
+        If a figure number is not one of 4-17 or `jobs` is not positive.
+    """
+    start = time.perf_counter()
+    settings = settings or Settings()
+    numbers = [f.number for f in FIGURES]
+    wanted = numbers if figures is None else sorted(set(figures))
+    if not set(wanted) <= set(numbers) or not wanted:
+        raise ValueError(f"figures must be among {numbers[0]}-{numbers[-1]}, got {figures!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    groups: dict[tuple[str, bool], list[FigureSpec]] = {}
+    for spec in FIGURES:
+        if spec.number in wanted:
+            groups.setdefault((spec.direction, spec.parameter is None), []).append(spec)
+    # Heaviest first, so that the workers finish together.
+    tasks = sorted(((tuple(specs), settings, str(out)) for specs in groups.values()),
+                   key=lambda task: task[0][0].parameter is None)
+    executor = (concurrent.futures.ProcessPoolExecutor(jobs) if jobs > 1 else None)
+    try:
+        t0 = time.perf_counter()
+        results = run_tasks(_figure_group, tasks, executor, progress, desc="figures")
+        figures_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        table3 = {d: [dict(row) for row in sensitivity(
+            quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES, direction=d,
+            n_samples=settings.n_sensitivity, executor=executor, progress=progress)]
+            for d in _DIRECTIONS}
+        sensitivity_s = time.perf_counter() - t0
+    finally:
+        if executor is not None:
+            executor.shutdown()
+
+    figs = sorted((f for group in results for f in group["figures"]),
+                  key=lambda f: f["figure"])
+    report = {
+        "settings": {**asdict(settings), "jobs": jobs, "center": list(CENTER),
+                     "radius": RADIUS, "times": list(TIMES), "t_parameters": T_PARAMETERS},
+        "eigenvalues": _eigenvalues(),
+        "figures": figs,
+        "agreement": _worst(figs),
+        "timing": _timing(results, figures_s, sensitivity_s),
+        "sensitivity": _sensitivity_report(table3, results),
+    }
+    report["timing"]["total_s"] = time.perf_counter() - start
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "report.md").write_text(_markdown(report))
+    return report
+
+
+# -- one group of figures (a work unit) ----------------------------------------------------
+@dataclass(eq=False)
+class _Case:
+    """The sets of one parameter value, its tube, and the ground truth at the sets' times."""
+
+    value: dict[str, float]
+    sets: list[ReachableSet]
+    tube: np.ndarray  # (4, n, T)
+    ends: list[np.ndarray]  # tube states at each set's time, (n, 4)
+    truths: list[np.ndarray]  # tube states and shell images inside the set, (m, 4)
+    checks: list[dict[str, Any]]
+
+
+def _figure_group(specs: tuple[FigureSpec, ...], settings: Settings, out: str
+                  ) -> dict[str, Any]:
+    """Sets, tubes, truth and figures of one direction: Table 2 values, or Table 3 ranges.
+
+    For the ranges, the base value's case is computed once and shared by the
+    direction's figures.
+    """
+    direction = specs[0].direction
+    fixed = specs[0].parameter is None
+    if fixed:
+        values, times = [{}], TIMES
+        n, n_shell = settings.n, settings.n_shell
+    else:
+        values = [{}] + [{s.parameter: v} for s in specs for v in RANGES[s.parameter]]
+        times = (T_PARAMETERS,)
+        n, n_shell = settings.n_parameter, settings.n_shell_parameter
+    timing: dict[str, float] = {}
+    cases = [_case(direction, value, times, n, n_shell, settings.n_times, timing)
+             for value in values]
+    result: dict[str, Any] = {"direction": direction, "timing": timing, "figures": [],
+                              "time_domain_hausdorff": {}}
+    for i, spec in enumerate(specs):
+        if fixed:
+            shown = cases
+        else:
+            # Time-domain sensitivity from the same runs: all clouds are images
+            # of the same tube and shell samples.
+            shown = [cases[1 + 2 * i], cases[0], cases[2 + 2 * i]]
+            base = shown[1].truths[0][:, :2]
+            result["time_domain_hausdorff"][spec.parameter] = [
+                hausdorff(c.truths[0][:, :2], base) for c in (shown[0], shown[2])]
+        result["figures"].append(_draw(spec, shown, Path(out), n))
+    return result
+
+
+def _case(direction: str, value: dict[str, float], times: Sequence[float], n: int,
+          n_shell: int, n_times: int, timing: dict[str, float]) -> _Case:
+    """Fit, tube and ground truth for one parameter value; adds to `timing`."""
+    sys, S = quarter_car(), Ball(CENTER, RADIUS)
+    sign = 1.0 if direction == "forward" else -1.0
+    timepts = np.linspace(0.0, max(times), n_times)
+    reach = KoopmanReach(sys)
+    with _timed(timing, "koopman_fit"):
+        sets = getattr(reach, direction)(S, list(times), params=value)
+    fit = {"degree": reach.degree_, "n_segments": reach.n_segments_,
+           "boundary_error": reach.boundary_error_, "residual": reach.residual_}
+    with _timed(timing, "tube"):
+        if direction == "forward":
+            tube = simulate_tube(sys, S, timepts, n=n, params=value).states
+        else:
+            tube = flow(vector_field(sys, params=value), S.sample(n, seed=0).T, -timepts)
+    with _timed(timing, "truth"):
+        X0, inside = _shell(S, n_shell)
+        Y = flow(vector_field(sys, params=value), X0.T, sign * np.array([0.0, *times]))
+    case = _Case(value, sets, tube, [], [], [])
+    for k, R in enumerate(sets):
+        end = tube[:, :, int(np.argmin(np.abs(timepts - R.t)))].T
+        images = Y[:, :, k + 1].T
+        case.ends.append(end)
+        case.truths.append(np.vstack([end, images[inside]]))
+        case.checks.append({"t": float(R.t), **fit,
+                            "shell_agreement": float(np.mean(R.contains(images) == inside)),
+                            "tube_inside": float(np.mean(R.contains(end)))})
+    return case
+
+
+@contextmanager
+def _timed(timing: dict[str, float], key: str) -> Iterator[None]:
+    """Add the wall and CPU time of the block to ``timing[key + "_s"]`` and ``"_cpu_s"``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    yield
+    timing[f"{key}_s"] = timing.get(f"{key}_s", 0.0) + time.perf_counter() - wall
+    timing[f"{key}_cpu_s"] = timing.get(f"{key}_cpu_s", 0.0) + time.process_time() - cpu
+
+
+def _shell(S: Ball, n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """States uniform in radius within ±`SHELL_WIDTH` of the ball's surface; which are in it."""
+    rng = np.random.default_rng(seed)
+    scale = rng.uniform(1.0 - SHELL_WIDTH, 1.0 + SHELL_WIDTH, (n, 1))
+    X = S.center + (S.sample_boundary(n, seed=rng) - S.center) * scale
+    return X, scale[:, 0] <= 1.0
+
+
+def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, Any]:
+    """Draw and save one figure; check its curves against the true states."""
+    dims = list(spec.dims)
+    sets = [S for c in cases for S in c.sets]
+    ends = [e for c in cases for e in c.ends]
+    truths = [t for c in cases for t in c.truths]
+    if spec.parameter is None:
+        labels = [f"t = {S.t:g} s" for S in sets]
+        values = [{} for _ in sets]
+        what = f"{n} trajectories"
+    else:
+        p = spec.parameter
+        values = [{p: c.value.get(p, DEFAULT_PARAMS[p])} for c in cases]
+        labels = [f"{p} = {v[p]:g} {UNITS[p]} ({end})"
+                  for v, end in zip(values, ("lower", "base", "upper"), strict=True)]
+        what = f"{n} trajectories per value"
+    times = ", ".join(f"{t:g}" for t in sorted({S.t for S in sets}))
+    title = (f"Figure {spec.number}: {spec.direction} reachable sets at t = {times} s "
+             f"(x{dims[0] + 1}, x{dims[1] + 1})\ngray: time-domain tube, {what}")
+    fig = Figure(figsize=(9.5, 5.6), layout="constrained")
+    ax = fig.add_subplot()
+    timing: dict[str, float] = {}
+    with _timed(timing, "koopman_curves"):
+        cplt = reachable_set_plot(sets, dims=spec.dims, ax=ax,
+                                  tube=np.concatenate([c.tube for c in cases], axis=1),
+                                  labels=labels, title=title, state_labels=QUARTER_CAR_LABELS,
+                                  slices=False, base_set=False, resolution=CONTOUR_RESOLUTION)
+    cplt.lines[2][0].set_antialiased(False)  # the gray tube: ~10⁶ segments, drawn faster
+    for line, end in zip(cplt.lines[0], ends, strict=True):
+        ax.scatter(end[:, dims[0]], end[:, dims[1]], s=1.5, color=line.get_color(),
+                   alpha=0.5, linewidths=0, zorder=3)
+    # The projection of the ball on any plane is the disc of its radius.
+    angle = np.linspace(0.0, 2.0 * np.pi, 200)
+    forward = spec.direction == "forward"
+    base, = ax.plot(CENTER[dims[0]] + RADIUS * np.cos(angle),
+                    CENTER[dims[1]] + RADIUS * np.sin(angle), "r:" if forward else "b:",
+                    linewidth=1.5, zorder=5)
+    for limits, set_limits, c in ((ax.get_xlim(), ax.set_xlim, CENTER[dims[0]]),
+                                  (ax.get_ylim(), ax.set_ylim, CENTER[dims[1]])):
+        set_limits(min(limits[0], c - 1.05 * RADIUS), max(limits[1], c + 1.05 * RADIUS))
+    dots = Line2D([], [], marker="o", markersize=3, linestyle="none", color="0.3")
+    handles = [*cplt.legend.legend_handles, dots, base]
+    texts = [*(t.get_text() for t in cplt.legend.get_texts()), "tube states at the sets' t",
+             "initial set" if forward else "target set"]
+    cplt.legend.remove()
+    ax.legend(handles, texts, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    with _timed(timing, "render"):
+        fig.savefig(out / spec.filename, dpi=100)
+    checks = [ch for c in cases for ch in c.checks]
+    rows = [{**check, "params": value, **_curve_checks(line, end[:, dims], truth[:, dims])}
+            for check, value, line, end, truth in zip(checks, values, cplt.lines[0], ends,
+                                                      truths, strict=True)]
+    return {"figure": spec.number, "file": spec.filename, "direction": spec.direction,
+            "plane": [f"x{d + 1}" for d in dims], "parameter": spec.parameter,
+            "trajectories_per_tube": n, "sets": rows,
+            "timing": timing}
+
+
+def _curve_checks(line: Line2D, points: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Tube states inside the drawn curve, and the curve's largest gap to the true states."""
+    xy = np.asarray(line.get_xydata(), float)
+    breaks = np.flatnonzero(np.isnan(xy[:, 0]))
+    inside = np.zeros(points.shape[0], bool)
+    for curve in np.split(xy, breaks):
+        curve = curve[np.isfinite(curve[:, 0])]
+        if curve.shape[0] >= 3:
+            inside |= PolygonPath(curve).contains_points(points)
+    xy = xy[np.isfinite(xy[:, 0])]
+    scale = np.ptp(truth, axis=0)
+    gap = float(cKDTree(truth / scale).query(xy / scale)[0].max()) if xy.size else math.inf
+    return {"contour_inside": float(inside.mean()), "contour_gap": gap}
+
+
+# -- report ----------------------------------------------------------------------------
+def _upper(eigenvalues: np.ndarray) -> list[list[float]]:
+    """[re, im] of the eigenvalues with im >= 0, fastest first."""
+    lam = sorted((complex(v) for v in eigenvalues if v.imag >= 0), key=lambda v: -abs(v))
+    return [[v.real, v.imag] for v in lam]
+
+
+def _eigenvalues() -> dict[str, Any]:
+    """The linearization's eigenvalues against the paper's printed ones."""
+    A = vector_field(quarter_car()).jacobian(np.zeros(4))
+    printed_a = np.array(PRINTED_A)
+    table2 = np.linalg.eigvals(A)
+    implied = {"from 114.5 = Ks1/Mus": DEFAULT_PARAMS["Ks1"] / 114.5,
+               "from 5.823 = C/Mus": DEFAULT_PARAMS["C"] / 5.823,
+               "from 2825 = (Ks1 + Kt)/Mus": (DEFAULT_PARAMS["Ks1"] + DEFAULT_PARAMS["Kt"])
+               / 2825.0}
+    mus = float(np.mean(list(implied.values())))
+    return {
+        "table2": _upper(table2),
+        "printed_in_paper": [[v.real, v.imag] for v in PRINTED_EIGENVALUES],
+        "printed_A": _upper(np.linalg.eigvals(printed_a)),
+        "table2_Mus_implied_by_printed_A": _upper(np.linalg.eigvals(
+            vector_field(quarter_car({"Mus": round(mus, 1)})).jacobian(np.zeros(4)))),
+        "Mus_implied_by_printed_A": implied,
+        "Mus_implied_mean": mus,
+        "max_difference_table2_vs_printed": _max_gap(table2, PRINTED_EIGENVALUES),
+        "max_difference_printed_A_vs_printed": _max_gap(np.linalg.eigvals(printed_a),
+                                                        PRINTED_EIGENVALUES),
+    }
+
+
+def _max_gap(eigenvalues: np.ndarray, printed: Sequence[complex]) -> float:
+    """Largest distance of a printed eigenvalue to the nearest of `eigenvalues`."""
+    return float(max(np.min(np.abs(eigenvalues - p)) for p in printed))
+
+
+def _worst(figs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The worst value of each check over all sets, and where it occurs."""
+    worst: dict[str, Any] = {}
+    for key, pick in (("shell_agreement", min), ("tube_inside", min),
+                      ("contour_inside", min), ("contour_gap", max)):
+        fig, row = pick(((f, r) for f in figs for r in f["sets"]), key=lambda fr: fr[1][key])
+        fixed = [r[key] for f in figs if f["parameter"] is None for r in f["sets"]]
+        worst[key] = {"value": row[key], "figure": fig["figure"], "t": row["t"],
+                      "params": row["params"],
+                      "worst_fixed_parameters": pick(fixed) if fixed else None}
+    return worst
+
+
+def _timing(results: list[dict[str, Any]], figures_s: float, sensitivity_s: float
+            ) -> dict[str, Any]:
+    """Koopman route against time-domain route, and the steps' wall times."""
+    parts = [g["timing"] for g in results] + [f["timing"] for g in results
+                                              for f in g["figures"]]
+    timing = {key: float(sum(p.get(key, 0.0) for p in parts))
+              for key in sorted({k for p in parts for k in p})}
+    for clock in ("s", "cpu_s"):
+        timing[f"koopman_route_{clock}"] = (timing[f"koopman_fit_{clock}"]
+                                           + timing[f"koopman_curves_{clock}"])
+        timing[f"time_domain_route_{clock}"] = timing[f"tube_{clock}"]
+    return {**timing, "figures_wall_s": figures_s, "sensitivity_wall_s": sensitivity_s}
+
+
+def _sensitivity_report(table3: dict[str, list[dict[str, Any]]],
+                        results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Table 3 rows, the time-domain cross-check and the computed conclusion."""
+    cross = {(g["direction"], p): d for g in results
+             for p, d in g["time_domain_hausdorff"].items()}
+    report: dict[str, Any] = {}
+    for direction, rows in table3.items():
+        for row in rows:
+            d = cross.get((direction, row["parameter"]))
+            row["time_domain_hausdorff"] = None if d is None else max(d)
+        d = {row["parameter"]: row["hausdorff"] for row in rows}
+        ranking = sorted(d, key=d.get, reverse=True)
+        largest = d[ranking[0]]
+        ratio = min(d["Ks1"], d["Kt"]) / max(d["C"], d["Ms"], d["Mus"])
+        report[direction] = {
+            "rows": rows, "ranking": ranking,
+            "dominant": [p for p in ranking if d[p] >= DOMINANT_FRACTION * largest],
+            "claim_ratio": ratio, "claim_holds": bool(ratio >= CLAIM_FACTOR)}
+    holds = all(report[d]["claim_holds"] for d in table3)
+    report["claim"] = ("Ks1 and Kt have a significantly larger impact on (x1, x2) than C, "
+                       f"Ms and Mus (taken as: min(Ks1, Kt) >= {CLAIM_FACTOR:g} x "
+                       "max(C, Ms, Mus) in Hausdorff distance, in both directions)")
+    report["claim_holds"] = holds
+    report["conclusion"] = " ".join(
+        f"{d.capitalize()}: " + " > ".join(
+            f"{p} ({r:.3g})" for p, r in ((p, _row(report[d]["rows"], p)["hausdorff"])
+                                          for p in report[d]["ranking"]))
+        + f"; dominant: {', '.join(report[d]['dominant'])}; min(Ks1, Kt) / max(C, Ms, Mus) "
+          f"= {report[d]['claim_ratio']:.2f}." for d in table3) + (
+        " The paper's conclusion holds." if holds else
+        " The paper's conclusion does not hold for these sets.")
+    return report
+
+
+def _row(rows: list[dict[str, Any]], parameter: str) -> dict[str, Any]:
+    return next(r for r in rows if r["parameter"] == parameter)
+
+
+def _markdown(report: dict[str, Any]) -> str:
+    """The human-readable report."""
+    s, ev, tm, sens = (report[k] for k in ("settings", "eigenvalues", "timing", "sensitivity"))
+
+    def pairs(values: list[list[float]], digits: int = 4) -> str:
+        return ", ".join(f"{re:.{digits}g} ± {im:.{digits}g}i" for re, im in values)
+
+    lines = [
+        "# koopreach paper reproduction report",
+        "",
+        "Kumar, Umathe & Kelkar, *A Koopman Reachability Approach for Uncertainty Analysis in "
+        "Ground Vehicle Systems*, Machines 2024, 12, 753, Section 6.",
+        "",
+        f"Initial/target set: ball of radius {s['radius']:g} about {tuple(s['center'])}. "
+        f"Tubes: {s['n']} trajectories (Figures 4-7), {s['n_parameter']} per parameter value "
+        f"(Figures 8-17), {s['n_times']} output times over [0, 0.5] s; shell test states: "
+        f"{s['n_shell']} per direction (Figures 4-7), {s['n_shell_parameter']} per parameter "
+        f"value; sensitivity samples: {s['n_sensitivity']} interior + {s['n_sensitivity']} "
+        f"boundary; worker processes: {s['jobs']}.",
+        "",
+        "## Eigenvalues of the linearization at the origin",
+        "",
+        "| source | eigenvalues |",
+        "|---|---|",
+        f"| printed in Section 6 | {pairs(ev['printed_in_paper'])} |",
+        f"| eq. (21) as printed (signs restored) | {pairs(ev['printed_A'])} |",
+        f"| Table 2 (Mus = 60 kg), used here | {pairs(ev['table2'])} |",
+        f"| Table 2 with Mus = {ev['Mus_implied_mean']:.1f} kg | "
+        f"{pairs(ev['table2_Mus_implied_by_printed_A'])} |",
+        "",
+        "The printed eigenvalues are not those of Table 2 (largest distance "
+        f"{ev['max_difference_table2_vs_printed']:.3g}) nor exactly those of the printed A "
+        f"(largest distance {ev['max_difference_printed_A_vs_printed']:.3g}).  The wheel row "
+        "of the printed A implies Mus = " + ", ".join(
+            f"{v:.2f} kg ({k})" for k, v in ev["Mus_implied_by_printed_A"].items())
+        + ", not Table 2's 60 kg.  See docs/quarter_car.md.",
+        "",
+        "## Agreement with the ground truth",
+        "",
+        "shell: fraction of the shell states' images classified as the truth (pre-image in "
+        "the ball); tube: fraction of tube states at t inside the Koopman set; curve: fraction "
+        "of tube states inside the drawn curve; gap: largest distance of the drawn curve to "
+        "the projected true states, relative to their extent.",
+        "",
+        "| figure | set | shell | tube | curve | gap | degree | segments |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for f in report["figures"]:
+        for r in f["sets"]:
+            what = ", ".join([f"t = {r['t']:g} s"] + [f"{k} = {v:g}" for k, v in
+                                                      r["params"].items()])
+            lines.append(f"| {f['figure']} ({f['direction']}, {'/'.join(f['plane'])}) | "
+                         f"{what} | {100 * r['shell_agreement']:.2f} % | "
+                         f"{100 * r['tube_inside']:.2f} % | {100 * r['contour_inside']:.2f} % "
+                         f"| {100 * r['contour_gap']:.1f} % | {r['degree']} | "
+                         f"{r['n_segments']} |")
+    w = report["agreement"]
+    lines += ["", "Worst: " + "; ".join(
+        f"{k} {100 * v['value']:.2f} % (figure {v['figure']}, t = {v['t']:g} s"
+        + "".join(f", {p} = {x:g}" for p, x in v["params"].items()) + ")"
+        for k, v in w.items()) + ".", ""]
+    steps = (("Koopman: eigenfunction fits", "koopman_fit"),
+             ("Koopman: projected curves of the sets", "koopman_curves"),
+             ("**Koopman route**", "koopman_route"),
+             ("**time-domain route**: the tubes (`simulate_tube` forward, "
+              "`koopreach.flow.flow` backward)", "time_domain_route"),
+             ("ground truth of the checks (shell flows)", "truth"),
+             ("drawing and saving the figures", "render"))
+    lines += ["## Time", "",
+              "Summed over the figures' work units; wall times exceed CPU times when the "
+              "machine is shared (other processes, or several workers on few cores).", "",
+              "| step | wall (s) | CPU (s) |", "|---|---:|---:|"]
+    lines += [f"| {label} | {tm[key + '_s']:.1f} | {tm[key + '_cpu_s']:.1f} |"
+              for label, key in steps]
+    lines += [
+        "",
+        "Koopman route / time-domain route: "
+        f"{tm['koopman_route_cpu_s'] / tm['time_domain_route_cpu_s']:.2f} (CPU).  The tubes "
+        "give sampled states only; the Koopman route gives each set's level "
+        "function and its projected boundary.",
+        "",
+        f"Wall time of the job: figures {tm['figures_wall_s']:.1f} s, sensitivity (its own "
+        f"fits included) {tm['sensitivity_wall_s']:.1f} s, total {tm['total_s']:.1f} s.",
+        "",
+        "## Sensitivity (Table 3)",
+        "",
+        "Hausdorff distance d_H between the projection on (x1, x2) at a range end and at the "
+        "base value, t = 0.5 s (`koopreach.sensitivity`, Koopman flow map); `time domain`: "
+        "the same distance between the tubes' states and shell images (interior-heavy "
+        "samples, so slightly smaller).  Units: m and m/s as one plane.",
+        "",
+    ]
+    for direction in _DIRECTIONS:
+        lines += [f"**{direction}**", "",
+                  "| parameter | lower | base | upper | d_H lower | d_H upper | d_H | "
+                  "d_H time domain |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in sens[direction]["rows"]:
+            td = r["time_domain_hausdorff"]
+            lines.append(f"| {r['parameter']} ({UNITS[r['parameter']]}) | {r['lower']:g} | "
+                         f"{r['base']:g} | {r['upper']:g} | {r['hausdorff_lower']:.4f} | "
+                         f"{r['hausdorff_upper']:.4f} | {r['hausdorff']:.4f} | "
+                         + ("-" if td is None else f"{td:.4f}") + " |")
+        lines.append("")
+    lines += [f"Paper's claim: {sens['claim']}.", "", f"Result: {sens['conclusion']}", ""]
+    lines += ["## Figures", ""] + [f"![Figure {f['figure']}]({f['file']})"
+                                   for f in report["figures"]] + [""]
+    return "\n".join(lines)
