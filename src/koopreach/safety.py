@@ -263,8 +263,9 @@ class BoundCheck:
     witness : ndarray, shape (n,)
         A state of the set attaining `support`.
     witness_params : dict
-        Parameter values of the member set containing the witness, for a
-        `UnionSet` (the set's own ``params`` for a `ReachableSet`, else empty).
+        Parameter values of the set containing the witness: the member's
+        for a `UnionSet`, the set's own ``params`` for a `ReachableSet`,
+        else empty.
     """
 
     bound: Bound
@@ -333,10 +334,9 @@ def check_bounds(S: Set, bounds: Sequence[Bound | tuple]) -> list[BoundCheck]:
     checks = []
     for b in _as_bounds(bounds, S.ndim):
         value, state, member = _support(S, np.array(b.c))
-        if member is not None:
-            params = dict(S.values[member])
-        else:
-            params = dict(getattr(S, "params", {}) or {})
+        owner = S if member is None else S.members[member]
+        params = {**(S.values[member] if member is not None else {}),
+                  **(getattr(owner, "params", None) or {})}
         checks.append(BoundCheck(b, value, b.upper - value, state, params))
     return checks
 
