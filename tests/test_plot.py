@@ -180,3 +180,11 @@ def test_invalid_arguments(linear, kwargs, error, match):
 def test_rejects_non_sets():
     with pytest.raises(TypeError, match="koopreach.Set"):
         kr.reachable_set_plot([np.zeros(4)])
+
+
+def test_reachable_set_plot_method(tmp_path):
+    R = kr.KoopmanReach(kr.quarter_car()).forward(kr.Ball([0.5, 0.5, 0, 0], 0.3), 0.3)
+    cplt = R.plot(dims=(0, 1))
+    assert isinstance(cplt, ct.ControlPlot)
+    cplt.figure.savefig(tmp_path / "set.png")
+    assert (tmp_path / "set.png").stat().st_size > 1000

@@ -180,6 +180,17 @@ class ReachableSet(Set):
         X0, _, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
         return np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
 
+    def plot(self, *args: Any, **kwargs: Any) -> ct.ControlPlot:
+        """Plot this set's projection; see `koopreach.reachable_set_plot`.
+
+        Returns
+        -------
+        control.ControlPlot
+        """
+        from .plot import reachable_set_plot  # plot imports sets: import at use
+
+        return reachable_set_plot(self, *args, **kwargs)
+
     def _check_trust(self, X: np.ndarray, g: np.ndarray, ok: np.ndarray) -> None:
         lo, hi = self.bounds()
         near = (g <= 0.25) & np.all((X >= lo) & (X <= hi), axis=1)
