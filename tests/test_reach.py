@@ -262,6 +262,8 @@ def test_bad_query_arguments():
         kr.KoopmanReach("not a system")
 
 
+# qpsolvers hands unconstrained QPs of some backends to SciPy and says so.
+@pytest.mark.filterwarnings("ignore:QP is unconstrained")
 @pytest.mark.parametrize("solver", qpsolvers.available_solvers)
 def test_every_installed_qp_backend_gives_the_same_fit(solver):
     S = kr.Ball([1.0, 0.5], 0.3)
