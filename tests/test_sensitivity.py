@@ -1,0 +1,101 @@
+"""Parameter sensitivity (paper Table 3): Hausdorff distances of projections, Koopman vs truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import koopreach as kr
+from koopreach.sensitivity import hausdorff
+
+S0 = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+
+
+@pytest.fixture(scope="module")
+def car():
+    return kr.quarter_car()
+
+
+def test_hausdorff_of_point_sets():
+    A = np.random.default_rng(0).uniform(size=(500, 2))
+    assert hausdorff(A, A) == 0.0
+    assert hausdorff(A, A + [0.3, 0.4]) == pytest.approx(0.5)
+    # Directed distances differ; the larger counts.
+    B = np.vstack([A, [[3.0, 0.5]]])
+    assert hausdorff(A, B) == hausdorff(B, A) == pytest.approx(
+        np.min(np.linalg.norm(A - [3.0, 0.5], axis=1)))
+
+
+@pytest.mark.parametrize("direction, ranges", [
+    ("forward", {"Ks1": (4000, 7000), "Mus": kr.Interval(20, 80)}),
+    ("backward", {"Ks1": (4000, 7000)})])
+def test_sensitivity_matches_time_domain(car, direction, ranges):
+    rows = kr.sensitivity(car, S0, 0.5, ranges, direction, n_samples=4000, progress=False)
+    truth = kr.sensitivity(car, S0, 0.5, ranges, direction, method="simulation",
+                           n_samples=4000, progress=False)
+    assert [r["parameter"] for r in rows] == list(ranges)
+    for r, t in zip(rows, truth, strict=True):
+        assert (r["lower"], r["base"], r["upper"]) == (t["lower"], t["base"], t["upper"])
+        for key in ("hausdorff_lower", "hausdorff_upper"):
+            assert r[key] == pytest.approx(t[key], rel=1e-3, abs=1e-5)
+        assert r["hausdorff"] == max(r["hausdorff_lower"], r["hausdorff_upper"])
+    assert rows[0]["base"] == 5700.0
+    if direction == "forward":
+        # Forward, the spring moves the chassis set far more than the wheel mass.
+        assert rows[0]["hausdorff"] > 10 * rows[1]["hausdorff"]
+
+
+def _counting(monkeypatch):
+    calls = []
+    original = kr.KoopmanReach._fit_tube
+
+    def counting(self, model, S, sign, horizon):
+        calls.append(sign)
+        return original(self, model, S, sign, horizon)
+
+    monkeypatch.setattr(kr.KoopmanReach, "_fit_tube", counting)
+    return calls
+
+
+def test_one_fit_per_distinct_value(car, monkeypatch):
+    calls = _counting(monkeypatch)
+    rows = kr.sensitivity(car, S0, 0.2, {"Ks1": (4000, 7000), "C": (290, 400)},
+                          plane=(2, 3), n_samples=500, progress=False)
+    assert len(calls) == 4  # the base, Ks1 at both ends, C at its upper end
+    assert rows[1]["hausdorff_lower"] == 0.0 and rows[1]["hausdorff_upper"] > 0.0
+    text = str(rows)
+    assert isinstance(rows, kr.SensitivityTable) and text.count("\n") == 3
+    assert text.startswith("| parameter |") and "| Ks1 | 4000 | 5700 | 7000 |" in text
+
+
+def test_base_values_follow_reach_options(car):
+    rows = kr.sensitivity(car, S0, 0.2, {"Ks1": (4000, 7000)}, n_samples=200,
+                          reach_options={"params": {"Ks1": 4000.0}}, progress=False)
+    assert rows[0]["base"] == 4000.0 and rows[0]["hausdorff_lower"] == 0.0
+
+
+def test_sensitivity_bad_inputs(car):
+    ok = {"Ks1": (4000, 7000)}
+    with pytest.raises(TypeError, match="unexpected keyword argument 'samples'"):
+        kr.sensitivity(car, S0, 0.5, ok, samples=10)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'degre'"):
+        kr.sensitivity(car, S0, 0.5, ok, reach_options={"degre": 3})
+    with pytest.raises(TypeError, match="non-empty dict"):
+        kr.sensitivity(car, S0, 0.5, {})
+    with pytest.raises(ValueError, match="'Kss' has no base value"):
+        kr.sensitivity(car, S0, 0.5, {"Kss": (1, 2)})
+    with pytest.raises(ValueError, match="empty or reversed"):
+        kr.sensitivity(car, S0, 0.5, {"Ks1": (7000, 4000)})
+    for plane in [(0, 0), (0, 4), (1,), (0.0, 1.0)]:
+        with pytest.raises(ValueError, match="plane"):
+            kr.sensitivity(car, S0, 0.5, ok, plane=plane)
+    with pytest.raises(ValueError, match="method"):
+        kr.sensitivity(car, S0, 0.5, ok, method="exact")
+    with pytest.raises(ValueError, match="positive time"):
+        kr.sensitivity(car, S0, 0.0, ok)
+    with pytest.raises(ValueError, match="positive time"):
+        kr.sensitivity(car, S0, [0.5], ok)
+    with pytest.raises(ValueError, match="n_samples"):
+        kr.sensitivity(car, S0, 0.5, ok, n_samples=5)
+    with pytest.raises(ValueError, match="direction"):
+        kr.sensitivity(car, S0, 0.5, ok, "sideways")
