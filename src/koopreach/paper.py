@@ -90,7 +90,7 @@ DOMINANT_FRACTION = 0.5
 #: Half-width of the shell of test states, relative to the radius.
 SHELL_WIDTH = 0.05
 #: Grid nodes per axis of the sets' curves (`koopreach.ProjectedSet.contour`).
-CONTOUR_RESOLUTION = 80
+CONTOUR_RESOLUTION = 60
 _DIRECTIONS = ("forward", "backward")
 
 

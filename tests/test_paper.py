@@ -1,0 +1,132 @@
+"""The paper-reproduction job (`koopreach.paper`) and the ``koopreach`` command."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from koopreach.cli import main
+from koopreach.paper import FIGURES, RANGES, Settings, run
+
+# Small samples: the job's logic, not its statistics.
+SMALL = Settings(n=300, n_parameter=100, n_shell=1000, n_shell_parameter=500,
+                 n_sensitivity=400, n_times=101)
+FIGS = (4, 7, 9)
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("paper")
+    # Two workers: the work units and their results cross process boundaries.
+    report = run(out, SMALL, figures=FIGS, jobs=2, progress=False)
+    return out, report
+
+
+def test_files(job):
+    out, report = job
+    expected = {f.filename for f in FIGURES if f.number in FIGS}
+    assert {p.name for p in out.glob("*.png")} == expected
+    for name in expected:
+        assert (out / name).stat().st_size > 20_000  # not blank
+    assert json.loads((out / "report.json").read_text()) == report
+    md = (out / "report.md").read_text()
+    for name in expected:
+        assert f"]({name})" in md
+    assert "does not hold" in md or "holds" in md
+
+
+def test_report_keys(job):
+    _, report = job
+    assert set(report) == {"settings", "eigenvalues", "figures", "agreement", "timing",
+                           "sensitivity"}
+    assert [f["figure"] for f in report["figures"]] == list(FIGS)
+    assert report["settings"]["n"] == SMALL.n and report["settings"]["jobs"] == 2
+    for key in ("koopman_route_s", "koopman_route_cpu_s", "time_domain_route_s",
+                "time_domain_route_cpu_s", "truth_s", "render_s", "total_s"):
+        assert report["timing"][key] > 0
+
+
+def test_eigenvalues(job):
+    ev = job[1]["eigenvalues"]
+    assert np.ravel(ev["table2"]) == pytest.approx([-2.441, 48.34, -0.2863, 3.414], abs=5e-3)
+    assert ev["printed_in_paper"] == [[-2.935, 53.007], [-0.287, 3.355]]
+    assert np.ravel(ev["printed_A"]) == pytest.approx([-2.936, 53.04, -0.2863, 3.414],
+                                                      abs=5e-3)
+    assert ev["Mus_implied_mean"] == pytest.approx(49.8, abs=0.05)
+    assert ev["max_difference_table2_vs_printed"] > 4.0  # not Table 2's eigenvalues
+
+
+def test_fixed_parameter_sets_agree_with_truth(job):
+    figures = job[1]["figures"]
+    fixed = [r for f in figures if f["parameter"] is None for r in f["sets"]]
+    assert [r["t"] for r in fixed] == [0.1, 0.3, 0.5] * 2
+    for r in fixed:
+        assert r["shell_agreement"] >= 0.99
+        assert r["tube_inside"] >= 0.99
+        assert r["contour_inside"] >= 0.99
+        assert 0 < r["contour_gap"] < 0.2
+    varied = next(f for f in figures if f["figure"] == 9)
+    assert [r["params"] for r in varied["sets"]] == [{"Ks1": 4000.0}, {"Ks1": 5700.0},
+                                                     {"Ks1": 7000.0}]
+    assert all(r["shell_agreement"] >= 0.98 for r in varied["sets"])
+    assert job[1]["agreement"]["shell_agreement"]["worst_fixed_parameters"] >= 0.99
+
+
+def test_sensitivity(job):
+    sens = job[1]["sensitivity"]
+    for direction in ("forward", "backward"):
+        rows = sens[direction]["rows"]
+        assert [r["parameter"] for r in rows] == list(RANGES)
+        assert all(math.isfinite(r["hausdorff"]) and r["hausdorff"] > 0 for r in rows)
+        assert sorted(sens[direction]["ranking"]) == sorted(RANGES)
+        assert sens[direction]["dominant"][0] == sens[direction]["ranking"][0]
+        assert isinstance(sens[direction]["claim_holds"], bool)
+        # Only the figures made (9: backward Ks1) give a time-domain cross-check.
+        cross = {r["parameter"]: r["time_domain_hausdorff"] for r in rows}
+        if direction == "backward":
+            assert cross["Ks1"] == pytest.approx(rows[0]["hausdorff"], rel=0.5)
+        assert all(v is None for p, v in cross.items() if (direction, p) != ("backward",
+                                                                              "Ks1"))
+    assert sens["claim_holds"] == (sens["forward"]["claim_holds"]
+                                   and sens["backward"]["claim_holds"])
+    assert sens["conclusion"]
+
+
+def _command() -> list[str]:
+    script = Path(sys.executable).with_name("koopreach")
+    found = str(script) if script.exists() else shutil.which("koopreach")
+    assert found, "the koopreach console script is not installed"
+    return [found]
+
+
+def test_console_script_help():
+    done = subprocess.run([*_command(), "paper", "--help"], capture_output=True, text=True,
+                          timeout=60, check=True)
+    for option in ("--out", "--n", "--quick", "--figures", "--jobs"):
+        assert option in done.stdout
+
+
+@pytest.mark.parametrize("argv", [["paper"], ["paper", "--out", "x", "--bogus"],
+                                  ["paper", "--out", "x", "--figures", "3"],
+                                  ["paper", "--out", "x", "--n", "5"], ["nonsense"]])
+def test_bad_arguments_are_argparse_errors(argv, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    assert "usage: koopreach" in capsys.readouterr().err
+
+
+def test_run_validates(tmp_path):
+    with pytest.raises(ValueError, match="figures"):
+        run(tmp_path, SMALL, figures=[18])
+    with pytest.raises(ValueError, match="jobs"):
+        run(tmp_path, SMALL, jobs=0)
+    with pytest.raises(ValueError, match="n must be"):
+        Settings.for_run(5)
