@@ -107,7 +107,7 @@ def test_worker_warnings_are_reissued(pool):
     with pytest.warns(UserWarning) as record:
         results = run_tasks(warnings.warn, tasks, executor=pool, progress=False)
     assert results == [None, None]
-    assert [(w.category, str(w.message)) for w in record] == tasks
+    assert [(str(w.message), w.category) for w in record] == tasks
 
 
 def test_worker_errors_propagate(pool):
