@@ -39,11 +39,15 @@ What is claimed
 
 Cost: each member is one Koopman fit.  Sets that sweep through the state
 space by more than their own thickness need many: the quarter car's forward
-set at t = 0.5 s over Ks1 in [4000, 7000] N/m moves by about its own width
-in x1, and its union needs about 30 members for 99 % agreement with a dense
-time-domain truth near its boundary (``tol = 0.02``).  A thread-parallel
-BLAS oversubscribes the cores when several fits run at once; set
-``OMP_NUM_THREADS=1`` for process pools.
+set at t = 0.5 s from the ball of radius 0.3 about (0.5, 0.5, 0, 0) moves by
+about its own width in x1 as Ks1 runs over [4000, 7000] N/m, and the union
+of 33 evenly spaced members agrees with a dense time-domain truth on 99.4 %
+of the states within ±5 % of the set's size of its boundary (17 members:
+98.3 %).  The support criterion needs only enough members to resolve how
+the supports vary with the parameters (3 for this Ks1 range, about 20 for
+Kt in [70000, 200000] N/m, whose wheel-hop phase at 0.5 s wraps around).  A
+thread-parallel BLAS oversubscribes the cores when several fits run at
+once; set ``OMP_NUM_THREADS=1`` for process pools.
 """
 
 from __future__ import annotations
@@ -69,7 +73,7 @@ __all__ = ["UnionSet", "reach_union", "union_query"]
 #: relative to the base set's size (half the smallest side of its bounds).
 TOL = 0.01
 #: Default largest number of parameter values (members) in one union.
-MAX_MEMBERS = 64
+MAX_MEMBERS = 128
 #: Default number of boundary states per member measuring the movement.
 N_BOUNDARY = 600
 
@@ -77,7 +81,7 @@ Cell = tuple[tuple[float, ...], tuple[float, ...]]
 FloatArray = NDArray[np.float64]
 
 
-def boundary_points(S: Set, n: int, seed: SeedLike = 0) -> NDArray[np.float64]:
+def boundary_points(S: Set, n: int, seed: SeedLike = 0) -> FloatArray:
     """States on the boundary of a set; exact and cheap for reachable sets.
 
     For a `koopreach.ReachableSet` the base set's boundary samples are pushed
@@ -123,8 +127,9 @@ class UnionSet(Set):
         The parameters the union is over, e.g. ``{"Ks1": Interval(4000, 7000)}``.
     diagnostics : dict, optional
         How the union was built: ``n_members``, ``rounds``, ``converged``,
-        ``excess`` (the last round's largest relative boundary movement),
-        ``tol``.
+        ``criterion`` ('boundary' or 'support'), ``history`` (each round's
+        largest boundary movement relative to the base set's size),
+        ``excess`` (the last of them) and ``tol``.
 
     Attributes
     ----------
@@ -168,15 +173,15 @@ class UnionSet(Set):
     def __repr__(self) -> str:
         return f"UnionSet({len(self.members)} members, params={self.params!r})"
 
-    def _levels(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _levels(self, X: FloatArray) -> FloatArray:
         """Member levels at the rows of X, shape (n_members, N)."""
         return np.stack([m.level(X) for m in self.members])
 
-    def level(self, X: ArrayLike) -> NDArray[np.float64]:
+    def level(self, X: ArrayLike) -> FloatArray:
         """Evaluate ``min_i g_i``, the smallest member level; see `Set.level`."""
         return self._levels(self._check_points(X)).min(axis=0)
 
-    def gradient(self, X: ArrayLike) -> NDArray[np.float64]:
+    def gradient(self, X: ArrayLike) -> FloatArray:
         """Evaluate the gradient of the smallest member level (of the first one on ties).
 
         ``min_i g_i`` is not differentiable where two members' levels are
@@ -192,12 +197,12 @@ class UnionSet(Set):
                 G[rows] = member.gradient(X[rows])
         return G
 
-    def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Return the smallest box holding all the members' boxes; see `Set.bounds`."""
         boxes = [m.bounds() for m in self.members]
         return (np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
 
-    def sample_boundary(self, n: int, seed: SeedLike = 0) -> NDArray[np.float64]:
+    def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states on the union's boundary.
 
         Boundary states of each member (`boundary_points`, exact for
@@ -467,7 +472,7 @@ def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
         (`koopreach.check_bounds`), and usually far fewer parameter values.
         The supports are kept, so `koopreach.support` on the result is free.
     max_members : int
-        Largest number of parameter values (default 64).
+        Largest number of parameter values (default 128).
     n_boundary : int
         Boundary states per member measuring the movement (default 600).
     executor : concurrent.futures.Executor, optional
