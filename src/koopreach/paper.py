@@ -36,6 +36,8 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import math
+import multiprocessing
+import os
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -92,6 +94,7 @@ SHELL_WIDTH = 0.05
 #: Grid nodes per axis of the sets' curves (`koopreach.ProjectedSet.contour`).
 CONTOUR_RESOLUTION = 60
 _DIRECTIONS = ("forward", "backward")
+_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -228,8 +231,7 @@ def run(out: str | Path, settings: Settings | None = None,
     # Heaviest first, so that the workers finish together.
     tasks = sorted(((tuple(specs), settings, str(out)) for specs in groups.values()),
                    key=lambda task: task[0][0].parameter is None)
-    executor = (concurrent.futures.ProcessPoolExecutor(jobs) if jobs > 1 else None)
-    try:
+    with _workers(jobs) as executor:
         t0 = time.perf_counter()
         results = run_tasks(_figure_group, tasks, executor, progress, desc="figures")
         figures_s = time.perf_counter() - t0
@@ -239,9 +241,6 @@ def run(out: str | Path, settings: Settings | None = None,
             n_samples=settings.n_sensitivity, executor=executor, progress=progress)]
             for d in _DIRECTIONS}
         sensitivity_s = time.perf_counter() - t0
-    finally:
-        if executor is not None:
-            executor.shutdown()
 
     figs = sorted((f for group in results for f in group["figures"]),
                   key=lambda f: f["figure"])
@@ -258,6 +257,33 @@ def run(out: str | Path, settings: Settings | None = None,
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(_markdown(report))
     return report
+
+
+@contextmanager
+def _workers(jobs: int) -> Iterator[concurrent.futures.Executor | None]:
+    """A pool of `jobs` fresh worker processes (None for one job), one BLAS thread each.
+
+    The work is many small vector operations: BLAS threads of several
+    processes only compete for the cores (twice the CPU time measured with
+    two workers on two cores).  A thread count already set in the
+    environment is kept.
+    """
+    if jobs == 1:
+        yield None
+        return
+    saved = {name: os.environ.get(name) for name in _THREAD_VARIABLES}
+    for name in _THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")  # inherited by the spawned workers
+    try:
+        with concurrent.futures.ProcessPoolExecutor(
+                jobs, mp_context=multiprocessing.get_context("spawn")) as executor:
+            yield executor
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 # -- one group of figures (a work unit) ----------------------------------------------------
