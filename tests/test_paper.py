@@ -88,6 +88,7 @@ def test_sensitivity(job):
         assert sorted(sens[direction]["ranking"]) == sorted(RANGES)
         assert sens[direction]["dominant"][0] == sens[direction]["ranking"][0]
         assert isinstance(sens[direction]["claim_holds"], bool)
+        assert sens[direction]["time_domain_ranking"] is None  # not all figures made
         # Only the figures made (9: backward Ks1) give a time-domain cross-check.
         cross = {r["parameter"]: r["time_domain_hausdorff"] for r in rows}
         if direction == "backward":

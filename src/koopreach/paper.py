@@ -6,7 +6,8 @@
   sets at t = 0.1, 0.3, 0.5 s on the (x1, x2) and (x3, x4) planes, over a
   time-domain tube) and Figures 8-17 (each Table 3 parameter at its two range
   ends and its base value; forward and backward sets at t = 0.5 s on
-  (x1, x2), over one tube per parameter value);
+  (x1, x2), over one tube per parameter value, of ``Settings.n_parameter``
+  trajectories);
 * ``report.json`` and ``report.md`` — the linearization's eigenvalues against
   the paper's printed ones, the agreement of every set with the ground truth
   measured in the same run, the time of the Koopman route and of the
@@ -28,7 +29,11 @@ order of the spacing of the true states (a few per cent), larger where the
 curve overshoots.
 
 The backward tube is made of trajectories from the target set integrated
-backward in time.  Run from the command line as ``koopreach paper --out DIR``.
+backward in time.  The time-domain tubes also give a cross-check of Table 3:
+the Hausdorff distance between the tube states and shell images at a range
+end and at the base value (all images of the same samples).
+
+Run from the command line as ``koopreach paper --out DIR``.
 """
 
 from __future__ import annotations
@@ -93,6 +98,21 @@ DOMINANT_FRACTION = 0.5
 SHELL_WIDTH = 0.05
 #: Grid nodes per axis of the sets' curves (`koopreach.ProjectedSet.contour`).
 CONTOUR_RESOLUTION = 60
+#: What the reproduction takes where the paper is ambiguous or inconsistent.
+NOTES: tuple[str, ...] = (
+    "Section 6.2 compares Mus = 60 kg with 20 kg and 100 kg, Table 3 gives the range "
+    "20-80 kg: the Table 3 range is used.",
+    "The ball's centre is given as (0.5, 0.5); its wheel coordinates are taken as 0, "
+    "(0.5, 0.5, 0, 0).",
+    "Eq. (4) swaps Ks1 and Ks2 against eq. (2) and Table 2; koopreach follows eq. (2) and "
+    "Table 2 (docs/quarter_car.md).",
+    "The paper fits on the box [-1, 1]^4 with a polynomial basis of order 3 and expands the "
+    "set in eigenfunction products of order 4 (Koopman modes); koopreach fits on the query's "
+    "tube (degree 5-7) and composes the set's level function with the fitted flow map "
+    "(docs/method.md).",
+    "On (x3, x4) the sets are thin (the tyre spring is stiff): the tube states at each time "
+    "are hidden under the curves; the table gives their fraction inside.",
+)
 _DIRECTIONS = ("forward", "backward")
 _THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -199,7 +219,8 @@ def run(out: str | Path, settings: Settings | None = None,
         Paper figure numbers to make (default all, 4-17).  The eigenvalues and
         the Table 3 sensitivity are always computed.
     jobs : int
-        Worker processes (default 1: everything in this process).
+        Worker processes (default 1: everything in this process).  Workers are
+        spawned with one BLAS thread each.
     progress : bool
         Show tqdm progress bars (default True).
 
@@ -252,6 +273,7 @@ def run(out: str | Path, settings: Settings | None = None,
         "agreement": _worst(figs),
         "timing": _timing(results, figures_s, sensitivity_s),
         "sensitivity": _sensitivity_report(table3, results),
+        "notes": list(NOTES),
     }
     report["timing"]["total_s"] = time.perf_counter() - start
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -520,40 +542,41 @@ def _timing(results: list[dict[str, Any]], figures_s: float, sensitivity_s: floa
 
 def _sensitivity_report(table3: dict[str, list[dict[str, Any]]],
                         results: list[dict[str, Any]]) -> dict[str, Any]:
-    """Table 3 rows, the time-domain cross-check and the computed conclusion."""
+    """Table 3 rows, the time-domain cross-check and the conclusion computed from them."""
     cross = {(g["direction"], p): d for g in results
              for p, d in g["time_domain_hausdorff"].items()}
     report: dict[str, Any] = {}
+    sentences = []
     for direction, rows in table3.items():
         for row in rows:
             d = cross.get((direction, row["parameter"]))
             row["time_domain_hausdorff"] = None if d is None else max(d)
         d = {row["parameter"]: row["hausdorff"] for row in rows}
+        td = {row["parameter"]: row["time_domain_hausdorff"] for row in rows}
         ranking = sorted(d, key=d.get, reverse=True)
-        largest = d[ranking[0]]
+        td_ranking = (sorted(td, key=td.get, reverse=True)
+                      if None not in td.values() else None)
         ratio = min(d["Ks1"], d["Kt"]) / max(d["C"], d["Ms"], d["Mus"])
-        report[direction] = {
-            "rows": rows, "ranking": ranking,
-            "dominant": [p for p in ranking if d[p] >= DOMINANT_FRACTION * largest],
-            "claim_ratio": ratio, "claim_holds": bool(ratio >= CLAIM_FACTOR)}
+        dominant = [p for p in ranking if d[p] >= DOMINANT_FRACTION * d[ranking[0]]]
+        report[direction] = {"rows": rows, "ranking": ranking,
+                             "time_domain_ranking": td_ranking, "dominant": dominant,
+                             "claim_ratio": ratio, "claim_holds": bool(ratio >= CLAIM_FACTOR)}
+        text = (f"{direction.capitalize()}: " + " > ".join(f"{p} ({d[p]:.3g})" for p in ranking)
+                + f"; dominant: {', '.join(dominant)}; min(Ks1, Kt) / max(C, Ms, Mus) = "
+                f"{ratio:.2f}")
+        if td_ranking is not None:
+            text += "; the time-domain tubes rank the parameters " + (
+                "the same way" if td_ranking == ranking else " > ".join(td_ranking))
+        sentences.append(text + ".")
     holds = all(report[d]["claim_holds"] for d in table3)
+    sentences.append("The paper's conclusion holds." if holds else
+                     "The paper's conclusion does not hold for these sets.")
     report["claim"] = ("Ks1 and Kt have a significantly larger impact on (x1, x2) than C, "
                        f"Ms and Mus (taken as: min(Ks1, Kt) >= {CLAIM_FACTOR:g} x "
                        "max(C, Ms, Mus) in Hausdorff distance, in both directions)")
     report["claim_holds"] = holds
-    report["conclusion"] = " ".join(
-        f"{d.capitalize()}: " + " > ".join(
-            f"{p} ({r:.3g})" for p, r in ((p, _row(report[d]["rows"], p)["hausdorff"])
-                                          for p in report[d]["ranking"]))
-        + f"; dominant: {', '.join(report[d]['dominant'])}; min(Ks1, Kt) / max(C, Ms, Mus) "
-          f"= {report[d]['claim_ratio']:.2f}." for d in table3) + (
-        " The paper's conclusion holds." if holds else
-        " The paper's conclusion does not hold for these sets.")
+    report["conclusion"] = " ".join(sentences)
     return report
-
-
-def _row(rows: list[dict[str, Any]], parameter: str) -> dict[str, Any]:
-    return next(r for r in rows if r["parameter"] == parameter)
 
 
 def _markdown(report: dict[str, Any]) -> str:
@@ -633,9 +656,11 @@ def _markdown(report: dict[str, Any]) -> str:
     lines += [
         "",
         "Koopman route / time-domain route: "
-        f"{tm['koopman_route_cpu_s'] / tm['time_domain_route_cpu_s']:.2f} (CPU).  The tubes "
-        "give sampled states only; the Koopman route gives each set's level "
-        "function and its projected boundary.",
+        f"{tm['koopman_route_cpu_s'] / tm['time_domain_route_cpu_s']:.2f} (CPU).  The paper "
+        "reports the Koopman route taking about half the time of its time-domain simulation; "
+        "here the tubes are batched (all trajectories integrated as one state), and they give "
+        "sampled states only, where the Koopman route gives each set's level function and "
+        "its projected boundary.",
         "",
         f"Wall time of the job: figures {tm['figures_wall_s']:.1f} s, sensitivity (its own "
         f"fits included) {tm['sensitivity_wall_s']:.1f} s, total {tm['total_s']:.1f} s.",
@@ -660,6 +685,7 @@ def _markdown(report: dict[str, Any]) -> str:
                          + ("-" if td is None else f"{td:.4f}") + " |")
         lines.append("")
     lines += [f"Paper's claim: {sens['claim']}.", "", f"Result: {sens['conclusion']}", ""]
+    lines += ["## Notes", ""] + [f"* {note}" for note in report["notes"]] + [""]
     lines += ["## Figures", ""] + [f"![Figure {f['figure']}]({f['file']})"
                                    for f in report["figures"]] + [""]
     return "\n".join(lines)
