@@ -10,10 +10,16 @@ interval, a `koopreach.UnionSet`.
 `koopreach.design_sweep`) runs: serially, or on any
 `concurrent.futures.Executor` (a process pool, a Dask cluster's
 ``client.get_executor()``), with the same results in the same order either
-way.  Work crosses process boundaries by pickling, so the systems and sets
-must pickle: `koopreach.quarter_car` and the sets of `koopreach.sets` do; a
-`control.nlsys` pickles when its update function is a module-level
-function, not a lambda or a closure.
+way — the same up to floating-point rounding: a BLAS with another number of
+threads, or data at other memory alignments, sums in another order (relative
+differences of about 1e-9 were seen between a multithreaded parent and
+single-threaded Dask workers).  Work crosses process boundaries by
+pickling, so the systems and sets must pickle: `koopreach.quarter_car` and
+the sets of `koopreach.sets` do; a `control.nlsys` pickles when its update
+function is a module-level function, not a lambda or a closure.  Give each
+worker process one BLAS thread (``OMP_NUM_THREADS=1`` in its environment,
+as Dask does): several fits running at once with multithreaded BLAS
+oversubscribe the cores and run several times slower.
 """
 
 from __future__ import annotations

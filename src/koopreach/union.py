@@ -478,8 +478,9 @@ def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
     executor : concurrent.futures.Executor, optional
         Runs the fits of each refinement round in parallel (see
         `koopreach.params.run_tasks`); None (default) runs them serially.
-        The results are the same either way, unless `reach` already caches a
-        fit of `S0` over a longer horizon, which a serial run reuses.
+        The results are the same either way (up to rounding, see
+        `koopreach.params`), unless `reach` already caches a fit of `S0`
+        over a longer horizon, which a serial run reuses.
     progress : bool
         Show a progress bar per refinement round (default True).
 
