@@ -45,7 +45,7 @@ def test_files(job):
 def test_report_keys(job):
     _, report = job
     assert set(report) == {"settings", "eigenvalues", "figures", "agreement", "timing",
-                           "sensitivity"}
+                           "sensitivity", "notes"}
     assert [f["figure"] for f in report["figures"]] == list(FIGS)
     assert report["settings"]["n"] == SMALL.n and report["settings"]["jobs"] == 2
     for key in ("koopman_route_s", "koopman_route_cpu_s", "time_domain_route_s",

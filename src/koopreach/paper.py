@@ -52,9 +52,11 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.path import Path as PolygonPath
+from PIL import Image
 from scipy.spatial import cKDTree
 
 from .dynamics import vector_field
@@ -94,6 +96,8 @@ PRINTED_A: tuple[tuple[float, ...], ...] = (
 CLAIM_FACTOR = 2.0
 #: Parameters within this fraction of the largest sensitivity dominate.
 DOMINANT_FRACTION = 0.5
+#: Palette size of the PNGs.
+PNG_COLORS = 128
 #: Half-width of the shell of test states, relative to the radius.
 SHELL_WIDTH = 0.05
 #: Grid nodes per axis of the sets' curves (`koopreach.ProjectedSet.contour`).
@@ -423,7 +427,7 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
     times = ", ".join(f"{t:g}" for t in sorted({S.t for S in sets}))
     title = (f"Figure {spec.number}: {spec.direction} reachable sets at t = {times} s "
              f"(x{dims[0] + 1}, x{dims[1] + 1})\ngray: time-domain tube, {what}")
-    fig = Figure(figsize=(9.5, 5.6), layout="constrained")
+    fig = Figure(figsize=(9.5, 5.6), dpi=100, layout="constrained")
     ax = fig.add_subplot()
     timing: dict[str, float] = {}
     with _timed(timing, "koopman_curves"):
@@ -451,7 +455,7 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
     cplt.legend.remove()
     ax.legend(handles, texts, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     with _timed(timing, "render"):
-        fig.savefig(out / spec.filename, dpi=100)
+        _save_png(fig, out / spec.filename)
     checks = [ch for c in cases for ch in c.checks]
     rows = [{**check, "params": value, **_curve_checks(line, end[:, dims], truth[:, dims])}
             for check, value, line, end, truth in zip(checks, values, cplt.lines[0], ends,
@@ -460,6 +464,20 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
             "plane": [f"x{d + 1}" for d in dims], "parameter": spec.parameter,
             "trajectories_per_tube": n, "sets": rows,
             "timing": timing}
+
+
+def _save_png(fig: Figure, path: Path) -> None:
+    """Render `fig` with Agg and save it as a PNG of `PNG_COLORS` palette colours.
+
+    The tube's thousands of translucent lines make a full-colour PNG four to
+    five times larger, with no visible difference; the octree palette keeps
+    the pure colours of the curves (e.g. the blue target set).
+    """
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    rgb = np.asarray(canvas.buffer_rgba())[..., :3]
+    image = Image.fromarray(rgb).quantize(colors=PNG_COLORS, method=Image.Quantize.FASTOCTREE)
+    image.save(path, optimize=True)
 
 
 def _curve_checks(line: Line2D, points: np.ndarray, truth: np.ndarray) -> dict[str, float]:
