@@ -639,7 +639,9 @@ def _markdown(report: dict[str, Any]) -> str:
         "shell: fraction of the shell states' images classified as the truth (pre-image in "
         "the ball); tube: fraction of tube states at t inside the Koopman set; curve: fraction "
         "of tube states inside the drawn curve; gap: largest distance of the drawn curve to "
-        "the projected true states, relative to their extent.",
+        "the projected true states, relative to their extent (an upper bound of any "
+        "overshoot, of the order of the states' spacing: a few per cent, more where a thin "
+        "part of the set holds few of them).",
         "",
         "| figure | set | shell | tube | curve | gap | degree | segments |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
@@ -687,8 +689,8 @@ def _markdown(report: dict[str, Any]) -> str:
         "",
         "Hausdorff distance d_H between the projection on (x1, x2) at a range end and at the "
         "base value, t = 0.5 s (`koopreach.sensitivity`, Koopman flow map); `time domain`: "
-        "the same distance between the tubes' states and shell images (interior-heavy "
-        "samples, so slightly smaller).  Units: m and m/s as one plane.",
+        "the same distance between the tubes' states and shell images (fewer samples, a "
+        "coarser estimate).  Units: m and m/s as one plane.",
         "",
     ]
     for direction in _DIRECTIONS:
