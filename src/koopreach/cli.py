@@ -38,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="trajectories per tube of Figures 4-7 (default 10000, 1000 with "
                             "--quick); Figures 8-17 use n/5 per parameter value")
     paper.add_argument("--quick", action="store_true",
-                       help="small samples everywhere: a smoke run of a few seconds")
+                       help="small samples everywhere (a smoke run; the fits and curves remain)")
     paper.add_argument("--figures", type=int, nargs="+", metavar="N", choices=range(4, 18),
                        help="only these paper figure numbers (4-17; default all)")
     paper.add_argument("--jobs", type=_count(1), default=min(2, os.cpu_count() or 1),
