@@ -105,6 +105,7 @@ def _image_support(R: ReachableSet, c: FloatArray) -> tuple[float, FloatArray]:
     n = base.ndim
 
     def objective(x0: FloatArray) -> tuple[float, FloatArray]:
+        """``-cᵀ s(x0)`` and its central-difference gradient, in one pushforward."""
         P = np.vstack([x0, x0 + step * np.eye(n), x0 - step * np.eye(n)])
         Y = R.pushforward(P)[0] @ c
         return -Y[0], -(Y[1:n + 1] - Y[n + 1:]) / (2 * step)

@@ -99,6 +99,7 @@ class SensitivityTable(list):
     """
 
     def __str__(self) -> str:
+        """The rows as a Markdown table, distances to four decimals."""
         lines = ["| parameter | lower | base | upper | d_H lower | d_H upper | d_H |",
                  "|---|---:|---:|---:|---:|---:|---:|"]
         for r in self:

@@ -109,6 +109,12 @@ def boundary_points(S: Set, n: int, seed: SeedLike = 0) -> FloatArray:
     return S.sample_boundary(n, seed=seed)
 
 
+def _common(members: tuple[Set, ...], name: str) -> Any:
+    """The attribute `name` shared by all members, or None."""
+    first = getattr(members[0], name, None)
+    return first if all(getattr(m, name, None) == first for m in members[1:]) else None
+
+
 class UnionSet(Set):
     """The union of finitely many sets, ``{x : min_i g_i(x) <= 0}``.
 
@@ -165,10 +171,8 @@ class UnionSet(Set):
         self.ndim = members[0].ndim
         #: Supports (value, state) of each member by direction, kept by `reach_union`.
         self._supports: dict[tuple[float, ...], list[tuple[float, FloatArray]]] = {}
-        common = {name: {getattr(m, name, None) for m in members}
-                  for name in ("t", "direction", "base_set")}
         self.t, self.direction, self.base_set = (
-            next(iter(v)) if len(v) == 1 else None for v in common.values())
+            _common(members, name) for name in ("t", "direction", "base_set"))
 
     def __repr__(self) -> str:
         return f"UnionSet({len(self.members)} members, params={self.params!r})"
@@ -333,16 +337,19 @@ def _support_scores(cells: list[Cell], supports: dict[tuple[float, ...], list],
 
 
 def _corners(cell: Cell) -> list[tuple[float, ...]]:
+    """The 2^k corners of a cell ``(lo, hi)`` of the unit parameter box."""
     lo, hi = cell
     return list(itertools.product(*zip(lo, hi, strict=True)))
 
 
 def _centre(cell: Cell) -> tuple[float, ...]:
+    """The centre of a cell."""
     lo, hi = cell
     return tuple((a + b) / 2 for a, b in zip(lo, hi, strict=True))
 
 
 def _halves(cell: Cell) -> list[Cell]:
+    """The 2^k cells of a cell halved along every axis."""
     lo, hi = cell
     mid = _centre(cell)
     pieces = [((a, m), (m, b)) for a, m, b in zip(lo, mid, hi, strict=True)]
@@ -351,6 +358,7 @@ def _halves(cell: Cell) -> list[Cell]:
 
 
 def _in_cell(u: tuple[float, ...], cell: Cell) -> bool:
+    """Whether the point u lies in the closed cell."""
     lo, hi = cell
     return all(a <= x <= b for x, a, b in zip(u, lo, hi, strict=True))
 
@@ -375,9 +383,11 @@ def _build(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int, params: Mappi
     members: dict[tuple[float, ...], tuple[list[ReachableSet], list]] = {}
 
     def value(u: tuple[float, ...]) -> dict[str, float]:
+        """The parameter values at the point u of the unit box."""
         return {**fixed, **{n: intervals[n].at(x) for n, x in zip(names, u, strict=True)}}
 
     def evaluate(points: list[tuple[float, ...]]) -> None:
+        """Fit the members at `points` (one work unit each) and store them."""
         tasks = [(owner, S, ts, sign, value(u), boundary0, directions) for u in points]
         results = run_tasks(_member, tasks, executor, progress,
                             desc=f"union over {', '.join(names)}")
@@ -430,6 +440,7 @@ def _build(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int, params: Mappi
 
 
 def _check_count_at_least(name: str, value: Any, least: int) -> None:
+    """Raise ValueError unless `value` is an integer ``>= least``."""
     if isinstance(value, bool) or not isinstance(value, int) or value < least:
         raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
 
