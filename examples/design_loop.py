@@ -13,7 +13,10 @@ computes the forward reachable set at t = 0.5 s over the union of Kt values
 ``0.2 - max ±(x1 - x3)``; the smallest Ks1 with both margins non-negative
 is the design.  A soft spring has not brought the chassis back yet (upper
 bound violated), a very stiff one overshoots (lower bound violated).  The
-margins versus Ks1 are plotted.
+margins versus Ks1 are plotted.  They are those of the union over the
+sampled Kt values, refined until a new value would raise a support by less
+than ``tol`` times the ball's radius: the worst Kt lies inside the interval
+(the wheel-hop phase at 0.5 s varies with Kt), which the refinement finds.
 
 Run: ``python examples/design_loop.py --out figures/`` (``--quick`` for a
 coarse grid, ``--workers 2`` for a process pool).
