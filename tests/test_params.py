@@ -222,3 +222,12 @@ def test_reach_spec_rebuilds_the_same_fits():
     a = reach.forward(S0, 0.2).pushforward(X0)[0]
     b = copy.forward(S0, 0.2).pushforward(X0)[0]
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_fit_accepts_intervals(fit_counter):
+    reach = kr.KoopmanReach(kr.quarter_car())
+    assert reach.fit(S0, 0.3, params={"C": kr.Interval(280.0, 300.0)}) is reach
+    n_fits = len(fit_counter)
+    assert n_fits >= 2
+    reach.forward(S0, 0.3, params={"C": kr.Interval(280.0, 300.0)})  # all members cached
+    assert len(fit_counter) == n_fits

@@ -370,13 +370,14 @@ class KoopmanReach:
             Time(s) in s; the fit covers up to the largest.
         direction : {'forward', 'backward'}
         params : dict, optional
-            Parameter values for this fit (override the constructor's).
+            Parameter values for this fit (override the constructor's); a
+            `koopreach.Interval` value fits every member of the union.
 
         Returns
         -------
         self
         """
-        self._get_fit(initial_set, self._times(t), self._sign(direction), params)
+        self._query(initial_set, t, self._sign(direction), params)
         return self
 
     @staticmethod
@@ -547,8 +548,7 @@ class KoopmanReach:
 
     # -- queries ---------------------------------------------------------------
     def forward(self, initial_set: Set, t: float | Sequence[float],
-                params: Mapping[str, float] | None = None
-                ) -> ReachableSet | list[ReachableSet]:
+                params: Mapping[str, Any] | None = None) -> Set | list[Set]:
         """Forward reachable set(s) of `initial_set` at time(s) t.
 
         ``{x : g(s_{−t}(x)) <= 0}``: the states reached at time t from the set.
@@ -560,17 +560,17 @@ class KoopmanReach:
         t : float or array_like
             Time(s), s >= 0.  One fit serves all times.
         params : dict, optional
-            Parameter values for this query.
+            Parameter values for this query.  A `koopreach.Interval` value (or
+            several: a box) gives the union over it, a `koopreach.UnionSet`.
 
         Returns
         -------
-        ReachableSet, or a list of them when t is an array.
+        ReachableSet or UnionSet, or a list of them when t is an array.
         """
         return self._query(initial_set, t, 1, params)
 
     def backward(self, target_set: Set, t: float | Sequence[float],
-                 params: Mapping[str, float] | None = None
-                 ) -> ReachableSet | list[ReachableSet]:
+                 params: Mapping[str, Any] | None = None) -> Set | list[Set]:
         """Backward reachable set(s) of `target_set` at time(s) t.
 
         ``{x : g(s_t(x)) <= 0}``: the states that reach the set after time t.
@@ -582,16 +582,17 @@ class KoopmanReach:
         t : float or array_like
             Time(s), s >= 0.
         params : dict, optional
-            Parameter values for this query.
+            Parameter values for this query.  A `koopreach.Interval` value (or
+            several: a box) gives the union over it, a `koopreach.UnionSet`.
 
         Returns
         -------
-        ReachableSet, or a list of them when t is an array.
+        ReachableSet or UnionSet, or a list of them when t is an array.
         """
         return self._query(target_set, t, -1, params)
 
     def _query(self, S: Set, t: float | Sequence[float], sign: int,
-               params: Mapping[str, float] | None) -> ReachableSet | list[ReachableSet]:
+               params: Mapping[str, Any] | None) -> Set | list[Set]:
         ts = self._times(t)
         merged = {**self.params, **(params or {})}
         if any(isinstance(v, Interval) for v in merged.values()):
