@@ -18,20 +18,6 @@ CENTER = np.array([0.5, 0.5, 0.0, 0.0])
 S0 = kr.Ball(CENTER, 0.3)
 
 
-@pytest.fixture
-def fit_counter(monkeypatch):
-    """Count the calls of KoopmanReach._fit_tube (one per eigenfunction fit)."""
-    calls = []
-    original = kr.KoopmanReach._fit_tube
-
-    def counting(self, model, S, sign, horizon):
-        calls.append(sign)
-        return original(self, model, S, sign, horizon)
-
-    monkeypatch.setattr(kr.KoopmanReach, "_fit_tube", counting)
-    return calls
-
-
 # -- Interval ---------------------------------------------------------------------------
 def test_interval_values():
     iv = kr.Interval(4000, 7000)

@@ -172,12 +172,9 @@ def test_issue_one_liner():
     assert out.dtype == bool and out.shape == (2,)
 
 
-def test_time_array_gives_one_set_per_time_from_one_fit(monkeypatch):
+def test_time_array_gives_one_set_per_time_from_one_fit(fit_counter):
     reach = kr.KoopmanReach(kr.quarter_car())
-    calls = []
-    original = kr.KoopmanReach._fit_tube
-    monkeypatch.setattr(kr.KoopmanReach, "_fit_tube",
-                        lambda self, *a: calls.append(a) or original(self, *a))
+    calls = fit_counter
     sets = reach.forward(PAPER_BALL, TIMES)
     assert [S.t for S in sets] == TIMES and len(calls) == 1
     reach.forward(PAPER_BALL, 0.2)  # inside the fitted horizon: cached

@@ -45,20 +45,8 @@ def test_sensitivity_matches_time_domain(car, direction, ranges):
         assert rows[0]["hausdorff"] > 10 * rows[1]["hausdorff"]
 
 
-def _counting(monkeypatch):
-    calls = []
-    original = kr.KoopmanReach._fit_tube
-
-    def counting(self, model, S, sign, horizon):
-        calls.append(sign)
-        return original(self, model, S, sign, horizon)
-
-    monkeypatch.setattr(kr.KoopmanReach, "_fit_tube", counting)
-    return calls
-
-
-def test_one_fit_per_distinct_value(car, monkeypatch):
-    calls = _counting(monkeypatch)
+def test_one_fit_per_distinct_value(car, fit_counter):
+    calls = fit_counter
     rows = kr.sensitivity(car, S0, 0.2, {"Ks1": (4000, 7000), "C": (290, 400)},
                           plane=(2, 3), n_samples=500, progress=False)
     assert len(calls) == 4  # the base, Ks1 at both ends, C at its upper end
