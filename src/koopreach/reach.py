@@ -32,7 +32,6 @@ import numpy as np
 import qpsolvers
 
 from ._warnings import AccuracyWarning
-from .basis import LegendreBasis
 from .conjugacy import Conjugacy, Segment
 from .dynamics import VectorField, vector_field
 from .eigenfunctions import fit_eigenfunctions, spectrum
@@ -436,7 +435,7 @@ class KoopmanReach:
         n = model.xeq.size
         rng = np.random.default_rng(self.seed)
         degrees = self._degrees(n)
-        M = LegendreBasis(-np.ones(n), np.ones(n), max(degrees)).size
+        M = math.comb(n + max(degrees), n)  # basis size at the highest degree
         n_traj = self.n_trajectories or int(min(max(300, 2 * M), 1500))
         R = _set_size(S)
         # Initial states: 70 % in a shell around the boundary (the sign of the
@@ -517,7 +516,7 @@ class KoopmanReach:
         else:
             X = tube.data[max(a - 1, 0):b + 2].reshape(-1, n)
             # About 25 data points per basis function are plenty for the fit.
-            M = LegendreBasis(-np.ones(n), np.ones(n), degree).size
+            M = math.comb(n + degree, n)  # basis size
             if X.shape[0] > 25 * M:
                 X = X[rng.choice(X.shape[0], 25 * M, replace=False)]
         FX = tube.model.field(X.T).T
