@@ -69,7 +69,10 @@ def _same_rows(a, b):
     for r, s in zip(a, b, strict=True):
         assert r.keys() == s.keys()
         for key, value in r.items():
-            assert value == pytest.approx(s[key], rel=1e-7, abs=1e-12), key
+            if isinstance(value, str):  # pytest >= 9.2 refuses approx on strings
+                assert value == s[key], key
+            else:
+                assert value == pytest.approx(s[key], rel=1e-7, abs=1e-12), key
 
 
 def _same_unions(a, b):
