@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from ._warnings import AccuracyWarning
 from .reach import ReachableSet
-from .sets import SeedLike, Set, _check_count
+from .sets import Ball, Ellipsoid, SeedLike, Set, _check_count
 
 __all__ = ["ProjectedSet"]
 
@@ -433,6 +433,26 @@ class ProjectedSet(Set):
             with np.errstate(all="ignore"):
                 return getattr(self._set, method)(X)
 
+    def _quadratic_minimizer(self, P: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+        """Closed-form minimizer over the hidden coordinates for a ball or ellipsoid.
+
+        For ``g = (x − c)ᵀM(x − c) − 1`` (a ball: ``M = I/r²``) the minimizer is
+        ``z* = c_h − M_hh⁻¹ M_hd (p − c_d)`` and the Hessian in z is ``2 M_hh``;
+        no search is needed.  Returns None for every other set (subclasses
+        included, which may redefine the level).
+        """
+        S = self._set
+        if type(S) is Ball:
+            M = np.eye(S.ndim) / S.radius ** 2
+        elif type(S) is Ellipsoid:
+            M = S.matrix
+        else:
+            return None
+        d, h = list(self._dims), list(self._hidden)
+        Mhh = M[np.ix_(h, h)]
+        Z = S.center[h] - (P - S.center[d]) @ np.linalg.solve(Mhh, M[np.ix_(h, d)]).T
+        return Z, np.broadcast_to(2.0 * Mhh, (P.shape[0],) + Mhh.shape).copy()
+
     def _minimize(self, P: FloatArray, starts: FloatArray, target: float | None = None,
                   hessians: FloatArray | None = None
                   ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -472,6 +492,10 @@ class ProjectedSet(Set):
         if m == 0:
             Z = np.empty((N, 0))
             return self._set.level(self._assemble(P, Z)), Z, np.empty((N, 0, 0))
+        exact = self._quadratic_minimizer(P)
+        if exact is not None:
+            Z, H = exact
+            return self._set.level(self._assemble(P, Z)), Z, H
         hid = list(self._hidden)
         lo, hi = self._lower[hid], self._upper[hid]
         width = np.where(hi > lo, hi - lo, 1.0)
