@@ -230,8 +230,7 @@ class Eigenfunctions:
             good = rt < 0.5 * r[idx]  # keep only clearly contracting steps
             g = idx[good]
             Y[g], R[g], r[g] = Yt[good], Rt[good], rt[good]
-            idx = idx[good & (rt > tol)].tolist() + idx[~good].tolist()
-            idx = np.array(sorted(idx), dtype=int)
+            idx = idx[~good | (rt > tol)]  # still unsettled, in order
             if not good.any():
                 break
         if idx.size:
