@@ -20,8 +20,8 @@ import time
 import numpy as np
 
 import koopreach as kr
-from koopreach.dynamics import vector_field
-from koopreach.flow import flow, rk4
+from koopreach.koopman.flow import flow, rk4
+from koopreach.systems.dynamics import vector_field
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Parameter sweeps serially, on a process pool and on a Dask local cluster.
 
-The sweep is paper Table 3's sensitivity study (`koopreach.sensitivity`):
+The sweep is paper Table 3's sensitivity study (`koopreach.analysis.sensitivity`):
 the quarter car's forward (or backward) reachable set at t = 0.5 s from the
 ball of radius 0.3 about (0.5, 0.5, 0, 0), at the base parameter values and
 at both ends of the five ranges — 11 Koopman fits, one work unit each —

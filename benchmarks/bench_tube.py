@@ -25,7 +25,7 @@ import control as ct
 import numpy as np
 
 import koopreach as kr
-from koopreach.tube import ATOL, RTOL
+from koopreach.analysis.tube import ATOL, RTOL
 
 
 def max_relative_difference(a: np.ndarray, b: np.ndarray) -> float:

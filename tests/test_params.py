@@ -11,7 +11,7 @@ import pytest
 from truth import accurate_flow
 
 import koopreach as kr
-from koopreach.params import reach_spec, run_tasks, split_params
+from koopreach.analysis.params import reach_spec, run_tasks, split_params
 
 SHELL = 0.05
 CENTER = np.array([0.5, 0.5, 0.0, 0.0])

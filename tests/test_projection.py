@@ -1,4 +1,4 @@
-"""Tests of koopreach.projection: exact projections, reachable sets against the truth."""
+"""Tests of koopreach.sets.projection: exact projections, reachable sets against the truth."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from scipy.linalg import expm
 from scipy.spatial import ConvexHull, cKDTree
 
 import koopreach as kr
-from koopreach.dynamics import vector_field
-from koopreach.flow import flow
-from koopreach.projection import ProjectedSet
+from koopreach.koopman.flow import flow
+from koopreach.sets.projection import ProjectedSet
+from koopreach.systems.dynamics import vector_field
 
 CENTER = np.array([0.5, 0.5, 0.0, 0.0])
 RADIUS = 0.3

@@ -4,8 +4,8 @@ import control as ct
 import numpy as np
 import pytest
 
-from koopreach.dynamics import vector_field
-from koopreach.quarter_car import DEFAULT_PARAMS, STATE_NAMES, quarter_car
+from koopreach.systems.dynamics import vector_field
+from koopreach.systems.quarter_car import DEFAULT_PARAMS, STATE_NAMES, quarter_car
 
 TABLE2 = {"Ms": 466.5, "C": 290.0, "Ks1": 5700.0, "Ks2": 100.0, "Mus": 60.0, "Kt": 135000.0}
 

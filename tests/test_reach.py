@@ -10,7 +10,7 @@ import scipy.linalg
 from truth import agreement, shell
 
 import koopreach as kr
-from koopreach.dynamics import vector_field
+from koopreach.systems.dynamics import vector_field
 
 PAPER_BALL = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
 TIMES = [0.1, 0.3, 0.5]

@@ -7,7 +7,7 @@ import pytest
 from truth import accurate_flow
 
 import koopreach as kr
-from koopreach.dynamics import vector_field
+from koopreach.systems.dynamics import vector_field
 
 CENTER = np.array([0.5, 0.5, 0.0, 0.0])
 RADIUS = 0.3

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import koopreach as kr
-from koopreach.sensitivity import hausdorff
+from koopreach.analysis.sensitivity import hausdorff
 
 S0 = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
 

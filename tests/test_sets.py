@@ -1,4 +1,4 @@
-"""Tests of koopreach.sets: level functions, membership, samplers, validation."""
+"""Tests of koopreach.sets.base: level functions, membership, samplers, validation."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from koopreach.sets import Ball, Box, Ellipsoid, LevelSet, Set
+from koopreach.sets.base import Ball, Box, Ellipsoid, LevelSet, Set
 
 FAST = settings(max_examples=40, deadline=None)
 

@@ -8,8 +8,8 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from koopreach.quarter_car import STATE_NAMES, quarter_car
-from koopreach.tube import simulate_tube
+from koopreach.analysis.tube import simulate_tube
+from koopreach.systems.quarter_car import STATE_NAMES, quarter_car
 
 
 class Box:

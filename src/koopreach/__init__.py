@@ -4,16 +4,16 @@ Use as ``import koopreach as kr``.
 """
 
 from ._warnings import AccuracyWarning
-from .params import Interval
+from .analysis.params import Interval
+from .analysis.safety import Bound, BoundCheck, DesignPoint, check_bounds, design_sweep, support
+from .analysis.sensitivity import SensitivityTable, sensitivity
+from .analysis.tube import simulate_tube
+from .estimator.reach import KoopmanReach, ReachableSet
+from .estimator.union import UnionSet, reach_union
 from .plot import reachable_set_plot
-from .projection import ProjectedSet
-from .quarter_car import quarter_car
-from .reach import KoopmanReach, ReachableSet
-from .safety import Bound, BoundCheck, DesignPoint, check_bounds, design_sweep, support
-from .sensitivity import SensitivityTable, sensitivity
-from .sets import Ball, Box, Ellipsoid, LevelSet, Set
-from .tube import simulate_tube
-from .union import UnionSet, reach_union
+from .sets.base import Ball, Box, Ellipsoid, LevelSet, Set
+from .sets.projection import ProjectedSet
+from .systems.quarter_car import quarter_car
 
 __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet",
            "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet",

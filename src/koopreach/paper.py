@@ -59,15 +59,15 @@ from matplotlib.path import Path as PolygonPath
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from .dynamics import vector_field
-from .flow import flow
-from .params import run_tasks
+from .analysis.params import run_tasks
+from .analysis.sensitivity import hausdorff, sensitivity
+from .analysis.tube import simulate_tube
+from .estimator.reach import KoopmanReach, ReachableSet
+from .koopman.flow import flow
 from .plot import QUARTER_CAR_LABELS, reachable_set_plot
-from .quarter_car import DEFAULT_PARAMS, quarter_car
-from .reach import KoopmanReach, ReachableSet
-from .sensitivity import hausdorff, sensitivity
-from .sets import Ball
-from .tube import simulate_tube
+from .sets.base import Ball
+from .systems.dynamics import vector_field
+from .systems.quarter_car import DEFAULT_PARAMS, quarter_car
 
 __all__ = ["FIGURES", "RANGES", "FigureSpec", "Settings", "run"]
 

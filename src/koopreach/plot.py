@@ -23,10 +23,10 @@ from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
 
-from .projection import ProjectedSet
-from .quarter_car import STATE_NAMES
-from .reach import ReachableSet
-from .sets import Set, _check_count
+from .estimator.reach import ReachableSet
+from .sets.base import Set, _check_count
+from .sets.projection import ProjectedSet
+from .systems.quarter_car import STATE_NAMES
 
 __all__ = ["QUARTER_CAR_LABELS", "reachable_set_plot"]
 

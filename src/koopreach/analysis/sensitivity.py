@@ -34,12 +34,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from ._warnings import AccuracyWarning
-from .dynamics import vector_field
-from .flow import flow
-from .params import Interval, run_tasks
-from .reach import KoopmanReach
-from .sets import Set
+from .._warnings import AccuracyWarning
+from ..analysis.params import Interval, run_tasks
+from ..estimator.reach import KoopmanReach
+from ..koopman.flow import flow
+from ..sets.base import Set
+from ..systems.dynamics import vector_field
 
 __all__ = ["SensitivityTable", "hausdorff", "sensitivity"]
 

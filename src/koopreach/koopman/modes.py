@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .basis import _exponents
-from .eigenfunctions import Eigenfunctions
-from .sets import Set
+from ..koopman.basis import _exponents
+from ..koopman.eigenfunctions import Eigenfunctions
+from ..sets.base import Set
 
 __all__ = ["ModeExpansion", "fit_modes"]
 

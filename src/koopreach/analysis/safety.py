@@ -35,10 +35,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
-from .params import Interval, run_tasks, split_params
-from .reach import KoopmanReach, ReachableSet
-from .sets import Ball, Box, Ellipsoid, Set
-from .union import TOL, UnionSet, reach_union
+from ..analysis.params import Interval, run_tasks, split_params
+from ..estimator.reach import KoopmanReach, ReachableSet
+from ..estimator.union import TOL, UnionSet, reach_union
+from ..sets.base import Ball, Box, Ellipsoid, Set
 
 __all__ = ["Bound", "BoundCheck", "DesignPoint", "check_bounds", "design_sweep", "support"]
 

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
 
 if TYPE_CHECKING:
-    from .projection import ProjectedSet
+    from ..sets.projection import ProjectedSet
 
 __all__ = ["Set", "Ball", "Box", "Ellipsoid", "LevelSet"]
 
@@ -243,7 +243,7 @@ class Set(abc.ABC):
         ProjectedSet
             ``{x[dims] : x in the set}``, level ``min over the other coordinates of g``.
         """
-        from .projection import ProjectedSet  # projection imports this module
+        from ..sets.projection import ProjectedSet  # projection imports this module
 
         return ProjectedSet(self, dims)
 
@@ -265,7 +265,7 @@ class Set(abc.ABC):
         -------
         float, or (float, ndarray of shape (ndim,)) if `return_state`
         """
-        from .safety import support  # safety imports this module
+        from ..analysis.safety import support  # safety imports this module
 
         return support(self, c, return_state)
 

@@ -62,10 +62,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._warnings import AccuracyWarning
-from .params import reach_spec, run_tasks, split_params
-from .reach import KoopmanReach, ReachableSet, _set_size
-from .sets import SeedLike, Set, _check_count
+from .._warnings import AccuracyWarning
+from ..analysis.params import reach_spec, run_tasks, split_params
+from ..estimator.reach import KoopmanReach, ReachableSet, _set_size
+from ..sets.base import SeedLike, Set, _check_count
 
 __all__ = ["UnionSet", "reach_union", "union_query"]
 
@@ -275,7 +275,7 @@ def _member(reach: KoopmanReach | dict, S: Set, ts: FloatArray, sign: int,
     query = reach.forward if sign > 0 else reach.backward
     sets = query(S, ts, params=value)
     if directions is not None:
-        from .safety import support  # not at the top: safety imports this module
+        from ..analysis.safety import support  # not at the top: safety imports this module
 
         return sets, [[support(R, c, return_state=True) for c in directions] for R in sets]
     measure = []

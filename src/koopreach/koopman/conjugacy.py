@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .basis import LegendreBasis, Polynomial
-from .eigenfunctions import Eigenfunctions
+from ..koopman.basis import LegendreBasis, Polynomial
+from ..koopman.eigenfunctions import Eigenfunctions
 
 __all__ = ["Conjugacy", "Segment"]
 

@@ -31,14 +31,14 @@ import control as ct
 import numpy as np
 import qpsolvers
 
-from ._warnings import AccuracyWarning
-from .conjugacy import Conjugacy, Segment
-from .dynamics import VectorField, vector_field
-from .eigenfunctions import fit_eigenfunctions, spectrum
-from .flow import flow
-from .modes import ModeExpansion, fit_modes
-from .params import Interval
-from .sets import Set
+from .._warnings import AccuracyWarning
+from ..analysis.params import Interval
+from ..koopman.conjugacy import Conjugacy, Segment
+from ..koopman.eigenfunctions import fit_eigenfunctions, spectrum
+from ..koopman.flow import flow
+from ..koopman.modes import ModeExpansion, fit_modes
+from ..sets.base import Set
+from ..systems.dynamics import VectorField, vector_field
 
 __all__ = ["KoopmanReach", "ReachableSet"]
 
@@ -186,7 +186,7 @@ class ReachableSet(Set):
         -------
         control.ControlPlot
         """
-        from .plot import reachable_set_plot  # plot imports sets: import at use
+        from ..plot import reachable_set_plot  # plot imports sets: import at use
 
         return reachable_set_plot(self, *args, **kwargs)
 
@@ -595,7 +595,7 @@ class KoopmanReach:
         ts = self._times(t)
         merged = {**self.params, **(params or {})}
         if any(isinstance(v, Interval) for v in merged.values()):
-            from .union import union_query  # not at the top: union imports this module
+            from ..estimator.union import union_query  # not at the top: union imports this module
 
             sets = union_query(self, S, ts, sign, merged)
             return sets if np.ndim(t) else sets[0]

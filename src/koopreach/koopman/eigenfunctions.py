@@ -38,7 +38,7 @@ import qpsolvers
 import scipy.linalg
 import scipy.sparse
 
-from .basis import LegendreBasis, Polynomial
+from ..koopman.basis import LegendreBasis, Polynomial
 
 __all__ = ["Eigenfunctions", "fit_eigenfunctions", "spectrum"]
 

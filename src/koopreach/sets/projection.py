@@ -30,9 +30,9 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
-from ._warnings import AccuracyWarning
-from .reach import ReachableSet
-from .sets import Ball, Ellipsoid, SeedLike, Set, _check_count
+from .._warnings import AccuracyWarning
+from ..estimator.reach import ReachableSet
+from ..sets.base import Ball, Ellipsoid, SeedLike, Set, _check_count
 
 __all__ = ["ProjectedSet"]
 

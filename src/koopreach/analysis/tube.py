@@ -17,8 +17,8 @@ from typing import Protocol
 import control as ct
 import numpy as np
 
-from .dynamics import vector_field
-from .flow import flow
+from ..koopman.flow import flow
+from ..systems.dynamics import vector_field
 
 __all__ = ["simulate_tube"]
 
