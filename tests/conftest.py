@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import pytest
 
-import koopreach as kr
+import koopreach.estimator.reach as reach_module
 
 
 @pytest.fixture
 def fit_counter(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """Record the sign of every eigenfunction fit (`KoopmanReach._fit_tube` call)."""
+    """Record the sign of every eigenfunction fit (calls of `fit_tube` by the estimator)."""
     calls: list[int] = []
-    original = kr.KoopmanReach._fit_tube
+    original = reach_module.fit_tube
 
-    def counting(self, model, S, sign, horizon):
+    def counting(model, S, sign, horizon, options):
         calls.append(sign)
-        return original(self, model, S, sign, horizon)
+        return original(model, S, sign, horizon, options)
 
-    monkeypatch.setattr(kr.KoopmanReach, "_fit_tube", counting)
+    monkeypatch.setattr(reach_module, "fit_tube", counting)
     return calls

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import koopreach as kr
-from koopreach.analysis.params import run_tasks
+from koopreach.executors import run_tasks
 
 S0 = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
 TRAVEL = (1.0, 0.0, -1.0, 0.0)

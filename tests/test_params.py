@@ -11,7 +11,8 @@ import pytest
 from truth import accurate_flow
 
 import koopreach as kr
-from koopreach.analysis.params import reach_spec, run_tasks, split_params
+from koopreach.estimator.parameters import reach_spec, split_params
+from koopreach.executors import run_tasks
 
 SHELL = 0.05
 CENTER = np.array([0.5, 0.5, 0.0, 0.0])

@@ -12,7 +12,7 @@ from scipy.spatial import ConvexHull, cKDTree
 
 import koopreach as kr
 from koopreach.koopman.flow import flow
-from koopreach.sets.projection import ProjectedSet
+from koopreach import ProjectedSet
 from koopreach.systems.dynamics import vector_field
 
 CENTER = np.array([0.5, 0.5, 0.0, 0.0])

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from koopreach.sets.base import Ball, Box, Ellipsoid, LevelSet, Set
+from koopreach import Ball, Box, Ellipsoid, LevelSet, Set
 
 FAST = settings(max_examples=40, deadline=None)
 

@@ -1,23 +1,30 @@
 """Koopman-spectrum reachable sets for python-control nonlinear systems.
 
-Use as ``import koopreach as kr``.
+Use as ``import koopreach as kr``.  The package is layered, imports flowing
+one way (see docs/architecture.md): systems, the Koopman core, sets, the
+estimator, analyses, plots, and the paper job with its command line.
 """
 
+from . import config
 from ._warnings import AccuracyWarning
-from .analysis.params import Interval
 from .analysis.safety import Bound, BoundCheck, DesignPoint, check_bounds, design_sweep, support
 from .analysis.sensitivity import SensitivityTable, sensitivity
 from .analysis.tube import simulate_tube
-from .estimator.reach import KoopmanReach, ReachableSet
-from .estimator.union import UnionSet, reach_union
+from .estimator.diagnostics import FitDiagnostics
+from .estimator.parameters import Interval
+from .estimator.reach import KoopmanReach
+from .estimator.reachable_set import ReachableSet
+from .estimator.union import reach_union
 from .plot import reachable_set_plot
-from .sets.base import Ball, Box, Ellipsoid, LevelSet, Set
-from .sets.projection import ProjectedSet
+from .sets.base import ProjectedSet, Set
+from .sets.convex import Ball, Box, Ellipsoid
+from .sets.level import LevelSet
+from .sets.union import UnionSet
 from .systems.quarter_car import quarter_car
 
 __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet",
-           "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet",
+           "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet", "FitDiagnostics",
            "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
-           "design_sweep", "DesignPoint"]
+           "design_sweep", "DesignPoint", "config"]
 __version__ = "0.1.0"

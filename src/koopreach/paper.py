@@ -59,13 +59,14 @@ from matplotlib.path import Path as PolygonPath
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from .analysis.params import run_tasks
 from .analysis.sensitivity import hausdorff, sensitivity
 from .analysis.tube import simulate_tube
-from .estimator.reach import KoopmanReach, ReachableSet
+from .estimator.reach import KoopmanReach
+from .estimator.reachable_set import ReachableSet
+from .executors import run_tasks
 from .koopman.flow import flow
 from .plot import QUARTER_CAR_LABELS, reachable_set_plot
-from .sets.base import Ball
+from .sets.convex import Ball
 from .systems.dynamics import vector_field
 from .systems.quarter_car import DEFAULT_PARAMS, quarter_car
 

@@ -23,9 +23,9 @@ from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
 
-from .estimator.reach import ReachableSet
-from .sets.base import Set, _check_count
-from .sets.projection import ProjectedSet
+from ._typing import check_count
+from .estimator.reachable_set import ReachableSet
+from .sets.base import ProjectedSet, Set
 from .systems.quarter_car import STATE_NAMES
 
 __all__ = ["QUARTER_CAR_LABELS", "reachable_set_plot"]
@@ -168,7 +168,7 @@ def reachable_set_plot(sets: Set | Sequence[Set], dims: Sequence[int] = (0, 1),
     labels = _set_labels(sets, labels)
     states, times, names = _tube_states(tube, ndim)
     axis_labels = _axis_labels(state_labels, names, ndim)
-    n_cyan = _check_count(n_cyan)
+    n_cyan = check_count(n_cyan)
 
     with plt.rc_context(rcParams):
         fig, ax, own_axes = _get_axes(ax)

@@ -32,128 +32,17 @@ from typing import Any
 
 import control as ct
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import minimize
+from numpy.typing import ArrayLike
 
-from ..analysis.params import Interval, run_tasks, split_params
-from ..estimator.reach import KoopmanReach, ReachableSet
-from ..estimator.union import TOL, UnionSet, reach_union
-from ..sets.base import Ball, Box, Ellipsoid, Set
+from .._typing import FloatArray, check_sign, check_times
+from ..estimator.parameters import Interval, split_params
+from ..estimator.reach import KoopmanReach
+from ..estimator.union import reach_union
+from ..executors import run_tasks
+from ..sets.base import Set
+from ..sets.support import direction
 
 __all__ = ["Bound", "BoundCheck", "DesignPoint", "check_bounds", "design_sweep", "support"]
-
-#: Boundary samples scored to pick the starting points of the local search.
-N_CANDIDATES = 4000
-#: Local searches from the best candidates, at least this far apart (relative
-#: to the set's size) in the space they are searched in.
-N_STARTS = 6
-START_SEPARATION = 0.25
-#: Central-difference step of the flow map's derivative, relative to the size
-#: of the base set.
-FD_STEP = 1e-6
-
-FloatArray = NDArray[np.float64]
-
-
-def _direction(c: ArrayLike, ndim: int) -> FloatArray:
-    """``c`` as a finite float vector of shape (ndim,), or ValueError."""
-    try:
-        c = np.array(c, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"c must be an array of {ndim} numbers, got {c!r}") from None
-    if c.shape != (ndim,) or not np.all(np.isfinite(c)):
-        raise ValueError(f"c must be a finite array of shape ({ndim},), got {c!r}")
-    return c
-
-
-def _size(S: Set) -> float:
-    """Half the largest side of the set's bounds (a length scale for steps)."""
-    lo, hi = S.bounds()
-    return float(0.5 * np.max(hi - lo))
-
-
-def _starts(X: FloatArray, scores: FloatArray, scale: float) -> FloatArray:
-    """The best-scoring rows of X, greedily kept at least ``0.25 scale`` apart."""
-    chosen: list[FloatArray] = []
-    for i in np.argsort(-scores):
-        if all(np.linalg.norm(X[i] - x) >= START_SEPARATION * scale for x in chosen):
-            chosen.append(X[i])
-            if len(chosen) == N_STARTS:
-                break
-    return np.array(chosen)
-
-
-def _constraints(S: Set) -> dict[str, Any]:
-    """SLSQP arguments keeping a point in S: box bounds, or ``g(x) <= 0``."""
-    if isinstance(S, Box):
-        return {"bounds": list(zip(S.lower, S.upper, strict=True))}
-    return {"constraints": [{"type": "ineq", "fun": lambda x: -S.level(x),
-                             "jac": lambda x: -S.gradient(x)}]}
-
-
-def _image_support(R: ReachableSet, c: FloatArray) -> tuple[float, FloatArray]:
-    """``max cᵀ R.pushforward(x0)`` over the base set, and the maximizing state."""
-    base = R.base_set
-    X0 = base.sample_boundary(N_CANDIDATES, seed=0)
-    X, ok = R.pushforward(X0)
-    X0, X = X0[ok], X[ok]
-    if len(X) == 0:
-        raise RuntimeError(f"the flow map of {R!r} failed on every boundary sample")
-    best = int(np.argmax(X @ c))
-    value, state = float(X[best] @ c), X[best]
-    step = FD_STEP * _size(base)
-    n = base.ndim
-
-    def objective(x0: FloatArray) -> tuple[float, FloatArray]:
-        """``-cᵀ s(x0)`` and its central-difference gradient, in one pushforward."""
-        P = np.vstack([x0, x0 + step * np.eye(n), x0 - step * np.eye(n)])
-        Y = R.pushforward(P)[0] @ c
-        return -Y[0], -(Y[1:n + 1] - Y[n + 1:]) / (2 * step)
-
-    for x0 in _starts(X0, X @ c, _size(base)):
-        res = minimize(objective, x0, jac=True, method="SLSQP",
-                       options={"ftol": 1e-12, "maxiter": 100}, **_constraints(base))
-        Y, ok1 = R.pushforward(res.x)
-        if ok1[0] and base.level(res.x)[0] <= 1e-9 and float(Y[0] @ c) > value:
-            value, state = float(Y[0] @ c), Y[0]
-    return value, state
-
-
-def _level_support(S: Set, c: FloatArray) -> tuple[float, FloatArray]:
-    """``max cᵀx`` subject to ``S.level(x) <= 0`` by SLSQP from boundary samples."""
-    X = S.sample_boundary(N_CANDIDATES // 4, seed=0)
-    best = int(np.argmax(X @ c))
-    value, state = float(X[best] @ c), X[best]
-    for x in _starts(X, X @ c, _size(S)):
-        res = minimize(lambda y: (-float(y @ c), -c), x, jac=True, method="SLSQP",
-                       options={"ftol": 1e-12, "maxiter": 100}, **_constraints(S))
-        if S.level(res.x)[0] <= 1e-9 and float(res.x @ c) > value:
-            value, state = float(res.x @ c), res.x
-    return value, state
-
-
-def _support(S: Set, c: FloatArray) -> tuple[float, FloatArray, int | None]:
-    """Support, maximizing state and (for unions) the index of the maximizing member."""
-    if isinstance(S, UnionSet):
-        found = S._supports.get(tuple(c.tolist())) or [_support(m, c)[:2] for m in S.members]
-        i = int(np.argmax([h for h, _ in found]))
-        return found[i][0], found[i][1], i
-    if isinstance(S, Ball):
-        norm = float(np.linalg.norm(c))
-        u = c / norm if norm > 0 else np.zeros_like(c)
-        return float(c @ S.center) + S.radius * norm, S.center + S.radius * u, None
-    if isinstance(S, Box):
-        x = np.where(c > 0, S.upper, np.where(c < 0, S.lower, (S.lower + S.upper) / 2))
-        return float(c @ x), x, None
-    if isinstance(S, Ellipsoid):
-        w = np.linalg.solve(S.matrix, c)  # M⁻¹c
-        q = math.sqrt(max(float(c @ w), 0.0))
-        x = S.center + (w / q if q > 0 else 0.0)
-        return float(c @ S.center) + q, x, None
-    if isinstance(S, ReachableSet):
-        return (*_image_support(S, c), None)
-    return (*_level_support(S, c), None)
-
 
 def support(S: Set, c: ArrayLike, return_state: bool = False
             ) -> float | tuple[float, FloatArray]:
@@ -194,8 +83,7 @@ def support(S: Set, c: ArrayLike, return_state: bool = False
     """
     if not isinstance(S, Set):
         raise TypeError(f"S must be a koopreach.Set, got {type(S).__name__}")
-    value, state, _ = _support(S, _direction(c, S.ndim))
-    return (value, state) if return_state else value
+    return S.support(direction(c, S.ndim), return_state)
 
 
 @dataclass(frozen=True)
@@ -334,10 +222,7 @@ def check_bounds(S: Set, bounds: Sequence[Bound | tuple]) -> list[BoundCheck]:
         raise TypeError(f"S must be a koopreach.Set, got {type(S).__name__}")
     checks = []
     for b in _as_bounds(bounds, S.ndim):
-        value, state, member = _support(S, np.array(b.c))
-        owner = S if member is None else S.members[member]
-        params = {**(S.values[member] if member is not None else {}),
-                  **(getattr(owner, "params", None) or {})}
+        value, state, params = S.support_witness(np.array(b.c))
         checks.append(BoundCheck(b, value, b.upper - value, state, params))
     return checks
 
@@ -395,7 +280,7 @@ def _design_point(sys: ct.NonlinearIOSystem, S0: Set, ts: FloatArray, sign: int,
 def design_sweep(sys: ct.NonlinearIOSystem, initial_set: Set, t: float | Sequence[float],
                  bounds: Sequence[Bound | tuple], design: Mapping[str, Sequence[float]],
                  uncertain: Mapping[str, Interval] | None = None,
-                 direction: str = "forward", *, tol: float = TOL,
+                 direction: str = "forward", *, tol: float | None = None,
                  reach_options: Mapping[str, Any] | None = None, executor: Any = None,
                  progress: bool = True) -> list[DesignPoint]:
     """Check output bounds on the reachable sets for every value of a design grid.
@@ -456,9 +341,9 @@ def design_sweep(sys: ct.NonlinearIOSystem, initial_set: Set, t: float | Sequenc
     if fixed:
         raise ValueError(f"uncertain values must be Interval, got {fixed!r}")
     reach_options = dict(reach_options or {})
-    probe = KoopmanReach(sys, **reach_options)  # validates the options here
-    sign = probe._sign(direction)
-    ts = probe._times(t)
+    KoopmanReach(sys, **reach_options)  # validates the options here
+    sign = check_sign(direction)
+    ts = check_times(t)
     bounds = _as_bounds(bounds, sys.nstates)
     tasks = [(sys, initial_set, ts, sign, bounds, dict(zip(grids, combo, strict=True)),
               uncertain, tol, reach_options)

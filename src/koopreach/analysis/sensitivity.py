@@ -34,9 +34,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from .._typing import check_sign
 from .._warnings import AccuracyWarning
-from ..analysis.params import Interval, run_tasks
+from ..estimator.parameters import Interval
 from ..estimator.reach import KoopmanReach
+from ..executors import run_tasks
 from ..koopman.flow import flow
 from ..sets.base import Set
 from ..systems.dynamics import vector_field
@@ -182,7 +184,7 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
                          f"got {plane!r}")
     reach_options = dict(reach_options or {})
     probe = KoopmanReach(sys, **reach_options)  # validates the options here
-    sign = probe._sign(direction)
+    sign = check_sign(direction)
     base = {**sys.params, **probe.params}
     intervals = {}
     for name, rng in ranges.items():

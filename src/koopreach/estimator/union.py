@@ -60,224 +60,37 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from .._typing import FloatArray, check_sign, check_times
 from .._warnings import AccuracyWarning
-from ..analysis.params import reach_spec, run_tasks, split_params
-from ..estimator.reach import KoopmanReach, ReachableSet, _set_size
-from ..sets.base import SeedLike, Set, _check_count
+from ..config import defaults
+from ..executors import run_tasks
+from ..sets.union import UnionSet
+from .fitting import set_size
+from .parameters import split_params
 
-__all__ = ["UnionSet", "reach_union", "union_query"]
-
-#: Default convergence tolerance: outward movement of the union's boundary,
-#: relative to the base set's size (half the smallest side of its bounds).
-TOL = 0.01
-#: Default largest number of parameter values (members) in one union.
-MAX_MEMBERS = 128
-#: Default number of boundary states per member measuring the movement.
-N_BOUNDARY = 600
+__all__ = ["build_union", "reach_union"]
 
 Cell = tuple[tuple[float, ...], tuple[float, ...]]
-FloatArray = NDArray[np.float64]
 
 
-def boundary_points(S: Set, n: int, seed: SeedLike = 0) -> FloatArray:
-    """States on the boundary of a set; exact and cheap for reachable sets.
-
-    For a `koopreach.ReachableSet` the base set's boundary samples are pushed
-    forward (the base set's boundary maps onto the reachable set's); rows
-    whose conjugacy solve failed are dropped, so fewer than `n` may return.
-    Other sets use their own `Set.sample_boundary`.
-
-    Parameters
-    ----------
-    S : Set
-        The set.
-    n : int
-        Number of base-set (or set) boundary samples, ``>= 0``.
-    seed : int, numpy.random.Generator or None
-        Seed of the samples.
-
-    Returns
-    -------
-    ndarray, shape (m, ndim)
-        The boundary states, ``m <= n``.
-    """
-    if isinstance(S, ReachableSet):
-        X, ok = S.pushforward(S.base_set.sample_boundary(n, seed=seed))
-        return X[ok]
-    return S.sample_boundary(n, seed=seed)
-
-
-def _common(members: tuple[Set, ...], name: str) -> Any:
-    """The attribute `name` shared by all members, or None."""
-    first = getattr(members[0], name, None)
-    return first if all(getattr(m, name, None) == first for m in members[1:]) else None
-
-
-class UnionSet(Set):
-    """The union of finitely many sets, ``{x : min_i g_i(x) <= 0}``.
-
-    Built by `reach_union` (see the module docstring for what it claims) as
-    the union of reachable sets over a sample of parameter values; any sets
-    of one dimension can be united directly.
-
-    Parameters
-    ----------
-    members : sequence of Set
-        The sets, at least one, all of the same dimension.
-    values : sequence of dict, optional
-        The parameter values of each member (by name, in the parameters'
-        units), or empty dicts.
-    params : dict, optional
-        The parameters the union is over, e.g. ``{"Ks1": Interval(4000, 7000)}``.
-    diagnostics : dict, optional
-        How the union was built: ``n_members``, ``rounds``, ``converged``,
-        ``criterion`` ('boundary' or 'support'), ``history`` (each round's
-        largest boundary movement relative to the base set's size),
-        ``excess`` (the last of them) and ``tol``.
-
-    Attributes
-    ----------
-    members : tuple of Set
-    values : tuple of dict
-    params : dict
-    diagnostics : dict
-    t : float or None
-        Time (s) of the members when they are reachable sets at one time.
-    direction : {'forward', 'backward'} or None
-        Their direction, likewise.
-    base_set : Set or None
-        Their common initial (forward) or target (backward) set, likewise.
-    """
-
-    def __init__(self, members: Sequence[Set], values: Sequence[Mapping[str, float]] = (),
-                 params: Mapping[str, Any] | None = None,
-                 diagnostics: Mapping[str, Any] | None = None) -> None:
-        members = tuple(members)
-        if not members or not all(isinstance(m, Set) for m in members):
-            raise TypeError("members must be a non-empty sequence of koopreach.Set")
-        if len({m.ndim for m in members}) != 1:
-            raise ValueError(f"members must share one dimension, got "
-                             f"{sorted({m.ndim for m in members})}")
-        values = tuple(dict(v) for v in values) or tuple({} for _ in members)
-        if len(values) != len(members):
-            raise ValueError(f"values must have one dict per member ({len(members)}), "
-                             f"got {len(values)}")
-        self.members = members
-        self.values = values
-        self.params = dict(params or {})
-        self.diagnostics = dict(diagnostics or {})
-        self.ndim = members[0].ndim
-        #: Supports (value, state) of each member by direction, kept by `reach_union`.
-        self._supports: dict[tuple[float, ...], list[tuple[float, FloatArray]]] = {}
-        self.t, self.direction, self.base_set = (
-            _common(members, name) for name in ("t", "direction", "base_set"))
-
-    def __repr__(self) -> str:
-        return f"UnionSet({len(self.members)} members, params={self.params!r})"
-
-    def _levels(self, X: FloatArray) -> FloatArray:
-        """Member levels at the rows of X, shape (n_members, N)."""
-        return np.stack([m.level(X) for m in self.members])
-
-    def level(self, X: ArrayLike) -> FloatArray:
-        """Evaluate ``min_i g_i``, the smallest member level; see `Set.level`."""
-        return self._levels(self._check_points(X)).min(axis=0)
-
-    def gradient(self, X: ArrayLike) -> FloatArray:
-        """Evaluate the gradient of the smallest member level (of the first one on ties).
-
-        ``min_i g_i`` is not differentiable where two members' levels are
-        equal; the gradient of one of them is returned there, an element of
-        the (Clarke) subdifferential, as for `koopreach.Box`.
-        """
-        X = self._check_points(X)
-        active = np.argmin(self._levels(X), axis=0)
-        G = np.empty_like(X)
-        for i, member in enumerate(self.members):
-            rows = active == i
-            if rows.any():
-                G[rows] = member.gradient(X[rows])
-        return G
-
-    def bounds(self) -> tuple[FloatArray, FloatArray]:
-        """Return the smallest box holding all the members' boxes; see `Set.bounds`."""
-        boxes = [m.bounds() for m in self.members]
-        return (np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
-
-    def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
-        """Draw states on the union's boundary.
-
-        Boundary states of each member (`boundary_points`, exact for
-        reachable sets) are kept where every other member's level is
-        positive, i.e. where they lie on the union's boundary; `n` of them
-        are chosen at random.  They are not uniform on the boundary.
-
-        Parameters
-        ----------
-        n : int
-            Number of states, ``>= 0``.
-        seed : int, numpy.random.Generator or None
-            Seed of the samples.
-
-        Returns
-        -------
-        ndarray, shape (n, ndim)
-            The states.
-
-        Raises
-        ------
-        RuntimeError
-            If ten rounds of candidates do not give `n` boundary states.
-        """
-        n = _check_count(n)
-        rng = np.random.default_rng(seed)
-        per_member = max(64, math.ceil(2 * n / len(self.members)))
-        kept = [np.empty((0, self.ndim))]
-        count = drawn = 0
-        for _ in range(10):
-            if count >= n:
-                break
-            if drawn:  # size the next round by the fraction kept so far
-                per_member = min(max(per_member, math.ceil(
-                    1.2 * (n - count) * drawn / max(count, 1) / len(self.members))), 20 * n)
-            candidates = [boundary_points(m, per_member, rng) for m in self.members]
-            owner = np.concatenate([np.full(len(X), i) for i, X in enumerate(candidates)])
-            X = np.concatenate(candidates)
-            outside = np.ones(len(X), bool)
-            for i, member in enumerate(self.members):
-                rows = owner != i
-                outside[rows] &= member.level(X[rows]) > 0
-            kept.append(X[outside])
-            count += int(outside.sum())
-            drawn += len(X)
-        if count < n:
-            raise RuntimeError(f"found only {count} of {n} boundary states of {self!r}")
-        X = np.concatenate(kept)
-        return X[rng.choice(len(X), n, replace=False)]
-
-
-def _member(reach: KoopmanReach | dict, S: Set, ts: FloatArray, sign: int,
+def _member(reach: Any, S: Any, ts: FloatArray, sign: int,
             value: dict[str, float], boundary0: FloatArray | None,
-            directions: FloatArray | None) -> tuple[list[ReachableSet], list]:
+            directions: FloatArray | None) -> tuple[list[Any], list]:
     """Reachable sets for one parameter value, and what measures their novelty.
 
     The work unit of `reach_union`: `reach` is the `KoopmanReach` itself
-    (serial runs, sharing its cache) or its `reach_spec` (executors).
+    (serial runs, sharing its cache) or an unfitted clone (executors).
     Returns the sets at the times `ts` (s) and, per time, either the images
     of the base-set boundary states `boundary0` that the conjugacy mapped
     (boundary criterion) or the supports ``(value, state)`` in each of the
     `directions` (support criterion).
     """
-    if not isinstance(reach, KoopmanReach):
-        reach = KoopmanReach(**reach)
     query = reach.forward if sign > 0 else reach.backward
     sets = query(S, ts, params=value)
     if directions is not None:
-        from ..analysis.safety import support  # not at the top: safety imports this module
-
-        return sets, [[support(R, c, return_state=True) for c in directions] for R in sets]
+        return sets, [[R.support(c, return_state=True) for c in directions] for R in sets]
     measure = []
     for R in sets:
         X, ok = R.pushforward(boundary0)
@@ -285,7 +98,7 @@ def _member(reach: KoopmanReach | dict, S: Set, ts: FloatArray, sign: int,
     return sets, measure
 
 
-def _boundary_excess(new: list[list[FloatArray]], reference: list[list[ReachableSet]]
+def _boundary_excess(new: list[list[FloatArray]], reference: list[list[Any]]
                      ) -> FloatArray:
     """Largest outward distance (state units) of each new member's boundary from a union.
 
@@ -363,7 +176,7 @@ def _in_cell(u: tuple[float, ...], cell: Cell) -> bool:
     return all(a <= x <= b for x, a, b in zip(u, lo, hi, strict=True))
 
 
-def _build(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int, params: Mapping[str, Any],
+def _build(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[str, Any],
            tol: float, max_members: int, n_boundary: int, directions: FloatArray | None,
            executor: Any, progress: bool) -> list[UnionSet]:
     """The adaptive union (see the module docstring), one `UnionSet` per time."""
@@ -378,9 +191,9 @@ def _build(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int, params: Mappi
                          f"of the box of {k} interval(s), got {max_members}")
     boundary0 = None if directions is not None else S.sample_boundary(n_boundary,
                                                                       seed=reach.seed)
-    size = _set_size(S)
-    owner = reach if executor is None else reach_spec(reach)
-    members: dict[tuple[float, ...], tuple[list[ReachableSet], list]] = {}
+    size = set_size(S)
+    owner = reach if executor is None else reach.clone()
+    members: dict[tuple[float, ...], tuple[list[Any], list]] = {}
 
     def value(u: tuple[float, ...]) -> dict[str, float]:
         """The parameter values at the point u of the unit box."""
@@ -431,11 +244,11 @@ def _build(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int, params: Mappi
     values = [value(u) for u in points]
     unions = []
     for i in range(ts.size):
-        union = UnionSet([members[u][0][i] for u in points], values, params, diagnostics)
-        if directions is not None:
-            union._supports = {tuple(c.tolist()): [members[u][1][i][d] for u in points]
-                               for d, c in enumerate(directions)}
-        unions.append(union)
+        supports = None if directions is None else {
+            tuple(c.tolist()): [members[u][1][i][d] for u in points]
+            for d, c in enumerate(directions)}
+        unions.append(UnionSet([members[u][0][i] for u in points], values, params, diagnostics,
+                               supports=supports))
     return unions
 
 
@@ -445,11 +258,11 @@ def _check_count_at_least(name: str, value: Any, least: int) -> None:
         raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
 
 
-def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
-                params: Mapping[str, Any], direction: str = "forward", *, tol: float = TOL,
-                directions: ArrayLike | None = None, max_members: int = MAX_MEMBERS,
-                n_boundary: int = N_BOUNDARY, executor: Any = None,
-                progress: bool = True) -> UnionSet | list[UnionSet]:
+def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
+                params: Mapping[str, Any], direction: str = "forward", *,
+                tol: float | None = None, directions: ArrayLike | None = None,
+                max_members: int | None = None, n_boundary: int | None = None,
+                executor: Any = None, progress: bool = True) -> UnionSet | list[UnionSet]:
     """Union of the reachable sets over parameter intervals.
 
     See the module docstring for the construction and what it claims.
@@ -461,7 +274,7 @@ def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
     reach : KoopmanReach
         The system and fit options.  Serially its fits are cached and reused;
         with an executor the fits are made in the workers (by copies of
-        `reach`, see `koopreach.params.reach_spec`) and not cached here.
+        `reach`, see `KoopmanReach.clone`) and not cached here.
     S0 : Set
         The initial (forward) or target (backward) set.
     t : float or array_like
@@ -488,9 +301,9 @@ def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
         Boundary states per member measuring the movement (default 600).
     executor : concurrent.futures.Executor, optional
         Runs the fits of each refinement round in parallel (see
-        `koopreach.params.run_tasks`); None (default) runs them serially.
+        `koopreach.executors.run_tasks`); None (default) runs them serially.
         The results are the same either way (up to rounding, see
-        `koopreach.params`), unless `reach` already caches a fit of `S0`
+        `koopreach.executors`), unless `reach` already caches a fit of `S0`
         over a longer horizon, which a serial run reuses.
     progress : bool
         Show a progress bar per refinement round (default True).
@@ -507,8 +320,11 @@ def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
         If `params` has no `Interval`, an unknown parameter name (raised by
         the fit), or an option is out of range.
     """
-    if not isinstance(reach, KoopmanReach):
+    if not (callable(getattr(reach, "forward", None)) and callable(getattr(reach, "clone", None))):
         raise TypeError(f"reach must be a koopreach.KoopmanReach, got {type(reach).__name__}")
+    tol = defaults["union.tol"] if tol is None else tol
+    max_members = defaults["union.max_members"] if max_members is None else max_members
+    n_boundary = defaults["union.n_boundary"] if n_boundary is None else n_boundary
     if not isinstance(params, Mapping):
         raise TypeError(f"params must be a dict of parameter values, got "
                         f"{type(params).__name__}")
@@ -523,13 +339,13 @@ def reach_union(reach: KoopmanReach, S0: Set, t: float | Sequence[float],
                 or not np.all(np.isfinite(directions)):
             raise ValueError(f"directions must be a finite (m, {S0.ndim}) array, got "
                              f"shape {directions.shape}")
-    sign = KoopmanReach._sign(direction)
-    sets = _build(reach, S0, KoopmanReach._times(t), sign, params, float(tol), max_members,
-                  n_boundary, directions, executor, progress)
+    sets = _build(reach, S0, check_times(t), check_sign(direction), reach._merged(params),
+                  float(tol), max_members, n_boundary, directions, executor, progress)
     return sets if np.ndim(t) else sets[0]
 
 
-def union_query(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int,
+
+def build_union(reach: Any, S: Any, ts: FloatArray, sign: int,
                 params: Mapping[str, Any]) -> list[UnionSet]:
     """`KoopmanReach` queries with `Interval` parameter values: the default `reach_union`.
 
@@ -552,4 +368,5 @@ def union_query(reach: KoopmanReach, S: Set, ts: FloatArray, sign: int,
     list of UnionSet
         One per time.
     """
-    return _build(reach, S, ts, sign, params, TOL, MAX_MEMBERS, N_BOUNDARY, None, None, False)
+    return _build(reach, S, ts, sign, params, defaults["union.tol"],
+                  defaults["union.max_members"], defaults["union.n_boundary"], None, None, False)

@@ -16,13 +16,13 @@ truncation error of the fast stable modes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..koopman.basis import _exponents
 from ..koopman.eigenfunctions import Eigenfunctions
-from ..sets.base import Set
 
 __all__ = ["ModeExpansion", "fit_modes"]
 
@@ -89,10 +89,10 @@ def _products(phi: np.ndarray, exponents: np.ndarray) -> np.ndarray:
     return np.prod(phi[:, None, :] ** exponents[None, :, :], axis=2)
 
 
-def fit_modes(ef: Eigenfunctions, S: Set, X: np.ndarray, sign: int, order: int
-              ) -> ModeExpansion:
-    """Least-squares Koopman modes (eq. 17) of S's level function on states X (L, n)."""
+def fit_modes(ef: Eigenfunctions, level: Callable[[np.ndarray], np.ndarray], X: np.ndarray,
+              sign: int, order: int) -> ModeExpansion:
+    """Least-squares Koopman modes (eq. 17) of a set's level function on states X (L, n)."""
     exps = _exponents(X.shape[1], order)
     G = _products(_complex(ef, ef(X)), exps)
-    zeta = np.linalg.lstsq(G, S.level(X).astype(complex), rcond=None)[0]
+    zeta = np.linalg.lstsq(G, level(X).astype(complex), rcond=None)[0]
     return ModeExpansion(ef, exps, zeta, sign)

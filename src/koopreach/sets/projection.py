@@ -19,10 +19,10 @@ zero level of a two-dimensional projection on an adaptively refined grid.
 
 from __future__ import annotations
 
-import operator
 import warnings
 from collections.abc import Sequence
 from functools import cached_property
+from typing import Any
 
 import contourpy
 import numpy as np
@@ -30,13 +30,12 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
+from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
-from ..estimator.reach import ReachableSet
-from ..sets.base import Ball, Ellipsoid, SeedLike, Set, _check_count
+from ..config import defaults
 
-__all__ = ["ProjectedSet"]
+__all__ = ["HiddenMinimization"]
 
-FloatArray = NDArray[np.float64]
 
 #: Newton iterations per point, at most.
 _MAX_ITER = 30
@@ -55,12 +54,6 @@ _DECREMENT_TOL = 1e-10
 _HESSIAN_STEP = 1e-5
 #: Relative floor of the Hessian's absolute eigenvalues (saddle-free Newton).
 _EIG_FLOOR = 1e-8
-#: Minima up to this level are evaluated once more with `AccuracyWarning`
-#: enabled: the ±5 % shell of a ball-shaped set (level 1.05² - 1 ≈ 0.1),
-#: where membership is decided.  Farther out a reachable set may extrapolate
-#: slightly beyond its data (it warns up to level 0.25 for its own queries)
-#: with no doubt about the sign.
-_TRUST_LEVEL = 0.1
 #: `contour` starts from a grid with at least this many nodes per axis and
 #: halves its spacing, level by level, in the cells the curve crosses.
 _COARSE_NODES = 12
@@ -68,92 +61,21 @@ _COARSE_NODES = 12
 _MAX_WIDEN = 3
 
 
-class ProjectedSet(Set):
-    r"""The projection of a set onto some of its coordinates.
+class HiddenMinimization:
+    """The search behind `koopreach.ProjectedSet`: minima of a level over hidden coordinates.
 
-    A point ``p`` (shape ``(len(dims),)``) is inside when some state ``x`` of
-    `set` has ``x[dims] = p``.  The level function is the minimum of the
-    set's level over the hidden coordinates ``z`` (those not in `dims`),
-    within the hidden part ``[l_h, u_h]`` of ``set.bounds()``:
-
-    .. math::
-
-        g_d(p) = \min_{l_h \le z \le u_h} g(p \oplus z), \qquad
-        \nabla g_d(p) = \nabla_d g(p \oplus z^*(p)),
-
-    the gradient by the envelope theorem at the minimizer ``z*``.  Both are
-    exact for a convex ``g`` (an ellipsoid's projection is the ellipse
-    ``(p - c_d)ᵀ ((M⁻¹)_{dd})⁻¹ (p - c_d) <= 1``) up to the tolerance below.
-
-    The minimum is found for all query points at once.  Starting points are
-    the hidden coordinates of points of the set (anchors) nearest to ``p`` in
-    the projected plane (a `scipy.spatial.cKDTree` on coordinates scaled by
-    the box): for a `ReachableSet`, images of interior and boundary samples of
-    its base set under its flow map (`ReachableSet.pushforward`), which lie
-    in the set by construction; for other sets, `Set.sample`.  The best of
-    `n_starts` starts (lowest level) is refined by bound-constrained Newton
-    steps (Hessian by forward differences of ``∇g`` at the first step, BFGS
-    updates after; absolute eigenvalues so that every step descends;
-    variables held at a bound where the gradient pushes outward) with an
-    Armijo backtracking line search, until the Newton decrement is below
-    1e-10.  The result is a local minimum; a point of a
-    fibre ``{z : p ⊕ z ∈ S}`` with several components may be classified by a
-    component that is not the lowest, but never as inside when no start
-    reaches ``g <= 0``.
-
-    `AccuracyWarning` of a reachable set is silenced on the trial states of
-    the search; ``g`` is evaluated once more, warnings enabled, at the
-    minimizers whose level is ``<= 0.1`` (the ±5 % shell of a ball-shaped set,
-    where membership is decided), so it is issued when such a value rests on
-    untrusted states.
-
-    Parameters
-    ----------
-    set : Set
-        The set to project, of dimension ``set.ndim``.
-    dims : sequence of int
-        The coordinates kept, in the order of the projected axes: distinct
-        integers in ``[0, set.ndim)``, at least one.
-    n_anchors : int, optional
-        Number of anchor points (default 2000): more gives closer starts.
-    n_starts : int, optional
-        Anchors screened per query point (default 4).
-    seed : int, numpy.random.Generator or None, optional
-        Seed of the anchor sampling (default 0).
-
-    Attributes
-    ----------
-    set : Set
-        The projected set.
-    dims : tuple of int
-        The kept coordinates.
-    hidden : tuple of int
-        The coordinates minimized over, in increasing order.
-
-    Raises
-    ------
-    ValueError
-        If `dims` is empty, has repeated entries, non-integers or entries
-        outside ``[0, set.ndim)``, or `n_anchors` or `n_starts` is not positive.
-    TypeError
-        If `set` is not a `Set`.
-
-    Examples
-    --------
-    >>> import koopreach as kr
-    >>> disc = kr.Ball([0.0, 0.0, 0.0], 1.0).projection((0, 2))
-    >>> disc.contains([[0.6, 0.6], [0.8, 0.8]]).tolist()
-    [True, False]
+    A mixin of `koopreach.Set` (it relies on ``_check_points``); it reads only
+    the projected set's `Set` methods, so it works for every set type.
     """
 
-    def __init__(self, set: Set, dims: Sequence[int], *, n_anchors: int = 2000,
+    def __init__(self, set: Any, dims: Sequence[int | str], *, n_anchors: int = 2000,
                  n_starts: int = 4, seed: SeedLike = 0) -> None:
-        if not isinstance(set, Set):
+        if not hasattr(set, "level") or not hasattr(set, "ndim"):
             raise TypeError(f"set must be a koopreach.Set, got {type(set).__name__}")
         self._set = set
-        self._dims = _check_dims(dims, set.ndim)
+        self._dims = set.dims_of(dims)
         self._hidden = tuple(i for i in range(set.ndim) if i not in self._dims)
-        if _check_count(n_anchors) < 1 or _check_count(n_starts) < 1:
+        if check_count(n_anchors) < 1 or check_count(n_starts) < 1:
             raise ValueError(f"n_anchors and n_starts must be positive, got {n_anchors} "
                              f"and {n_starts}")
         self._n_anchors = int(n_anchors)
@@ -163,7 +85,7 @@ class ProjectedSet(Set):
         self._lower, self._upper = lo, hi
 
     @property
-    def set(self) -> Set:
+    def set(self) -> Any:
         """The projected set."""
         return self._set
 
@@ -204,7 +126,10 @@ class ProjectedSet(Set):
             The projected level: ``<= 0`` inside the projection.
         """
         P = self._check_points(P)
-        return self._minimize(P, self._anchor_starts(P))[0]
+        out = np.full(P.shape[0], np.nan)  # NaN rows stay NaN: outside
+        ok = np.all(np.isfinite(P), axis=1)
+        out[ok] = self._minimize(P[ok], self._anchor_starts(P[ok]))[0]
+        return out
 
     def gradient(self, P: ArrayLike) -> FloatArray:
         """Evaluate ``∇g_d(p) = ∇_d g(p ⊕ z*)`` (envelope theorem); see `Set.gradient`.
@@ -223,8 +148,11 @@ class ProjectedSet(Set):
             The gradient, one per row.
         """
         P = self._check_points(P)
-        Z = self._minimize(P, self._anchor_starts(P))[1]
-        return self._set.gradient(self._assemble(P, Z))[:, list(self._dims)]
+        out = np.full(P.shape, np.nan)
+        ok = np.all(np.isfinite(P), axis=1)
+        Z = self._minimize(P[ok], self._anchor_starts(P[ok]))[1]
+        out[ok] = self._set.gradient(self._assemble(P[ok], Z))[:, list(self._dims)]
+        return out
 
     def contains(self, P: ArrayLike) -> NDArray[np.bool_]:
         """Test ``g_d(p) <= 0``, stopping each search once a start or step reaches it.
@@ -240,7 +168,10 @@ class ProjectedSet(Set):
             Whether each point lies in the projection.
         """
         P = self._check_points(P)
-        return self._minimize(P, self._anchor_starts(P), target=0.0)[0] <= 0.0
+        out = np.zeros(P.shape[0], bool)
+        ok = np.all(np.isfinite(P), axis=1)
+        out[ok] = self._minimize(P[ok], self._anchor_starts(P[ok]), target=0.0)[0] <= 0.0
+        return out
 
     def contour(self, resolution: int | tuple[int, int] = 120, *,
                 margin: float = 0.1) -> list[FloatArray]:
@@ -289,7 +220,7 @@ class ProjectedSet(Set):
         if self.ndim != 2:
             raise ValueError(f"contour needs a 2-D projection, got dims={self._dims}")
         nu, nv = (resolution, resolution) if np.ndim(resolution) == 0 else resolution
-        nu, nv = _check_count(nu), _check_count(nv)
+        nu, nv = check_count(nu), check_count(nv)
         if min(nu, nv) < 4:
             raise ValueError(f"resolution must be at least 4, got {resolution!r}")
         if not margin >= 0:
@@ -404,17 +335,10 @@ class ProjectedSet(Set):
         """KD-tree of the anchors' kept coordinates (scaled) and their hidden ones."""
         S, n = self._set, self._n_anchors
         rng = np.random.default_rng(self._seed)
-        if isinstance(S, ReachableSet):
-            base = S.base_set
-            X0 = np.vstack([base.sample(n - n // 2, seed=rng),
-                            base.sample_boundary(n // 2, seed=rng)])
-            X, ok = S.pushforward(X0)
-            X = X[ok & np.all(np.isfinite(X), axis=1)]
-            if X.shape[0] == 0:
-                raise RuntimeError(f"no image of the base set of {S!r} stayed in its "
-                                   "fitted region")
-        else:
-            X = np.asarray(S.sample(n, seed=rng), dtype=float)
+        X = S.anchor_points(n, seed=rng)
+        X = X[np.all(np.isfinite(X), axis=1)]
+        if X.shape[0] == 0:
+            raise RuntimeError(f"no anchor point of {S!r} was found")
         return cKDTree(X[:, list(self._dims)] / self._scale()), X[:, list(self._hidden)]
 
     def _anchor_starts(self, P: FloatArray, k: int | None = None) -> FloatArray:
@@ -438,19 +362,16 @@ class ProjectedSet(Set):
 
         For ``g = (x − c)ᵀM(x − c) − 1`` (a ball: ``M = I/r²``) the minimizer is
         ``z* = c_h − M_hh⁻¹ M_hd (p − c_d)`` and the Hessian in z is ``2 M_hh``;
-        no search is needed.  Returns None for every other set (subclasses
-        included, which may redefine the level).
+        no search is needed.  Returns None for sets without such a form
+        (`Set.quadratic_form`).
         """
-        S = self._set
-        if type(S) is Ball:
-            M = np.eye(S.ndim) / S.radius ** 2
-        elif type(S) is Ellipsoid:
-            M = S.matrix
-        else:
+        form = self._set.quadratic_form()
+        if form is None:
             return None
+        center, M = form
         d, h = list(self._dims), list(self._hidden)
         Mhh = M[np.ix_(h, h)]
-        Z = S.center[h] - (P - S.center[d]) @ np.linalg.solve(Mhh, M[np.ix_(h, d)]).T
+        Z = center[h] - (P - center[d]) @ np.linalg.solve(Mhh, M[np.ix_(h, d)]).T
         return Z, np.broadcast_to(2.0 * Mhh, (P.shape[0],) + Mhh.shape).copy()
 
     def _minimize(self, P: FloatArray, starts: FloatArray, target: float | None = None,
@@ -558,7 +479,7 @@ class ProjectedSet(Set):
         # One evaluation outside the silenced search: a reachable set warns
         # if the values that decide membership rest on states it cannot be
         # trusted at.
-        near = np.flatnonzero(g <= _TRUST_LEVEL)
+        near = np.flatnonzero(g <= defaults["projection.trust_level"])
         if near.size:
             g[near] = self._set.level(self._assemble(P[near], Z[near]))
         return g, Z, H
@@ -629,29 +550,6 @@ def _newton_direction(H: FloatArray, G: FloatArray, held: NDArray[np.bool_]) -> 
     lam = np.maximum(lam, _EIG_FLOOR * lam.max(axis=1, keepdims=True) + 1e-300)
     d = -np.einsum("nij,nj->ni", V, np.einsum("nji,nj->ni", V, G) / lam)
     return np.where(held, 0.0, d)
-
-
-def _check_dims(dims: Sequence[int], ndim: int) -> tuple[int, ...]:
-    """``dims`` as a tuple of distinct ints in ``[0, ndim)``, or ValueError."""
-    try:
-        items = list(dims)
-    except TypeError:
-        raise ValueError(f"dims must be a sequence of integers, got {dims!r}") from None
-    out = []
-    for d in items:
-        if isinstance(d, bool | np.bool_):
-            raise ValueError(f"dims must hold integers, got {d!r} in {dims!r}")
-        try:
-            out.append(operator.index(d))
-        except TypeError:
-            raise ValueError(f"dims must hold integers, got {d!r} in {dims!r}") from None
-    if not out:
-        raise ValueError("dims must not be empty")
-    if len(set(out)) != len(out):
-        raise ValueError(f"dims must not repeat coordinates, got {out}")
-    if min(out) < 0 or max(out) >= ndim:
-        raise ValueError(f"dims must lie in [0, {ndim}) for a set of dimension {ndim}, got {out}")
-    return tuple(out)
 
 
 def _crossed(values: FloatArray, filled: bool) -> bool:

@@ -95,8 +95,18 @@ def _check_params(params: Mapping[str, float] | None) -> dict[str, float]:
     if unknown:
         raise ValueError(
             f"unknown quarter-car parameter(s) {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    merged = {**DEFAULT_PARAMS, **params}
-    for name, value in merged.items():
+    return _check_values({**DEFAULT_PARAMS, **params})
+
+
+def _check_values(params: Mapping[str, float]) -> dict[str, float]:
+    """The quarter-car entries of `params` as floats: finite, masses > 0, others >= 0.
+
+    Other entries (parameters of other subsystems of an interconnection,
+    which python-control passes to every subsystem) are ignored.
+    """
+    merged = {}
+    for name in DEFAULT_PARAMS:
+        value = params[name]
         try:
             value = float(value)
         except (TypeError, ValueError):
@@ -130,6 +140,9 @@ def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float])
     ndarray, shape (4,) or (4, N)
         Time derivatives (m/s, m/s², m/s, m/s²).
     """
+    # Checked on every call: python-control passes run-time parameter
+    # overrides (params= of a simulation or a koopreach query) only here.
+    params = _check_values(params)
     x1, x2, x3, x4 = np.asarray(x, float)
     u = np.asarray(u, float)
     r = u[0]

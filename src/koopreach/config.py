@@ -1,0 +1,121 @@
+"""Tunable settings of koopreach, in one documented place.
+
+Like python-control's ``control.config.defaults``, `defaults` is a plain
+dictionary read at call time, so a change applies to every later fit and
+query::
+
+    import koopreach as kr
+    kr.config.defaults["fit.shell_margin"] = 0.2
+
+Fits are cached by every setting that changes them, these included, so a
+changed value is never silently ignored.  `reset_defaults` restores the
+values below.  Units: times in s; "relative" values are fractions of a set's
+size (half the smallest side of its bounds) unless stated.
+
+Fit (`koopreach.KoopmanReach`)
+    ``fit.shell_margin`` (0.12)
+        Half-width of the shell of initial states around the set's boundary
+        that data trajectories start from, relative to the set's extent along
+        each normal.
+    ``fit.boundary_fraction`` (0.7)
+        Fraction of the data trajectories starting in that shell (the rest
+        start inside the set): the sign of the level near the boundary decides
+        membership.
+    ``fit.n_validation`` (256)
+        Trajectories from the set's boundary that validate a fit (never fitted).
+    ``fit.trajectories`` ((300, 1500, 2))
+        Data trajectories per fit: ``clip(per_term · M, low, high)`` for a basis
+        of M terms (``n_trajectories`` overrides).
+    ``fit.timepts`` ((33, 16))
+        Time grid of the data: at least the first number of points, and the
+        second per period of the fastest eigenvalue.
+    ``fit.points_per_term`` (25)
+        Data states per basis term used by one segment's least squares.
+    ``fit.holdout`` (0.15)
+        Fraction of a segment's data held out to measure the PDE residual.
+    ``fit.degrees`` ({1: (9, 13), 2: (7, 11), 3: (5, 7), 4: (5, 7)})
+        Degree ladder of the refinement by state dimension; larger systems
+        use ``fit.degrees_large``.
+    ``fit.degrees_large`` ((3, 5))
+        Degree ladder for more than four states.
+    ``fit.bisection_gain`` (0.8)
+        Bisection of the horizon stops when three bisections did not bring
+        the boundary error below this fraction of its value before them.
+    ``fit.warn_factor`` (4.0)
+        `AccuracyWarning` when the boundary error exceeds this times ``tol``.
+    ``fit.flow_rtol``, ``fit.flow_atol`` (1e-10, 1e-12)
+        DOP853 tolerances of the data and validation trajectories.
+
+Queries (`koopreach.ReachableSet`, `koopreach.ProjectedSet`)
+    ``query.trust_level`` (0.25)
+        States with a level up to this (a ball's ±12 % shell) whose inverse
+        failed or left the fitted region raise `AccuracyWarning`; farther out
+        the sign is not in doubt.
+    ``query.bounds_pad`` (0.05)
+        Padding of a reachable set's bounds, relative to the data's extent.
+    ``projection.trust_level`` (0.1)
+        Minima of a projection up to this level are evaluated once more with
+        warnings enabled; it must not exceed ``query.trust_level``.
+
+Unions over parameter intervals (`koopreach.reach_union`)
+    ``union.tol`` (0.01), ``union.max_members`` (128), ``union.n_boundary`` (600)
+        Convergence tolerance (relative), member budget and boundary states per
+        member of the adaptive union.
+
+Support functions (`koopreach.Set.support`)
+    ``support.n_candidates`` (4000), ``support.n_starts`` (6),
+    ``support.start_separation`` (0.25), ``support.fd_step`` (1e-6)
+        Boundary samples scored for starting points, local searches, their
+        least separation (relative to the set's largest half-side) and the
+        central-difference step of a flow map (relative to the base set).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+__all__ = ["defaults", "reset_defaults", "fit_settings"]
+
+_DEFAULTS: dict[str, Any] = {
+    "fit.shell_margin": 0.12,
+    "fit.boundary_fraction": 0.7,
+    "fit.n_validation": 256,
+    "fit.trajectories": (300, 1500, 2),
+    "fit.timepts": (33, 16),
+    "fit.points_per_term": 25,
+    "fit.holdout": 0.15,
+    "fit.degrees": {1: (9, 13), 2: (7, 11), 3: (5, 7), 4: (5, 7)},
+    "fit.degrees_large": (3, 5),
+    "fit.bisection_gain": 0.8,
+    "fit.warn_factor": 4.0,
+    "fit.flow_rtol": 1e-10,
+    "fit.flow_atol": 1e-12,
+    "query.trust_level": 0.25,
+    "query.bounds_pad": 0.05,
+    "projection.trust_level": 0.1,
+    "union.tol": 0.01,
+    "union.max_members": 128,
+    "union.n_boundary": 600,
+    "support.n_candidates": 4000,
+    "support.n_starts": 6,
+    "support.start_separation": 0.25,
+    "support.fd_step": 1e-6,
+}
+
+#: The settings in force; see the module docstring.
+defaults: dict[str, Any] = copy.deepcopy(_DEFAULTS)
+
+
+def reset_defaults() -> None:
+    """Restore every setting of `defaults` to its documented value."""
+    defaults.clear()
+    defaults.update(copy.deepcopy(_DEFAULTS))
+
+
+def fit_settings() -> tuple:
+    """The ``fit.*`` settings in force as a hashable key (for the fit cache)."""
+    def frozen(v: Any) -> Any:
+        return tuple(sorted(v.items())) if isinstance(v, dict) else v
+
+    return tuple(sorted((k, frozen(v)) for k, v in defaults.items() if k.startswith("fit.")))

@@ -1,0 +1,119 @@
+"""The system at one parameter value: vector field, equilibrium and spectrum."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import control as ct
+import numpy as np
+
+from .._typing import FloatArray
+from ..koopman.eigenfunctions import spectrum
+from ..systems.dynamics import VectorField, vector_field
+
+__all__ = ["Model", "make_model"]
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """Vector field, hyperbolic equilibrium and spectrum for one parameter value.
+
+    Attributes
+    ----------
+    field : VectorField
+        ``f(x)`` with the inputs held at their equilibrium value.
+    xeq : ndarray (n,)
+        The equilibrium.
+    A : ndarray (n, n)
+        ``Df(xeq)``.
+    eigenvalues : ndarray (n,) complex
+        Eigenvalues of A, conjugate pairs adjacent.
+    left_eigenvectors : ndarray (n, n) complex
+        Column i: left eigenvector of ``eigenvalues[i]``.
+    """
+
+    field: VectorField
+    xeq: FloatArray
+    A: FloatArray
+    eigenvalues: np.ndarray
+    left_eigenvectors: np.ndarray
+
+
+def _is_equilibrium(F: VectorField, x: FloatArray) -> bool:
+    with np.errstate(all="ignore"):
+        fx, J = F(x), F.jacobian(x)
+    return bool(np.all(np.isfinite(fx)) and np.all(np.isfinite(J)) and np.linalg.norm(fx)
+                <= 1e-10 * max(1.0, np.linalg.norm(J) * max(1.0, np.linalg.norm(x))))
+
+
+def _operating_point(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
+                     params: Mapping[str, float], starts: list[FloatArray]) -> FloatArray:
+    """An equilibrium by `control.find_operating_point` from each start in turn."""
+    for x0 in starts:
+        try:
+            op = ct.find_operating_point(sys, x0, ueq, params=dict(params))
+        except Exception:  # python-control's own failures (e.g. algebraic loops)
+            continue
+        states = getattr(op, "states", None)
+        if states is None:
+            continue
+        x = np.asarray(states, float).reshape(-1)
+        if x.shape == (sys.nstates,) and np.all(np.isfinite(x)) and _is_equilibrium(F, x):
+            return x
+    raise ValueError(
+        f"no equilibrium of {sys.name!r} was found from {[s.tolist() for s in starts]} "
+        "(control.find_operating_point failed); pass xeq=, the hyperbolic equilibrium "
+        "the sets are analysed around")
+
+
+def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
+               params: Mapping[str, float], start: FloatArray | None = None) -> Model:
+    """The `Model` of `sys` at `params`, its equilibrium found or checked.
+
+    Parameters
+    ----------
+    sys : control.NonlinearIOSystem
+        The system.
+    xeq : array_like or None
+        The equilibrium, or None to take the origin if it is one, else search
+        with `control.find_operating_point` from the origin and from `start`.
+    ueq : ndarray (ninputs,)
+        The constant input.
+    params : dict
+        Parameter values (validated by the caller).
+    start : ndarray (n,), optional
+        A second starting point of the search (the query set's centre).
+
+    Returns
+    -------
+    Model
+
+    Raises
+    ------
+    ValueError
+        If `xeq` has the wrong shape, is not finite or not an equilibrium, no
+        equilibrium is found, or the linearization is not hyperbolic or not
+        diagonalizable.
+    """
+    n = sys.nstates
+    F = vector_field(sys, ueq, params)
+    if xeq is not None:
+        x = np.asarray(xeq, float).reshape(-1)
+        if x.shape != (n,):
+            raise ValueError(f"xeq must have shape ({n},), got {np.shape(xeq)}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"xeq must be finite, got {x.tolist()}")
+        if not _is_equilibrium(F, x):
+            raise ValueError(f"xeq={x.tolist()} is not an equilibrium: |f(xeq, ueq)| = "
+                             f"{np.linalg.norm(F(x)):.3g}")
+    elif _is_equilibrium(F, np.zeros(n)):
+        x = np.zeros(n)
+    else:
+        starts = [np.zeros(n)] + ([np.asarray(start, float)] if start is not None else [])
+        x = _operating_point(sys, F, ueq, params, starts)
+    A = F.jacobian(x)
+    if not np.all(np.isfinite(A)):
+        raise ValueError(f"the Jacobian of {sys.name!r} at xeq={x.tolist()} is not finite")
+    lam, W, _ = spectrum(A)
+    return Model(F, x, A, lam, W)

@@ -1,0 +1,221 @@
+r"""`ReachableSet`: a forward or backward reachable set as a level set.
+
+For a base set ``S = {x : g(x) <= 0}`` (paper Section 4) the backward
+reachable set at time t is ``{x : g(s_t(x)) <= 0}`` (eq. 15) and the forward
+one ``{x : g(s_{−t}(x)) <= 0}`` (eq. 16).  The flow map comes from the
+fitted conjugacy, so the level is ``g(Φ⁻¹(e^{∓Λt} Φ(x)))`` — g is never
+truncated — or, with ``method="modes"``, the paper's Koopman-mode expansion.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from typing import Any
+
+import control as ct
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import minimize
+
+from .._typing import FloatArray, SeedLike
+from .._warnings import AccuracyWarning
+from ..config import defaults
+from ..sets.base import Set
+from ..sets.support import best_starts, direction, size
+from .fitting import Fit
+
+__all__ = ["ReachableSet"]
+
+
+class ReachableSet(Set):
+    """A forward or backward reachable set ``{x : level(x) <= 0}``.
+
+    Obtained from `KoopmanReach.forward` or `KoopmanReach.backward`.  It is a
+    `koopreach.Set` (sampling, containment, support, projection), so it can
+    be the initial or target set of another query.
+
+    What it promises: membership is decided by the fitted flow map, whose
+    validated boundary error (`diagnostics.boundary_error`, the mean distance
+    from the base set's boundary of accurately flowed boundary states pulled
+    back, relative to the set's size) is at most ``tol`` unless
+    `AccuracyWarning` was issued; states misclassified by such a set lie
+    within about that distance of the true boundary.  It is not an outer
+    approximation: ask for ``guarantee=`` for one.
+
+    Attributes
+    ----------
+    base_set : Set
+        The initial (forward) or target (backward) set.
+    t : float
+        Time (s).
+    direction : {'forward', 'backward'}
+    method : {'flow', 'modes'}
+    params : dict
+        The parameter values it was computed for.
+    diagnostics : FitDiagnostics
+        The diagnostics of the fit behind it.
+    """
+
+    def __init__(self, fit: Fit, t: float, method: str, params: Mapping[str, float],
+                 state_labels: tuple[str, ...] | None = None,
+                 state_units: tuple[str, ...] | None = None) -> None:
+        self._fit = fit
+        self.base_set = fit.base_set
+        self.t = float(t)
+        self.direction = "forward" if fit.sign > 0 else "backward"
+        self.method = method
+        self.params = dict(params)
+        self.diagnostics = fit.diagnostics
+        self._labels = state_labels
+        self._units = state_units
+
+    def __repr__(self) -> str:
+        params = f", params={self.params!r}" if self.params else ""
+        return (f"ReachableSet({self.direction}, t={self.t:g}, base_set={self.base_set!r}, "
+                f"method={self.method!r}{params})")
+
+    @property
+    def ndim(self) -> int:
+        """State dimension."""
+        return self.base_set.ndim
+
+    @property
+    def state_labels(self) -> tuple[str, ...] | None:
+        """The system's state names."""
+        return self._labels
+
+    @property
+    def state_units(self) -> tuple[str, ...] | None:
+        """The states' units, where the system declares them."""
+        return self._units
+
+    @property
+    def fit(self) -> Fit:
+        """The immutable fit behind this set."""
+        return self._fit
+
+    def bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Box holding the set: the data trajectories' extent at time t, padded."""
+        times, slices = self._fit.times, self._fit.slices
+        k = np.searchsorted(times, self.t)
+        ks = sorted({max(k - 1, 0), min(k, times.size - 1)})
+        lo = slices[ks, 0].min(axis=0)
+        hi = slices[ks, 1].max(axis=0)
+        pad = defaults["query.bounds_pad"] * (hi - lo)
+        return lo - pad, hi + pad
+
+    def pullback(self, X: ArrayLike) -> tuple[FloatArray, np.ndarray]:
+        """States of the base set's time that flow to (or from) X.
+
+        Returns ``(X0, ok)``: X0 (N, n) the image of X under ``s_{−t}``
+        (forward) or ``s_t`` (backward); ok marks rows whose Newton solve
+        converged inside the fitted region.
+        """
+        X = self._check_points(X)
+        X0, ok, _ = self._fit.conjugacy.pullback(X, self.t)
+        return X0, ok
+
+    def pushforward(self, X0: ArrayLike) -> tuple[FloatArray, np.ndarray]:
+        """Images at this set's time of base-set states X0 (N, n).
+
+        ``s_t(X0)`` (forward) or ``s_{−t}(X0)`` (backward) through the fitted
+        conjugacy; the boundary of the base set maps onto this set's
+        boundary.  Returns ``(X, ok)`` as `pullback`.
+        """
+        X0 = self._check_points(X0)
+        return self._fit.conjugacy.pushforward(X0, self.t)
+
+    def level(self, X: ArrayLike) -> FloatArray:
+        """Level function, <= 0 inside, for states X (N, n)."""
+        X = self._check_points(X)
+        if self.method == "modes":
+            return self._fit.modes.level(X, self.t)
+        X0, ok, _ = self._fit.conjugacy.pullback(X, self.t)
+        g = self.base_set.level(X0)
+        self._check_trust(X, g, ok)
+        return g
+
+    def gradient(self, X: ArrayLike) -> FloatArray:
+        """Gradient of `level` (N, n), by the chain rule through the flow map."""
+        X = self._check_points(X)
+        if self.method == "modes":
+            return self._fit.modes.gradient(X, self.t)
+        X0, _, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
+        return np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
+
+    def boundary_points(self, n: int, seed: SeedLike = 0) -> FloatArray:
+        """The base set's boundary samples pushed forward (rows that failed dropped)."""
+        X, ok = self.pushforward(self.base_set.sample_boundary(n, seed=seed))
+        return X[ok]
+
+    def anchor_points(self, n: int, seed: SeedLike = 0) -> FloatArray:
+        """Images of interior and boundary samples of the base set (rows that failed dropped)."""
+        rng = np.random.default_rng(seed)
+        base = self.base_set
+        X0 = np.vstack([base.sample(n - n // 2, seed=rng), base.sample_boundary(n // 2, seed=rng)])
+        X, ok = self.pushforward(X0)
+        return X[ok & np.all(np.isfinite(X), axis=1)]
+
+    def support(self, c: ArrayLike, return_state: bool = False
+                ) -> float | tuple[float, FloatArray]:
+        """``max cᵀx`` over the set, searched over the base set through the flow map.
+
+        The maximum of ``cᵀ s(x0)`` is attained on the base set's boundary,
+        which the flow maps onto this set's boundary: the best of
+        ``support.n_candidates`` boundary samples is refined by SLSQP
+        (central-difference derivatives of the flow map) from the best
+        ``support.n_starts`` samples kept apart.  A lower bound of the fitted
+        set's support; a local search cannot exclude a narrower maximum.
+        """
+        c = direction(c, self.ndim)
+        base = self.base_set
+        X0 = base.sample_boundary(defaults["support.n_candidates"], seed=0)
+        X, ok = self.pushforward(X0)
+        X0, X = X0[ok], X[ok]
+        if len(X) == 0:
+            raise RuntimeError(f"the flow map of {self!r} failed on every boundary sample")
+        best = int(np.argmax(X @ c))
+        value, state = float(X[best] @ c), X[best]
+        step = defaults["support.fd_step"] * size(base)
+        n = base.ndim
+
+        def objective(x0: FloatArray) -> tuple[float, FloatArray]:
+            """``-cᵀ s(x0)`` and its central-difference gradient, in one pushforward."""
+            P = np.vstack([x0, x0 + step * np.eye(n), x0 - step * np.eye(n)])
+            Y = self.pushforward(P)[0] @ c
+            return -Y[0], -(Y[1:n + 1] - Y[n + 1:]) / (2 * step)
+
+        for x0 in best_starts(X0, X @ c, size(base)):
+            res = minimize(objective, x0, jac=True, method="SLSQP",
+                           options={"ftol": 1e-12, "maxiter": 100},
+                           **base.optimizer_constraints())
+            Y, ok1 = self.pushforward(res.x)
+            if ok1[0] and base.level(res.x)[0] <= 1e-9 and float(Y[0] @ c) > value:
+                value, state = float(Y[0] @ c), Y[0]
+        return (value, state) if return_state else value
+
+    def plot(self, *args: Any, **kwargs: Any) -> ct.ControlPlot:
+        """Plot this set's projection; see `koopreach.reachable_set_plot`.
+
+        Returns
+        -------
+        control.ControlPlot
+        """
+        # The one upward import of the package, as python-control's
+        # TimeResponseData.plot: plotting builds on the sets, not the reverse.
+        from ..plot import reachable_set_plot
+
+        return reachable_set_plot(self, *args, **kwargs)
+
+    def _check_trust(self, X: FloatArray, g: FloatArray, ok: np.ndarray) -> None:
+        lo, hi = self.bounds()
+        near = (g <= defaults["query.trust_level"]) & np.all((X >= lo) & (X <= hi), axis=1)
+        bad = near & ~ok
+        if bad.any():
+            warnings.warn(
+                f"{int(bad.sum())} of {X.shape[0]} query states at or near the "
+                f"{self.direction} set (t={self.t:g}) left the fitted region or the "
+                "eigenfunction inverse did not converge; their level values are "
+                "extrapolated.  Query closer to the set, or refit with a larger set or a "
+                "longer horizon (see docs/limitations.md)", AccuracyWarning, stacklevel=3)
