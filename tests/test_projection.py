@@ -11,8 +11,8 @@ from scipy.linalg import expm
 from scipy.spatial import ConvexHull, cKDTree
 
 import koopreach as kr
-from koopreach.koopman.flow import flow
 from koopreach import ProjectedSet
+from koopreach.koopman.flow import flow
 from koopreach.systems.dynamics import vector_field
 
 CENTER = np.array([0.5, 0.5, 0.0, 0.0])

@@ -12,6 +12,7 @@ from .analysis.sensitivity import SensitivityTable, sensitivity
 from .analysis.tube import simulate_tube
 from .estimator.diagnostics import FitDiagnostics
 from .estimator.parameters import Interval
+from .estimator.persistence import load
 from .estimator.reach import KoopmanReach
 from .estimator.reachable_set import ReachableSet
 from .estimator.union import reach_union
@@ -26,5 +27,5 @@ __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet",
            "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet", "FitDiagnostics",
            "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
-           "design_sweep", "DesignPoint", "config"]
+           "design_sweep", "DesignPoint", "config", "load"]
 __version__ = "0.1.0"

@@ -12,7 +12,7 @@ from .._typing import FloatArray
 __all__ = ["FitDiagnostics"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FitDiagnostics:
     """Diagnostics of one eigenfunction fit (immutable).
 

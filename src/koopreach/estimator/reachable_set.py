@@ -24,6 +24,7 @@ from ..config import defaults
 from ..sets.base import Set
 from ..sets.support import best_starts, direction, size
 from .fitting import Fit
+from .records import fit_from_record, fit_record
 
 __all__ = ["ReachableSet"]
 
@@ -194,6 +195,26 @@ class ReachableSet(Set):
             if ok1[0] and base.level(res.x)[0] <= 1e-9 and float(Y[0] @ c) > value:
                 value, state = float(Y[0] @ c), Y[0]
         return (value, state) if return_state else value
+
+    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
+        """The fitted flow map and base set for `Set.save`; see `Set.to_record`."""
+        return {"kind": "ReachableSet", "t": self.t, "method": self.method,
+                "params": {k: float(v) for k, v in self.params.items()},
+                "state_labels": self.state_labels,
+                "state_units": self.state_units,
+                "fit": fit_record(self._fit, f"{prefix}.fit", arrays),
+                "base": self.base_set.to_record(f"{prefix}.base", arrays)}
+
+    @classmethod
+    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
+                    load: Any) -> ReachableSet:
+        """Rebuild from `to_record`'s output; see `Set.from_record`."""
+        base = load(meta["base"], f"{prefix}.base", arrays)
+        fit = fit_from_record(meta["fit"], f"{prefix}.fit", arrays, base)
+        labels, units = meta["state_labels"], meta["state_units"]
+        return cls(fit, meta["t"], meta["method"], meta["params"],
+                   None if labels is None else tuple(labels),
+                   None if units is None else tuple(units))
 
     def plot(self, *args: Any, **kwargs: Any) -> ct.ControlPlot:
         """Plot this set's projection; see `koopreach.reachable_set_plot`.

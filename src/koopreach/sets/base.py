@@ -18,8 +18,10 @@ their arrays are read-only copies of the arguments.
 from __future__ import annotations
 
 import abc
+import json
 import operator
-from collections.abc import Sequence
+import os
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -37,6 +39,8 @@ __all__ = ["Set", "ProjectedSet"]
 _BOUNDARY_TOL = 1e-12
 _NEWTON_ITERS = 60
 _NEWTON_ROUNDS = 10
+#: Format tag of the files `Set.save` writes.
+FORMAT = "koopreach.set/1"
 #: States per batch of `Set.volume` (bounds its memory).
 _VOLUME_CHUNK = 2**16
 
@@ -334,6 +338,51 @@ class Set(abc.ABC):
         coordinates.  The default is None (no closed form).
         """
         return None
+
+    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
+        """Describe the set for `save`: JSON metadata, its arrays added to `arrays`.
+
+        Set types defined by arrays override this and the classmethod
+        `from_record`; the default raises TypeError (a level function that is
+        code cannot be saved without pickle).
+
+        Parameters
+        ----------
+        prefix : str
+            Prefix of the keys of this set's arrays.
+        arrays : dict
+            Arrays of the file, to add to.
+
+        Returns
+        -------
+        dict
+            JSON-serializable metadata with the set's ``kind``.
+        """
+        raise TypeError(f"cannot save a set of type {type(self).__name__}: it is not "
+                        "described by arrays (Ball, Box, Ellipsoid and ReachableSet are)")
+
+    @classmethod
+    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
+                    load: Callable[[dict, str, Any], Set]) -> Set:
+        """Rebuild a set from `to_record`'s output; `load` rebuilds nested sets."""
+        raise TypeError(f"{cls.__name__} cannot be loaded from a file")
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the set to `path`, a portable ``.npz`` (no pickle); read it with `koopreach.load`.
+
+        Parameters
+        ----------
+        path : str or path-like
+            The file (numpy adds ``.npz`` when missing).
+
+        Raises
+        ------
+        TypeError
+            If the set (or its base set) is defined by code, not by arrays.
+        """
+        arrays: dict[str, FloatArray] = {}
+        meta = {"format": FORMAT, "set": self.to_record("set", arrays)}
+        np.savez(path, meta=np.array(json.dumps(meta)), **arrays)
 
     def volume(self, n: int = 100_000, seed: SeedLike = 0) -> tuple[float, float]:
         """Monte Carlo estimate of the set's volume and its standard error.

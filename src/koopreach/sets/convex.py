@@ -100,6 +100,18 @@ class Ball(_ArrayFields, Set):
         """Return the tight box ``c ± r``; see `Set.bounds`."""
         return self.center - self.radius, self.center + self.radius
 
+    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
+        """The set's arrays for `Set.save`; see `Set.to_record`."""
+        arrays[f"{prefix}.center"] = np.asarray(self.center, float)
+        arrays[f"{prefix}.radius"] = np.asarray(self.radius, float)
+        return {"kind": "Ball"}
+
+    @classmethod
+    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
+                    load: Any) -> Ball:
+        """Rebuild from `to_record`'s output; see `Set.from_record`."""
+        return cls(arrays[f"{prefix}.center"], float(arrays[f"{prefix}.radius"]))
+
     def support(self, c: ArrayLike, return_state: bool = False
                 ) -> float | tuple[float, FloatArray]:
         """Exact support ``cᵀx_c + r|c|``, attained at ``x_c + r c/|c|``; see `Set.support`."""
@@ -231,6 +243,18 @@ class Box(_ArrayFields, Set):
         """Test ``lower <= x <= upper`` exactly; see `Set.contains`."""
         X = self._check_points(X)
         return np.all((X >= self.lower) & (X <= self.upper), axis=1)
+
+    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
+        """The set's arrays for `Set.save`; see `Set.to_record`."""
+        arrays[f"{prefix}.lower"] = np.asarray(self.lower, float)
+        arrays[f"{prefix}.upper"] = np.asarray(self.upper, float)
+        return {"kind": "Box"}
+
+    @classmethod
+    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
+                    load: Any) -> Box:
+        """Rebuild from `to_record`'s output; see `Set.from_record`."""
+        return cls(arrays[f"{prefix}.lower"], arrays[f"{prefix}.upper"])
 
     def support(self, c: ArrayLike, return_state: bool = False
                 ) -> float | tuple[float, FloatArray]:
@@ -367,6 +391,18 @@ class Ellipsoid(_ArrayFields, Set):
         Linv = solve_triangular(self._chol, np.eye(self.ndim), lower=True)
         half = np.sqrt(np.sum(Linv**2, axis=0))
         return self.center - half, self.center + half
+
+    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
+        """The set's arrays for `Set.save`; see `Set.to_record`."""
+        arrays[f"{prefix}.center"] = np.asarray(self.center, float)
+        arrays[f"{prefix}.matrix"] = np.asarray(self.matrix, float)
+        return {"kind": "Ellipsoid"}
+
+    @classmethod
+    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
+                    load: Any) -> Ellipsoid:
+        """Rebuild from `to_record`'s output; see `Set.from_record`."""
+        return cls(arrays[f"{prefix}.center"], arrays[f"{prefix}.matrix"])
 
     def support(self, c: ArrayLike, return_state: bool = False
                 ) -> float | tuple[float, FloatArray]:

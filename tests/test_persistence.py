@@ -1,0 +1,62 @@
+"""Issue 9.14: sets saved without pickle answer identically in a fresh process."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import koopreach as kr
+
+PAPER_BALL = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+
+FRESH = """
+import sys, numpy as np, koopreach as kr
+R = kr.load(sys.argv[1])
+X = np.load(sys.argv[2])
+np.save(sys.argv[3], R.level(X))
+np.save(sys.argv[4], R.contains(X))
+"""
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_saved_set_answers_bitwise_identically_in_a_fresh_process(tmp_path, direction):
+    R = getattr(kr.KoopmanReach(kr.quarter_car()), direction)(PAPER_BALL, 0.3,
+                                                              params={"Ks1": 6000.0})
+    lo, hi = R.bounds()
+    X = lo + np.random.default_rng(2).random((3000, 4)) * (hi - lo)
+    path = tmp_path / "set.npz"
+    R.save(path)
+    np.save(tmp_path / "X.npy", X)
+    # Readable as plain arrays plus JSON, with no pickle.
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+    assert meta["set"]["kind"] == "ReachableSet" and meta["set"]["params"] == {"Ks1": 6000.0}
+    subprocess.run([sys.executable, "-c", FRESH, str(path), str(tmp_path / "X.npy"),
+                    str(tmp_path / "level.npy"), str(tmp_path / "inside.npy")], check=True)
+    np.testing.assert_array_equal(np.load(tmp_path / "level.npy"), R.level(X))
+    np.testing.assert_array_equal(np.load(tmp_path / "inside.npy"), R.contains(X))
+    loaded = kr.load(path)
+    assert loaded.diagnostics.to_dict() == R.diagnostics.to_dict()
+    assert loaded.state_labels == R.state_labels and loaded.base_set == PAPER_BALL
+
+
+def test_nested_and_plain_sets_round_trip(tmp_path):
+    reach = kr.KoopmanReach(kr.quarter_car())
+    R = reach.forward(kr.Box([0.4, 0.4, -0.1, -0.1], [0.6, 0.6, 0.1, 0.1]), 0.1)
+    for S in (kr.Ellipsoid([0.0, 1.0], [[2.0, 0.3], [0.3, 1.0]]), kr.Ball([1.0], 2.0), R):
+        S.save(tmp_path / "s.npz")
+        X = np.random.default_rng(0).normal(size=(500, S.ndim)) * 0.3 + S.bounds()[0]
+        np.testing.assert_array_equal(kr.load(tmp_path / "s.npz").level(X), S.level(X))
+
+
+def test_sets_defined_by_code_refuse_to_save(tmp_path):
+    S = kr.LevelSet(lambda X: np.sum(X**2, axis=1) - 1.0, 2, ([-1, -1], [1, 1]))
+    with pytest.raises(TypeError, match="cannot save a set of type LevelSet"):
+        S.save(tmp_path / "s.npz")
+    np.savez(tmp_path / "plain.npz", a=np.zeros(2))
+    with pytest.raises(ValueError, match="not a koopreach set file"):
+        kr.load(tmp_path / "plain.npz")
