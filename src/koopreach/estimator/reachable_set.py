@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import minimize
 
-from .._typing import FloatArray, SeedLike
+from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
 from ..sets.base import Set
@@ -27,6 +27,9 @@ from .fitting import Fit
 from .records import fit_from_record, fit_record
 
 __all__ = ["ReachableSet"]
+
+#: Largest batch of proposals of `ReachableSet.sample` (bounds its memory).
+_MAX_PROPOSALS = 2**17
 
 
 class ReachableSet(Set):
@@ -144,6 +147,62 @@ class ReachableSet(Set):
             return self._fit.modes.gradient(X, self.t)
         X0, _, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
         return np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
+
+    def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
+        """Draw states uniformly from the set, by rejection from the flow map's images.
+
+        Uniform base-set states x0 pushed forward have the density
+        ``q(x) = |det ∂s⁻¹/∂x| / vol(S0)`` on the set (change of variables);
+        a proposal is kept with probability ``w/w̄``, ``w = 1/|det ∂s⁻¹/∂x|``,
+        which makes the kept states uniform.  The bound ``w̄`` is the
+        largest ``w`` of a pilot batch of ``max(4n, 1024)`` proposals, raised
+        by 25 %; the draw is exactly uniform where it holds (a state whose
+        ``w`` exceeds it raises the bound, and the batch is redrawn).
+        Proposals whose flow map failed are dropped.  The base set's own
+        `sample` must be uniform (true for `Ball`, `Box`, `Ellipsoid` and
+        rejection samplers).  With ``method='modes'`` the set is sampled by
+        rejection in `bounds` instead (its level is not a flow map's).
+
+        Parameters
+        ----------
+        n : int
+            Number of states, ``>= 0``.
+        seed : int, numpy.random.Generator or None
+            Seed of the draws.
+
+        Returns
+        -------
+        ndarray, shape (n, ndim)
+        """
+        n = check_count(n)
+        if self.method == "modes":
+            return super().sample(n, seed=seed)
+        rng = np.random.default_rng(seed)
+
+        def propose(m: int) -> tuple[FloatArray, FloatArray]:
+            X, ok = self.pushforward(self.base_set.sample(m, seed=rng))
+            X = X[ok]
+            _, ok2, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
+            with np.errstate(all="ignore"):
+                w = 1.0 / np.abs(np.linalg.det(J))
+            keep = ok2 & np.isfinite(w)
+            return X[keep], w[keep]
+
+        X, w = propose(max(4 * n, 1024))
+        if len(X) == 0:
+            raise RuntimeError(f"the flow map of {self!r} failed on every proposal")
+        bound = 1.25 * w.max()
+        chunks, count = [], 0
+        while count < n:
+            if w.max() > bound:  # the pilot's bound was too low: raise it, redraw
+                bound, chunks, count = 1.25 * w.max(), [], 0
+            kept = X[rng.random(len(X)) * bound < w]
+            chunks.append(kept)
+            count += len(kept)
+            if count < n:
+                X, w = propose(int(min(_MAX_PROPOSALS, max(1024, 1.2 * (n - count) * bound
+                                                               / w.mean()))))
+        return np.concatenate(chunks)[:n]
 
     def boundary_points(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """The base set's boundary samples pushed forward (rows that failed dropped)."""

@@ -1,0 +1,55 @@
+"""ReachableSet's own answers: uniform sampling, volume, repr, names."""
+
+from __future__ import annotations
+
+import control as ct
+import numpy as np
+import pytest
+from scipy import stats
+
+import koopreach as kr
+
+
+def _cubic(t, x, u, p):
+    return -x - x**3
+
+
+def _flow_1d(x0: np.ndarray, t: float) -> np.ndarray:
+    """Exact flow of x' = -x - x³: x(t)² = 1/((1 + 1/x0²) e^{2t} - 1)."""
+    return np.sign(x0) / np.sqrt((1.0 + 1.0 / x0**2) * np.exp(2 * t) - 1.0)
+
+
+@pytest.fixture(scope="module")
+def cubic_set():
+    sys = ct.nlsys(_cubic, None, states=1, inputs=0, name="cubic")
+    return kr.KoopmanReach(sys).forward(kr.Ball([0.8], 0.5), 0.4)
+
+
+def test_samples_are_uniform_on_a_nonlinear_image(cubic_set):
+    # The set is the interval [s_t(0.3), s_t(1.3)]; the flow map compresses
+    # it unevenly, so images of uniform base states are far from uniform.
+    lo, hi = _flow_1d(np.array([0.3, 1.3]), 0.4)
+    X = cubic_set.sample(4000, seed=1)[:, 0]
+    assert X.min() >= lo - 1e-6 and X.max() <= hi + 1e-6
+    uniform = stats.kstest(X, stats.uniform(lo, hi - lo).cdf)
+    assert uniform.pvalue > 1e-3, uniform
+    naive = _flow_1d(kr.Ball([0.8], 0.5).sample(4000, seed=1)[:, 0], 0.4)
+    assert stats.kstest(naive, stats.uniform(lo, hi - lo).cdf).pvalue < 1e-6  # test has power
+
+
+def test_volume_matches_the_exact_interval(cubic_set):
+    lo, hi = _flow_1d(np.array([0.3, 1.3]), 0.4)
+    vol, err = cubic_set.volume(20_000, seed=0)
+    assert abs(vol - (hi - lo)) <= 4 * err + 1e-9 and err > 0
+
+
+def test_repr_and_state_names():
+    R = kr.KoopmanReach(kr.quarter_car()).forward(kr.Ball([0.5, 0.5, 0, 0], 0.3), 0.1,
+                                                  params={"Ks1": 6000.0})
+    assert "Ks1" in repr(R) and "6000" in repr(R)
+    assert R.state_labels == tuple(kr.quarter_car().state_labels)
+    by_name = R.projection(("chassis_pos", "wheel_pos"))
+    assert by_name.dims == (0, 2)
+    with pytest.raises(ValueError, match="unknown state name 'pos'"):
+        R.projection(("pos", "wheel_pos"))
+    assert R.pushforward(np.array([[0.5, 0.5, 0.0, 0.0]]))[0][0] in R
