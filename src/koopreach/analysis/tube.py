@@ -4,8 +4,12 @@ This is the paper's "time-domain simulation" (Section 6): thousands of
 initial states sampled from the initial set are integrated and drawn as a gray
 tube, the reference the Koopman reachable sets are compared with.  All
 trajectories are integrated together as one stacked state by
-`koopreach.flow.flow`, so the cost is a few hundred vectorized evaluations of
-the vector field instead of one ODE solve per initial state.
+`koopreach.koopman.flow.flow`, so the cost is a few hundred vectorized
+evaluations of the vector field instead of one ODE solve per initial state.
+Backward tubes (``direction="backward"``) integrate from the target set
+toward negative times, the time-domain counterpart of backward reachable
+sets.  The update and output functions are evaluated at the true time, so
+time-varying systems are simulated correctly.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from typing import Protocol
 import control as ct
 import numpy as np
 
-from ..koopman.flow import flow
+from ..koopman.flow import check_size, flow
 from ..systems.dynamics import vector_field
 
 __all__ = ["simulate_tube"]
@@ -43,22 +47,26 @@ class SampleableSet(Protocol):
 def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
                   timepts: np.ndarray, n: int = 10000, seed: int = 0,
                   params: Mapping[str, float] | None = None,
-                  inputs: np.ndarray | None = None) -> ct.TimeResponseData:
+                  inputs: np.ndarray | None = None,
+                  direction: str = "forward") -> ct.TimeResponseData:
     """Simulate trajectories from `n` random initial states of `initial_set`.
 
     Parameters
     ----------
     sys : control.NonlinearIOSystem
         Continuous-time system, e.g. `koopreach.quarter_car`; interconnected
-        systems and `control.StateSpace` included.  Its update function need
-        not broadcast (it is then called state by state, more slowly).
+        systems, `control.StateSpace` and time-varying update functions
+        included.  Its update function need not broadcast (it is then called
+        state by state, more slowly).
     initial_set : set
         Set of initial states with ``initial_set.sample(n, seed=seed)``
         returning an (n, nstates) array of uniform samples and
-        ``initial_set.ndim == sys.nstates``, e.g. `koopreach.Ball`.
+        ``initial_set.ndim == sys.nstates``, e.g. `koopreach.Ball`; for a
+        backward tube, the target set.
     timepts : array_like, shape (T,)
-        Strictly increasing times (s) at which to return the states; the
-        initial states are at ``timepts[0]``, which must be 0.
+        Strictly increasing durations (s) at which to return the states,
+        starting at 0 (the initial states).  A backward tube returns the
+        states at times ``-timepts``.
     n : int, optional
         Number of trajectories.  Default 10000, as in the paper.
     seed : int, optional
@@ -68,15 +76,20 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
     inputs : array_like, shape (ninputs,), optional
         Constant input held over the whole simulation (units of the system's
         inputs, e.g. road height in m for the quarter car).  Default zeros.
+    direction : {'forward', 'backward'}, optional
+        Integrate forward in time (default), or backward from the set at
+        t = 0, as for `koopreach.KoopmanReach.backward`.
 
     Returns
     -------
     control.TimeResponseData
-        Multi-trace response with ``time`` of shape (T,), ``states`` of shape
-        (nstates, n, T), ``outputs`` of shape (noutputs, n, T) and ``inputs``
-        of shape (ninputs, n, T); trace ``j`` (label ``"trace[j]"``) starts at
-        the ``j``-th sampled initial state.  Squeezing is off, so these shapes hold for SISO
-        systems and for ``n = 1`` too.
+        Multi-trace response with ``time`` of shape (T,) (``timepts``, or
+        ``-timepts`` running backward from 0 for a backward tube), ``states``
+        of shape (nstates, n, T), ``outputs`` of shape (noutputs, n, T) and
+        ``inputs`` of shape (ninputs, n, T); trace ``j`` (label
+        ``"trace[j]"``) starts at the ``j``-th sampled initial state.
+        Squeezing is off, so these shapes hold for SISO systems and for
+        ``n = 1`` too.
 
     Raises
     ------
@@ -84,8 +97,13 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
         If `n` is not an integer or `sys` is not a nonlinear I/O system.
     ValueError
         If `n` is not positive, `timepts` is not a strictly increasing 1-D
-        array of finite times starting at 0, the dimension of `initial_set`
-        differs from ``sys.nstates``, or `inputs` has the wrong size.
+        array of finite times starting at 0, `direction` is unknown, the
+        dimension of `initial_set` differs from ``sys.nstates``, `inputs` has
+        the wrong size, the response would take more than
+        `koopreach.koopman.flow.MAX_OUTPUT_BYTES`, or the vector field is not
+        finite on a visited state.
+    koopreach.koopman.flow.IntegrationError
+        If trajectories diverge within the horizon (the message names them).
 
     Notes
     -----
@@ -93,14 +111,16 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
     1e-12 on the stacked state).  At `timepts` their error is below 1e-6 of
     each state's peak magnitude along its trajectory (about 2e-10 for the
     quarter car, against per-trajectory solves at relative tolerance 1e-12).
-    The system is treated as autonomous: its update and output functions
-    are evaluated with t = 0.  Outputs are computed from the states by the
-    system's output function, batched where it broadcasts.
+    The update and output functions are called with the true time t (s),
+    as `control.input_output_response` does; outputs are computed from the
+    states by the system's output function, batched where it broadcasts.
     """
     if not isinstance(n, numbers.Integral) or isinstance(n, bool):
         raise TypeError(f"n must be an integer, got {n!r}")
     if n < 1:
         raise ValueError(f"n must be positive, got {n}")
+    if direction not in ("forward", "backward"):
+        raise ValueError(f"direction must be 'forward' or 'backward', got {direction!r}")
     timepts = np.asarray(timepts, dtype=float)
     if timepts.ndim != 1 or timepts.size == 0:
         raise ValueError(f"timepts must be a non-empty 1-D array, got shape {timepts.shape}")
@@ -109,7 +129,9 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
     if timepts[0] != 0.0:
         raise ValueError(f"timepts must start at 0, got {timepts[0]}")
     if np.any(np.diff(timepts) <= 0.0):
-        raise ValueError("timepts must be strictly increasing")
+        hint = (" (for a backward tube pass direction='backward' with increasing timepts)"
+                if np.all(np.diff(timepts) < 0.0) else "")
+        raise ValueError(f"timepts must be strictly increasing{hint}")
     if not isinstance(sys, ct.NonlinearIOSystem):
         raise TypeError(
             f"sys must be a control.NonlinearIOSystem, got {type(sys).__name__}")
@@ -119,6 +141,10 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
     u = np.zeros(sys.ninputs) if inputs is None else np.asarray(inputs, dtype=float)
     if u.shape != (sys.ninputs,):
         raise ValueError(f"inputs must have shape ({sys.ninputs},), got {u.shape}")
+    nx, ny, T = sys.nstates, sys.noutputs, timepts.size
+    check_size((nx + ny + sys.ninputs, n, T), "the tube",
+               "(states + outputs + inputs) x trajectories x times",
+               "request fewer timepts, a shorter horizon or a smaller n")
     params = dict(params or {})
     field = vector_field(sys, u, params)
 
@@ -126,16 +152,17 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
     if X0.shape != (n, sys.nstates):
         raise ValueError(f"initial_set.sample returned shape {X0.shape}, "
                          f"expected ({n}, {sys.nstates})")
-    states = flow(field, X0.T, timepts, rtol=RTOL, atol=ATOL)
-
-    # One batched call of the output map on all (trace, time) pairs at once.
-    nx, T = sys.nstates, timepts.size
+    times = timepts if direction == "forward" else 0.0 - timepts  # no -0.0
+    states = flow(field.at, X0.T, times, rtol=RTOL, atol=ATOL, time_dependent=True)
+    outputs = np.empty((ny, n, T))
+    for k, tk in enumerate(times):
+        outputs[:, :, k] = field.output(states[:, :, k], tk)
     U = np.broadcast_to(u[:, None, None], (sys.ninputs, n, T))
-    outputs = field.output(states.reshape(nx, n * T)).reshape(sys.noutputs, n, T)
 
+    title = ("Time-domain tube" if direction == "forward" else "Backward time-domain tube")
     return ct.TimeResponseData(
-        time=timepts, outputs=outputs, states=states, inputs=U, issiso=sys.issiso(),
+        time=times, outputs=outputs, states=states, inputs=U, issiso=sys.issiso(),
         output_labels=sys.output_labels, state_labels=sys.state_labels,
-        input_labels=sys.input_labels, title=f"Time-domain tube of {sys.name}",
+        input_labels=sys.input_labels, title=f"{title} of {sys.name}",
         sysname=sys.name, params={**sys.params, **params}, multi_trace=True,
         trace_labels=[f"trace[{j}]" for j in range(n)], squeeze=False, plot_inputs=False)

@@ -8,55 +8,209 @@ Koopman queries with.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
-from scipy.integrate import solve_ivp
+from scipy.integrate import DOP853
 
-__all__ = ["flow", "rk4"]
+__all__ = ["DIVERGENCE_GROWTH", "MAX_OUTPUT_BYTES", "IntegrationError", "check_size", "flow",
+           "rk4"]
 
 Field = Callable[[np.ndarray], np.ndarray]
+#: ``field(t, X)`` of a time-varying system: t (s), X (n, N) -> (n, N).
+TimeField = Callable[[float, np.ndarray], np.ndarray]
+
+#: Largest output `flow` allocates, in bytes (n·N·T float64 values of 8
+#: bytes): 2 GiB.  It is the integration's peak memory too (the DOP853
+#: stages take 13·n·N more values), so larger requests are refused up front.
+MAX_OUTPUT_BYTES = 2 * 1024**3
+
+#: Growth factor of a state's magnitude, relative to the largest initial
+#: magnitude (at least 1), above which a trajectory counts as diverged when
+#: the integration fails.
+DIVERGENCE_GROWTH = 1e6
+
+_MAX_LISTED = 10  # trajectory indices named in an error message
 
 
-def flow(field: Field, X0: np.ndarray, timepts: np.ndarray, *, rtol: float = 1e-10,
-         atol: float = 1e-12) -> np.ndarray:
-    """Integrate ``dx/dt = field(x)`` from every column of `X0` at once.
+class IntegrationError(RuntimeError):
+    """The flow could not be integrated over the requested times.
+
+    Raised when trajectories blow up (the message names them, where and
+    when) or DOP853's step size falls below the floating-point spacing.
+
+    Attributes
+    ----------
+    t : float
+        Time (s) the integration reached.
+    trajectories : tuple of int
+        Indices of the trajectories (columns of ``X0``) at fault.
+    """
+
+    def __init__(self, message: str, t: float, trajectories: tuple[int, ...]) -> None:
+        super().__init__(message)
+        self.t = t
+        self.trajectories = trajectories
+
+
+def check_size(shape: tuple[int, ...], what: str, names: str, advice: str) -> None:
+    """Refuse up front an output of float64 arrays above `MAX_OUTPUT_BYTES`.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        Dimensions whose product is the number of float64 values.
+    what : str
+        What would be allocated, e.g. ``"the trajectories"``.
+    names : str
+        What the dimensions are, e.g. ``"states x trajectories x times"``.
+    advice : str
+        What to change to fit.
+
+    Raises
+    ------
+    ValueError
+        If ``8·prod(shape)`` bytes exceed `MAX_OUTPUT_BYTES`, with the estimate.
+    """
+    nbytes = 8 * math.prod(shape)
+    if nbytes > MAX_OUTPUT_BYTES:
+        raise ValueError(
+            f"{what} would take {nbytes / 2**30:.3g} GiB ({' x '.join(map(str, shape))} "
+            f"{names} x 8 bytes), above koopreach.koopman.flow.MAX_OUTPUT_BYTES = "
+            f"{MAX_OUTPUT_BYTES / 2**30:.3g} GiB; {advice}")
+
+
+def _fmt(x: np.ndarray) -> str:
+    """A short text form of a vector."""
+    return "[" + ", ".join(f"{v:.4g}" for v in np.asarray(x).reshape(-1)) + "]"
+
+
+def _listed(idx: np.ndarray) -> str:
+    shown = ", ".join(str(int(j)) for j in idx[:_MAX_LISTED])
+    return shown + (f", ... ({idx.size} in all)" if idx.size > _MAX_LISTED else "")
+
+
+def _diverged(Y: np.ndarray, scale: float) -> np.ndarray:
+    """Columns of Y (n, N) that are not finite or grew beyond DIVERGENCE_GROWTH·scale."""
+    with np.errstate(invalid="ignore"):
+        big = ~(np.abs(Y) <= DIVERGENCE_GROWTH * scale)
+    return np.flatnonzero(big.any(axis=0))
+
+
+def _divergence(Y: np.ndarray, X0: np.ndarray, t: float, cols: np.ndarray,
+                reason: str) -> IntegrationError:
+    j = cols[0]
+    size = float(np.abs(Y[:, j]).max())
+    return IntegrationError(
+        f"{cols.size} of {Y.shape[1]} trajectories diverged ({reason}) at t={t:.6g} s, "
+        f"indices {_listed(cols)}: trajectory {j}, from x0={_fmt(X0[:, j])}, reached "
+        f"|x|={size:.3g}. The solution blows up before the requested horizon from these "
+        f"states: use a horizon shorter than {abs(t):.6g} s or a smaller initial set",
+        t, tuple(int(c) for c in cols))
+
+
+def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
+         rtol: float = 1e-10, atol: float = 1e-12,
+         time_dependent: bool = False) -> np.ndarray:
+    """Integrate ``dx/dt = field(x)`` (or ``field(t, x)``) from every column of `X0` at once.
 
     All N trajectories are stacked into one state of dimension n·N and
     integrated by DOP853, so the step size is set by the fastest trajectory
-    and the error control is uniform across them.
+    and the error control is uniform across them.  The steps and the
+    interpolation at `timepts` are those of
+    ``scipy.integrate.solve_ivp(..., method="DOP853", t_eval=timepts)``
+    (same results), written into one preallocated array.
 
     Parameters
     ----------
     field : callable
-        ``field(X)`` for X of shape (n, N), returning (n, N).
+        ``field(X)`` for X of shape (n, N), returning (n, N); with
+        `time_dependent`, ``field(t, X)`` with t the time (s).
     X0 : ndarray, shape (n, N)
-        Initial states, one per column.
+        Initial states, one per column, finite.
     timepts : array_like, shape (T,)
-        Monotone times, starting at the initial time; decreasing times
-        integrate backward.
+        Strictly monotone times (s), starting at the initial time;
+        decreasing times integrate backward.
     rtol, atol : float
         Tolerances of DOP853.
+    time_dependent : bool, optional
+        Call ``field(t, X)`` instead of ``field(X)``.  Default False.
 
     Returns
     -------
     ndarray, shape (n, N, T)
         The states at `timepts`.
+
+    Raises
+    ------
+    ValueError
+        If `X0` is not finite, `timepts` is not monotone, the output would
+        exceed `MAX_OUTPUT_BYTES`, or the field returns a non-finite value at
+        a finite state (the message names the trajectory, state and time).
+    IntegrationError
+        If trajectories diverge (their field or state overflows, or the
+        step size collapses near a blow-up) or the integration stalls.
     """
     X0 = np.asarray(X0, float)
     n, N = X0.shape
     timepts = np.asarray(timepts, float).reshape(-1)
-    if timepts.size == 1 or np.all(timepts == timepts[0]):
-        return np.repeat(X0[:, :, None], timepts.size, axis=2)
+    T = timepts.size
+    check_size((n, N, T), "the trajectories", "states x trajectories x times",
+               "request fewer output times (timepts) or a shorter horizon t, or fewer "
+               "initial states")
+    bad = np.flatnonzero(~np.isfinite(X0).all(axis=0))
+    if bad.size:
+        raise ValueError(f"X0 must be finite; trajectories {_listed(bad)} are not, e.g. "
+                         f"x0={_fmt(X0[:, bad[0]])}")
+    if T == 0:
+        return np.empty((n, N, 0))
+    if T == 1 or np.all(timepts == timepts[0]):
+        return np.repeat(X0[:, :, None], T, axis=2)
+    steps = np.diff(timepts)
+    sign = 1.0 if steps[0] > 0 else -1.0
+    if not np.all(sign * steps > 0):
+        raise ValueError("timepts must be strictly increasing or strictly decreasing")
+    scale = max(1.0, float(np.abs(X0).max(initial=0.0)))
 
-    def rhs(_t: float, y: np.ndarray) -> np.ndarray:
-        return field(y.reshape(n, N)).reshape(-1)
+    def rhs(t: float, y: np.ndarray) -> np.ndarray:
+        Y = y.reshape(n, N)
+        F = np.asarray(field(t, Y) if time_dependent else field(Y), float)
+        if not np.isfinite(F).all():
+            F = F.reshape(n, N)
+            cols = _diverged(Y, scale)
+            if cols.size:
+                raise _divergence(Y, X0, t, cols, "their states overflow")
+            j = np.flatnonzero(~np.isfinite(F).all(axis=0))[0]
+            raise ValueError(
+                f"the vector field is not finite on trajectory {j} (from x0={_fmt(X0[:, j])})"
+                f" at t={t:.6g} s: f({_fmt(Y[:, j])}) = {_fmt(F[:, j])}; the update function"
+                " must be finite on every state the trajectories visit (check its domain,"
+                " e.g. square roots or divisions, or shrink the set)")
+        return F.reshape(-1)
 
-    sol = solve_ivp(rhs, (timepts[0], timepts[-1]), X0.reshape(-1), method="DOP853",
-                    t_eval=timepts, rtol=rtol, atol=atol)
-    if not sol.success:
-        raise RuntimeError(f"integration failed: {sol.message}")
-    return sol.y.reshape(n, N, timepts.size)
+    solver = DOP853(rhs, timepts[0], X0.reshape(-1), timepts[-1], rtol=rtol, atol=atol)
+    out = np.empty((n * N, T))
+    grid = sign * timepts  # increasing
+    done = 0
+    while done < T:
+        message = solver.step()
+        if solver.status == "failed":
+            Y = solver.y.reshape(n, N)
+            cols = _diverged(Y, scale)
+            if cols.size:
+                raise _divergence(Y, X0, solver.t, cols, "the step size collapsed")
+            j = int(np.argmax(np.abs(Y).max(axis=0)))
+            raise IntegrationError(
+                f"integration stopped at t={solver.t:.6g} s of {timepts[-1]:g} s: {message} "
+                f"The largest state is trajectory {j}'s, x={_fmt(Y[:, j])}; the field may be "
+                "stiff or not smooth there: use a shorter horizon or a smaller set",
+                float(solver.t), (j,))
+        reached = int(np.searchsorted(grid, sign * solver.t, side="right"))
+        if reached > done:
+            out[:, done:reached] = solver.dense_output()(timepts[done:reached])
+            done = reached
+    return out.reshape(n, N, T)
 
 
 def rk4(field: Field, X0: np.ndarray, t: float, steps: int) -> np.ndarray:

@@ -15,37 +15,87 @@ a broadcasting plant is itself batched.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import control as ct
 import numpy as np
 
-__all__ = ["VectorField", "vector_field"]
+__all__ = ["TIME_PROBES", "VectorField", "vector_field"]
 
-#: ``fn(X, U) -> Y`` on batches: X (nstates, N), U (ninputs, N), Y (k, N).
-BatchFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+#: ``fn(t, X, U) -> Y`` on batches: t (s), X (nstates, N), U (ninputs, N), Y (k, N).
+BatchFn = Callable[[float, np.ndarray, np.ndarray], np.ndarray]
+
+#: Offsets (s) from the field's own time at which `VectorField.autonomous`
+#: compares the update function with its value at that time.  Irregular, of
+#: both signs and up to ~1e3 s, so that periodic, ramp and switched
+#: dependences on t are seen.
+TIME_PROBES: tuple[float, ...] = (0.37, -2.3, 1.9, 13.7, 997.1)
+
+# Relative difference of f between two times below which f is taken to be
+# independent of t (rounding in a user's ``0 * t`` style terms).
+_TIME_RTOL = 1e-9
 
 
-def _pointwise(fn: Callable, t: float, params: dict, nout: int) -> BatchFn:
-    def call(X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        out = np.empty((nout, X.shape[1]))
-        for j in range(X.shape[1]):
-            out[:, j] = np.asarray(fn(t, X[:, j], U[:, j], params), float).reshape(-1)
-        return out
+class _Pointwise:
+    """``fn(t, x, u, params)`` called state by state on a batch (any update function).
 
-    return call
+    The states and inputs are copied once per call into rows (so a function
+    that writes into its arguments cannot corrupt the caller's batch) and the
+    N results are converted to one array at the end, the least Python work
+    per state a scalar-only function allows.
+    """
+
+    def __init__(self, fn: Callable, params: dict, nout: int) -> None:
+        self.fn, self.params, self.nout = fn, params, nout
+
+    def __call__(self, t: float, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        N = X.shape[1]
+        fn, params = self.fn, self.params
+        rows = [fn(t, x, u, params) for x, u in zip(np.array(X.T), np.array(U.T), strict=True)]
+        out = np.asarray(rows, float).reshape(N, -1) if N else np.empty((0, self.nout))
+        if out.shape[1] != self.nout:
+            raise ValueError(f"{getattr(fn, '__name__', fn)!r} returned {out.shape[1]} values "
+                             f"per state, expected {self.nout}")
+        return out.T
+
+
+class _Broadcast:
+    """``fn(t, X, U, params)`` called once on the whole batch (a broadcasting function)."""
+
+    def __init__(self, fn: Callable, params: dict, nout: int) -> None:
+        self.fn, self.params, self.nout = fn, params, nout
+
+    def __call__(self, t: float, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        return np.asarray(self.fn(t, X, U, self.params), float).reshape(self.nout, X.shape[1])
+
+
+class _Linear:
+    """``A @ X + B @ U`` (a `control.StateSpace`'s update or output map)."""
+
+    def __init__(self, A: np.ndarray, B: np.ndarray) -> None:
+        self.A, self.B = A, B
+
+    def __call__(self, t: float, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        return self.A @ X + self.B @ U
+
+
+def _no_states(t: float, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """The update map of a system without states: shape (0, N)."""
+    return np.zeros((0, X.shape[1]))
+
+
+def _states_out(t: float, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """The output map of a system without an output function: its states."""
+    return X
 
 
 def _batched(fn: Callable, t: float, params: dict, nout: int, nstates: int,
              ninputs: int) -> tuple[BatchFn, bool]:
     """Wrap ``fn(t, x, u, params)``; return (batch function, broadcasts)."""
-    pointwise = _pointwise(fn, t, params, nout)
-
-    def batch(X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        N = X.shape[1]
-        return np.asarray(fn(t, X, U, params), float).reshape(nout, N)
-
+    pointwise = _Pointwise(fn, params, nout)
+    batch = _Broadcast(fn, params, nout)
     # Distinct probe states (and inputs): a function that silently mixes
     # columns, or returns a wrong shape, is caught here.
     rng = np.random.default_rng(12345)
@@ -53,7 +103,7 @@ def _batched(fn: Callable, t: float, params: dict, nout: int, nstates: int,
     U = rng.uniform(-1.0, 1.0, (ninputs, 3))
     try:
         with np.errstate(all="ignore"):
-            ok = np.allclose(batch(X, U), pointwise(X, U), rtol=1e-10, atol=1e-12,
+            ok = np.allclose(batch(t, X, U), pointwise(t, X, U), rtol=1e-10, atol=1e-12,
                              equal_nan=True)
     except Exception:  # any failure of the batch call means: loop instead
         ok = False
@@ -70,7 +120,7 @@ class _Node:
 def _node(sys: ct.InputOutputSystem, params: Mapping, t: float) -> _Node:
     if isinstance(sys, ct.StateSpace):
         A, B, C, D = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
-        return _Node(lambda X, U: A @ X + B @ U, lambda X, U: C @ X + D @ U, True)
+        return _Node(_Linear(A, B), _Linear(C, D), True)
     if isinstance(sys, ct.InterconnectedSystem):
         return _interconnected(sys, params, t)
     if not isinstance(sys, ct.NonlinearIOSystem):
@@ -81,57 +131,74 @@ def _node(sys: ct.InputOutputSystem, params: Mapping, t: float) -> _Node:
     if sys.nstates and sys.updfcn is not None:
         rhs, rhs_ok = _batched(sys.updfcn, t, local, n, n, m)
     else:
-        rhs, rhs_ok = (lambda X, U: np.zeros((0, X.shape[1]))), True
+        rhs, rhs_ok = _no_states, True
     if sys.outfcn is None:
-        out, out_ok = (lambda X, U: X), True
+        out, out_ok = _states_out, True
     else:
         out, out_ok = _batched(sys.outfcn, t, local, p, n, m)
     return _Node(rhs, out, rhs_ok and out_ok)
 
 
-def _interconnected(sys: ct.InterconnectedSystem, params: Mapping, t: float) -> _Node:
-    """Batched twin of ``InterconnectedSystem._rhs`` (same fixed-point loop)."""
-    glob = {**sys.params, **params}
-    nodes = [_node(s, glob, t) for s in sys.syslist]
-    subs = sys.syslist
-    sidx = np.cumsum([0] + [s.nstates for s in subs])
-    iidx = np.cumsum([0] + [s.ninputs for s in subs])
-    cmap, imap, omap = sys.connect_map, sys.input_map, sys.output_map
-    noutputs = cmap.shape[1]
+class _Interconnected:
+    """Batched twin of ``InterconnectedSystem._rhs`` and ``_out`` (same fixed-point loop)."""
 
-    def static_io(X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ext = imap @ U
+    def __init__(self, sys: ct.InterconnectedSystem, nodes: list[_Node]) -> None:
+        self.name = sys.name
+        self.nodes = nodes
+        self.sidx = np.cumsum([0] + [s.nstates for s in sys.syslist])
+        self.iidx = np.cumsum([0] + [s.ninputs for s in sys.syslist])
+        self.cmap, self.imap, self.omap = sys.connect_map, sys.input_map, sys.output_map
+        self.noutputs = self.cmap.shape[1]
+
+    def _static_io(self, t: float, X: np.ndarray, U: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        sidx, iidx = self.sidx, self.iidx
+        ext = self.imap @ U
         ulist = ext.copy()
-        for _ in range(len(subs) + 1):
+        for _ in range(len(self.nodes) + 1):
             ylist = np.concatenate(
-                [nd.out(X[sidx[k]:sidx[k + 1]], ulist[iidx[k]:iidx[k + 1]])
-                 for k, nd in enumerate(nodes)] or [np.zeros((0, X.shape[1]))])
-            new = cmap @ ylist[:noutputs] + ext
+                [nd.out(t, X[sidx[k]:sidx[k + 1]], ulist[iidx[k]:iidx[k + 1]])
+                 for k, nd in enumerate(self.nodes)] or [np.zeros((0, X.shape[1]))])
+            new = self.cmap @ ylist[:self.noutputs] + ext
             if np.array_equal(new, ulist):
                 return ulist, np.concatenate([ylist, ulist])
             ulist = new
-        raise RuntimeError("algebraic loop detected")
+        raise RuntimeError(f"algebraic loop detected in {self.name!r}: its static "
+                           "signals did not settle")
 
-    def rhs(X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        ulist, _ = static_io(X, U)
+    def rhs(self, t: float, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """The stacked subsystem state derivatives."""
+        ulist, _ = self._static_io(t, X, U)
+        sidx, iidx = self.sidx, self.iidx
         return np.concatenate(
-            [nd.rhs(X[sidx[k]:sidx[k + 1]], ulist[iidx[k]:iidx[k + 1]])
-             for k, nd in enumerate(nodes)])
+            [nd.rhs(t, X[sidx[k]:sidx[k + 1]], ulist[iidx[k]:iidx[k + 1]])
+             for k, nd in enumerate(self.nodes)])
 
-    def out(X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        return omap @ static_io(X, U)[1]
+    def out(self, t: float, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """The interconnection's outputs."""
+        return self.omap @ self._static_io(t, X, U)[1]
 
-    return _Node(rhs, out, all(nd.broadcasts for nd in nodes))
+
+def _interconnected(sys: ct.InterconnectedSystem, params: Mapping, t: float) -> _Node:
+    glob = {**sys.params, **params}
+    ic = _Interconnected(sys, [_node(s, glob, t) for s in sys.syslist])
+    return _Node(ic.rhs, ic.out, all(nd.broadcasts for nd in ic.nodes))
 
 
 @dataclass(frozen=True)
 class VectorField:
-    """The autonomous vector field ``f(x) = updfcn(t, x, u, params)``, batched.
+    """The vector field ``f(x) = updfcn(t, x, u, params)``, batched.
+
+    Calling it evaluates f at its own time `t` (koopreach's estimators treat
+    systems as autonomous); `at` evaluates at any time, for time-domain
+    simulation.  It pickles whenever the system does (its update and output
+    functions are module-level functions), so fitted estimators can be sent
+    to worker processes.
 
     Parameters
     ----------
     sys : control.NonlinearIOSystem
-        The system (inputs held at `u`, time held at `t`).
+        The system (inputs held at `u`).
     u : ndarray, shape (ninputs,)
         The constant input.
     params : dict
@@ -139,12 +206,15 @@ class VectorField:
     broadcasts : bool
         True when the update function accepted a batch of states; False when
         it is evaluated point by point (correct, slower).
+    t : float
+        Time (s) at which ``field(X)`` evaluates the update function.
     """
 
     sys: ct.NonlinearIOSystem
     u: np.ndarray
     params: dict
     broadcasts: bool
+    t: float
     _rhs: BatchFn = field(repr=False, compare=False)
     _out: BatchFn = field(repr=False, compare=False)
 
@@ -153,20 +223,43 @@ class VectorField:
         """Number of states n."""
         return self.sys.nstates
 
-    def __call__(self, X: np.ndarray) -> np.ndarray:
-        """Evaluate f on states X of shape (n, N) (or (n,)); same shape out."""
-        X = np.asarray(X, float)
-        flat = X.ndim == 1
-        X2 = X.reshape(self.nstates, -1)
-        U = np.broadcast_to(self.u[:, None], (self.u.size, X2.shape[1]))
-        F = self._rhs(X2, U)
-        return F.reshape(-1) if flat else F
+    def _inputs(self, N: int) -> np.ndarray:
+        return np.broadcast_to(self.u[:, None], (self.u.size, N))
 
-    def output(self, X: np.ndarray) -> np.ndarray:
-        """Evaluate the system's outputs on states X (n, N); shape (noutputs, N)."""
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        """Evaluate f at time `t` on states X of shape (n, N) (or (n,)); same shape out."""
+        return self.at(self.t, X)
+
+    def at(self, t: float, X: np.ndarray) -> np.ndarray:
+        """Evaluate the update function at time t (s) on states X (n, N) or (n,).
+
+        Parameters
+        ----------
+        t : float
+            Time (s).
+        X : ndarray, shape (n, N) or (n,)
+            States.
+
+        Returns
+        -------
+        ndarray, the shape of X
+            The state derivatives.
+        """
+        X = np.asarray(X, float)
+        X2 = X.reshape(self.nstates, -1)
+        F = self._rhs(float(t), X2, self._inputs(X2.shape[1]))
+        return F.reshape(-1) if X.ndim == 1 else F
+
+    def output(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
+        """Evaluate the system's outputs on states X (n, N); shape (noutputs, N).
+
+        `t` (s) is the time passed to the output function (default: the
+        field's own `t`).
+        """
         X2 = np.asarray(X, float).reshape(self.nstates, -1)
-        U = np.broadcast_to(self.u[:, None], (self.u.size, X2.shape[1]))
-        return np.asarray(self._out(X2, U), float).reshape(-1, X2.shape[1])
+        when = self.t if t is None else float(t)
+        return np.asarray(self._out(when, X2, self._inputs(X2.shape[1])),
+                          float).reshape(-1, X2.shape[1])
 
     def jacobian(self, x: np.ndarray, rel_step: float = 1e-5) -> np.ndarray:
         """Jacobian Df(x), shape (n, n), by central differences in one batch.
@@ -181,9 +274,77 @@ class VectorField:
         F = self(np.concatenate([x[:, None] + E, x[:, None] - E], axis=1))
         return (F[:, :n] - F[:, n:]) / (2.0 * h)
 
+    @functools.cached_property
+    def autonomous(self) -> bool:
+        """Whether the update function does not depend on time, on probe states.
+
+        f is evaluated at `t` and at ``t + TIME_PROBES`` on 16 states spread
+        over [-10, 10]^n; it is autonomous if all values agree to a relative
+        1e-9.  Computed once, on first access.  To check on the states a
+        computation actually uses, call `require_autonomous` with them.
+        """
+        return self._time_dependence(None) is None
+
+    def require_autonomous(self, X: np.ndarray | None = None) -> None:
+        """Raise ValueError if the update function depends on time t.
+
+        Parameters
+        ----------
+        X : ndarray, shape (n, N), optional
+            States to check on (e.g. the data states of a fit), in addition to
+            the probe states of `autonomous`.
+
+        Raises
+        ------
+        ValueError
+            If f differs between `t` and one of ``t + TIME_PROBES`` on one of
+            the states, naming the system, the state and the times.
+        """
+        if X is None and self.autonomous:
+            return
+        found = self._time_dependence(X)
+        if found is not None:
+            raise ValueError(
+                f"the update function of {self.sys.name!r} depends on time t: {found}; "
+                "koopreach treats systems as autonomous (time-invariant), so its reachable "
+                "sets would be wrong; for time-domain simulation use simulate_tube, which "
+                "integrates f(t, x)")
+
+    def _time_dependence(self, X: np.ndarray | None) -> str | None:
+        """A description of where f depends on t, or None if it does not."""
+        rng = np.random.default_rng(2024)
+        P = rng.uniform(-1.0, 1.0, (self.nstates, 8))
+        states = [P, 10.0 * P]
+        if X is not None:
+            states.append(np.asarray(X, float).reshape(self.nstates, -1))
+        S = np.concatenate(states, axis=1)
+        with np.errstate(all="ignore"):
+            F0 = self.at(self.t, S)
+            scale = _TIME_RTOL * (np.abs(F0) + np.nanmax(np.abs(F0), initial=0.0,
+                                                         where=np.isfinite(F0)))
+            for dt in TIME_PROBES:
+                t1 = self.t + dt
+                try:
+                    F1 = self.at(t1, S)
+                except Exception as err:  # an error at another time is a dependence on t
+                    return f"it raises {type(err).__name__} ({err}) at t={t1:g} s"
+                same = (np.abs(F1 - F0) <= scale) | (np.isnan(F1) & np.isnan(F0)) | (F1 == F0)
+                bad = np.flatnonzero(~same.all(axis=0))
+                if bad.size:
+                    j = bad[0]
+                    return (f"at x={_fmt(S[:, j])}, f={_fmt(F0[:, j])} at t={self.t:g} s but "
+                            f"{_fmt(F1[:, j])} at t={t1:g} s")
+        return None
+
+
+def _fmt(x: np.ndarray) -> str:
+    """A short text form of a vector."""
+    return "[" + ", ".join(f"{v:.4g}" for v in np.asarray(x).reshape(-1)) + "]"
+
 
 def vector_field(sys: ct.NonlinearIOSystem, u: np.ndarray | None = None,
-                 params: Mapping | None = None, t: float = 0.0) -> VectorField:
+                 params: Mapping | None = None, t: float = 0.0, *,
+                 require_autonomous: bool = False) -> VectorField:
     """Return the batched vector field of `sys` with inputs held at `u`.
 
     Parameters
@@ -196,12 +357,23 @@ def vector_field(sys: ct.NonlinearIOSystem, u: np.ndarray | None = None,
     params : dict, optional
         Parameter values overriding the system's own ``params``.
     t : float, optional
-        Time at which the update function is evaluated (koopreach treats the
-        system as autonomous).  Default 0.
+        Time (s) at which ``field(X)`` evaluates the update function
+        (`VectorField.at` evaluates at any time).  Default 0.
+    require_autonomous : bool, optional
+        If True, raise ValueError when the update function depends on t
+        (see `VectorField.autonomous`).  Default False.
 
     Returns
     -------
     VectorField
+
+    Raises
+    ------
+    TypeError
+        If `sys` is not a `control.NonlinearIOSystem`.
+    ValueError
+        If `sys` is discrete time, `u` has the wrong size, `t` is not finite,
+        or `require_autonomous` is set and f depends on t.
     """
     if not isinstance(sys, ct.NonlinearIOSystem):
         raise TypeError(
@@ -211,6 +383,11 @@ def vector_field(sys: ct.NonlinearIOSystem, u: np.ndarray | None = None,
     u = np.zeros(sys.ninputs) if u is None else np.asarray(u, float).reshape(-1)
     if u.size != sys.ninputs:
         raise ValueError(f"u must have {sys.ninputs} entries, got shape {np.shape(u)}")
+    if not np.isfinite(t):
+        raise ValueError(f"t must be a finite time (s), got {t!r}")
     params = dict(params or {})
     node = _node(sys, params, float(t))
-    return VectorField(sys, u, params, node.broadcasts, node.rhs, node.out)
+    F = VectorField(sys, u, params, node.broadcasts, float(t), node.rhs, node.out)
+    if require_autonomous:
+        F.require_autonomous()
+    return F
