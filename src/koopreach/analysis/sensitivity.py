@@ -90,6 +90,19 @@ def _cloud(sys: ct.NonlinearIOSystem, reach_options: dict[str, Any], S: Set, t: 
     return X[:, list(plane)]
 
 
+def _interval(name: str, rng: Any) -> Interval:
+    """The range of parameter `name` as an `Interval`, or a ValueError naming it."""
+    if isinstance(rng, Interval):
+        return rng
+    if isinstance(rng, str | bytes) or np.ndim(rng) != 1 or len(rng) != 2:
+        raise ValueError(f"the range of parameter {name!r} must be an Interval or a "
+                         f"(lower, upper) pair, got {rng!r}")
+    try:
+        return Interval(*rng)
+    except ValueError as err:
+        raise ValueError(f"the range of parameter {name!r}: {err}") from None
+
+
 class SensitivityTable(list):
     """The rows of `sensitivity`, one dict per parameter; prints as a Markdown table.
 
@@ -164,8 +177,10 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
     TypeError
         If `reach_options` has an unknown keyword or `ranges` is not a mapping.
     ValueError
-        If a parameter has no base value, a range is empty or reversed, or
-        another argument is out of range.
+        If a parameter has no base value, a range is not an `Interval` or a
+        (lower, upper) pair of finite numbers (e.g. a scalar), is empty or
+        reversed (the message names the parameter), or another argument is
+        out of range.
     """
     if not isinstance(ranges, Mapping) or not ranges:
         raise TypeError("ranges must be a non-empty dict of parameter ranges")
@@ -189,7 +204,7 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
         if name not in base:
             raise ValueError(f"parameter {name!r} has no base value: {sys.name!r} has "
                              f"parameters {sorted(base)}")
-        intervals[name] = rng if isinstance(rng, Interval) else Interval(*rng)
+        intervals[name] = _interval(name, rng)
     values: dict[tuple, dict[str, float]] = {(): {}}
     for name, iv in intervals.items():
         for v in (iv.lo, iv.hi):
