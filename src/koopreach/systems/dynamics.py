@@ -11,10 +11,20 @@ with point-by-point calls, and the system falls back to a Python loop where
 they differ or the batch call fails.  Interconnected systems are evaluated
 subsystem by subsystem, so a loop closed with `control.interconnect` around
 a broadcasting plant is itself batched.
+
+A `VectorField` pickles whenever its system does.  python-control's own
+`InterconnectedSystem` and `StateSpace` (and `LinearICSystem`) do not: their
+constructors store local closures as update and output functions.  Importing
+this module registers picklers for these three classes (`copyreg`) that
+store everything else and rebuild the closures as module-level callables with
+the same results, so interconnected and linear systems can be sent to
+process pools too; `copy.deepcopy` of them then rebinds those functions to the
+copy.
 """
 
 from __future__ import annotations
 
+import copyreg
 import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -36,6 +46,45 @@ TIME_PROBES: tuple[float, ...] = (0.37, -2.3, 1.9, 13.7, 997.1)
 # Relative difference of f between two times below which f is taken to be
 # independent of t (rounding in a user's ``0 * t`` style terms).
 _TIME_RTOL = 1e-9
+
+
+class _OwnFunction:
+    """The update or output closure of a python-control constructor, picklable.
+
+    Same results as the closure it stands for: ``A x + B u`` (``C x + D u``)
+    for a `StateSpace`, ``_rhs`` (``_out``) after ``_update_params`` for an
+    `InterconnectedSystem`.
+    """
+
+    def __init__(self, sys: ct.NonlinearIOSystem, which: str) -> None:
+        self.sys, self.which = sys, which
+
+    def __call__(self, t: float, x: np.ndarray, u: np.ndarray, params: dict) -> np.ndarray:
+        sys = self.sys
+        if isinstance(sys, ct.StateSpace):
+            A, B = (sys.A, sys.B) if self.which == "updfcn" else (sys.C, sys.D)
+            return A @ np.atleast_1d(x) + B @ np.atleast_1d(u)
+        sys._update_params(params)
+        return (sys._rhs if self.which == "updfcn" else sys._out)(t, x, u)
+
+
+def _rebuild_system(cls: type, state: dict) -> ct.NonlinearIOSystem:
+    """Unpickle a system reduced by `_reduce_system`."""
+    sys = cls.__new__(cls)
+    sys.__dict__.update(state)
+    sys.updfcn = _OwnFunction(sys, "updfcn")
+    sys.outfcn = _OwnFunction(sys, "outfcn")
+    return sys
+
+
+def _reduce_system(sys: ct.NonlinearIOSystem) -> tuple[Callable, tuple[type, dict]]:
+    """Pickle a python-control system without its constructor's closures."""
+    state = {k: v for k, v in sys.__dict__.items() if k not in ("updfcn", "outfcn")}
+    return _rebuild_system, (type(sys), state)
+
+
+for _cls in (ct.InterconnectedSystem, ct.StateSpace, ct.LinearICSystem):
+    copyreg.pickle(_cls, _reduce_system)
 
 
 class _Pointwise:
