@@ -80,7 +80,7 @@ def test_time_dependence_on_the_data_states():
     F = vector_field(sys)
     assert F.autonomous  # the probe states (|x| <= 10) do not reach x > 50
     F.require_autonomous(np.array([[1.0, 20.0]]))
-    with pytest.raises(ValueError, match=r"'switch_far' depends on time t: at x=\[60\]"):
+    with pytest.raises(ValueError, match=r"'switch_far' depends on time t: at x=\[60\.\]"):
         F.require_autonomous(np.array([[1.0, 60.0]]))
 
 

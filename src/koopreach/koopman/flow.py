@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.integrate import DOP853
 
-__all__ = ["DIVERGENCE_GROWTH", "MAX_OUTPUT_BYTES", "IntegrationError", "check_size", "flow",
+__all__ = ["MAX_OUTPUT_BYTES", "IntegrationError", "check_size", "flow",
            "rk4"]
 
 Field = Callable[[np.ndarray], np.ndarray]
@@ -26,19 +26,15 @@ TimeField = Callable[[float, np.ndarray], np.ndarray]
 #: stages take 13·n·N more values), so larger requests are refused up front.
 MAX_OUTPUT_BYTES = 2 * 1024**3
 
-#: Growth factor of a state's magnitude, relative to the largest initial
-#: magnitude (at least 1), above which a trajectory counts as diverged when
-#: the integration fails.
-DIVERGENCE_GROWTH = 1e6
-
 _MAX_LISTED = 10  # trajectory indices named in an error message
 
 
 class IntegrationError(RuntimeError):
     """The flow could not be integrated over the requested times.
 
-    Raised when trajectories blow up (the message names them, where and
-    when) or DOP853's step size falls below the floating-point spacing.
+    Raised when trajectories blow up (finite-time escape, or a rate of
+    change too fast for DOP853's step size to follow in floating point): the
+    message names them, their initial and last states and the time.
 
     Attributes
     ----------
@@ -91,23 +87,17 @@ def _listed(idx: np.ndarray) -> str:
     return shown + (f", ... ({idx.size} in all)" if idx.size > _MAX_LISTED else "")
 
 
-def _diverged(Y: np.ndarray, scale: float) -> np.ndarray:
-    """Columns of Y (n, N) that are not finite or grew beyond DIVERGENCE_GROWTH·scale."""
-    with np.errstate(invalid="ignore"):
-        big = ~(np.abs(Y) <= DIVERGENCE_GROWTH * scale)
-    return np.flatnonzero(big.any(axis=0))
-
-
-def _divergence(Y: np.ndarray, X0: np.ndarray, t: float, cols: np.ndarray,
-                reason: str) -> IntegrationError:
+def _blow_up(t: float, X0: np.ndarray, Y: np.ndarray, cols: np.ndarray, rate: np.ndarray
+             ) -> IntegrationError:
+    """The error for trajectories `cols` (fastest first) that blow up near time t (s)."""
     j = cols[0]
-    size = float(np.abs(Y[:, j]).max())
     return IntegrationError(
-        f"{cols.size} of {Y.shape[1]} trajectories diverged ({reason}) at t={t:.6g} s, "
-        f"indices {_listed(cols)}: trajectory {j}, from x0={_fmt(X0[:, j])}, reached "
-        f"|x|={size:.3g}. The solution blows up before the requested horizon from these "
-        f"states: use a horizon shorter than {abs(t):.6g} s or a smaller initial set",
-        t, tuple(int(c) for c in cols))
+        f"{cols.size} of {Y.shape[1]} trajectories blow up near t={t:.6g} s (the step size "
+        "fell below the floating-point spacing of t there), indices "
+        f"{_listed(cols)}: trajectory {j}, from x0={_fmt(X0[:, j])}, is at x={_fmt(Y[:, j])}"
+        f" with |dx/dt|/|x| = {rate[j]:.3g} 1/s. Use a horizon shorter than {abs(t):.6g} s "
+        "or a smaller set that excludes these initial states",
+        float(t), tuple(int(c) for c in cols))
 
 
 def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
@@ -149,8 +139,9 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
         exceed `MAX_OUTPUT_BYTES`, or the field returns a non-finite value at
         a finite state (the message names the trajectory, state and time).
     IntegrationError
-        If trajectories diverge (their field or state overflows, or the
-        step size collapses near a blow-up) or the integration stalls.
+        If trajectories blow up: the step size falls below the spacing of
+        floating-point times near a blow-up (the message names the fastest
+        trajectories, their states and the time).
     """
     X0 = np.asarray(X0, float)
     n, N = X0.shape
@@ -171,16 +162,13 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     sign = 1.0 if steps[0] > 0 else -1.0
     if not np.all(sign * steps > 0):
         raise ValueError("timepts must be strictly increasing or strictly decreasing")
-    scale = max(1.0, float(np.abs(X0).max(initial=0.0)))
+    def evaluate(t: float, Y: np.ndarray) -> np.ndarray:
+        return np.asarray(field(t, Y) if time_dependent else field(Y), float).reshape(n, N)
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         Y = y.reshape(n, N)
-        F = np.asarray(field(t, Y) if time_dependent else field(Y), float)
+        F = evaluate(t, Y)
         if not np.isfinite(F).all():
-            F = F.reshape(n, N)
-            cols = _diverged(Y, scale)
-            if cols.size:
-                raise _divergence(Y, X0, t, cols, "their states overflow")
             j = np.flatnonzero(~np.isfinite(F).all(axis=0))[0]
             raise ValueError(
                 f"the vector field is not finite on trajectory {j} (from x0={_fmt(X0[:, j])})"
@@ -194,18 +182,16 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     grid = sign * timepts  # increasing
     done = 0
     while done < T:
-        message = solver.step()
+        solver.step()
         if solver.status == "failed":
+            # The step size fell below the spacing of t: the trajectories that change
+            # fastest relative to their size (|dx/dt| / |x|) force it down.
             Y = solver.y.reshape(n, N)
-            cols = _diverged(Y, scale)
-            if cols.size:
-                raise _divergence(Y, X0, solver.t, cols, "the step size collapsed")
-            j = int(np.argmax(np.abs(Y).max(axis=0)))
-            raise IntegrationError(
-                f"integration stopped at t={solver.t:.6g} s of {timepts[-1]:g} s: {message} "
-                f"The largest state is trajectory {j}'s, x={_fmt(Y[:, j])}; the field may be "
-                "stiff or not smooth there: use a shorter horizon or a smaller set",
-                float(solver.t), (j,))
+            F = evaluate(solver.t, Y)
+            rate = np.abs(F).max(axis=0) / np.maximum(np.abs(Y).max(axis=0), atol / rtol)
+            order = np.argsort(-rate, kind="stable")
+            cols = order[rate[order] >= 1e-2 * rate[order[0]]]
+            raise _blow_up(solver.t, X0, Y, cols, rate)
         reached = int(np.searchsorted(grid, sign * solver.t, side="right"))
         if reached > done:
             out[:, done:reached] = solver.dense_output()(timepts[done:reached])

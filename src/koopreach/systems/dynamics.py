@@ -381,14 +381,12 @@ class VectorField:
                 bad = np.flatnonzero(~same.all(axis=0))
                 if bad.size:
                     j = bad[0]
-                    return (f"at x={_fmt(S[:, j])}, f={_fmt(F0[:, j])} at t={self.t:g} s but "
-                            f"{_fmt(F1[:, j])} at t={t1:g} s")
+                    def text(v: np.ndarray) -> str:
+                        return np.array2string(v, precision=4, separator=", ")
+
+                    return (f"at x={text(S[:, j])}, f={text(F0[:, j])} at t={self.t:g} s but "
+                            f"{text(F1[:, j])} at t={t1:g} s")
         return None
-
-
-def _fmt(x: np.ndarray) -> str:
-    """A short text form of a vector."""
-    return "[" + ", ".join(f"{v:.4g}" for v in np.asarray(x).reshape(-1)) + "]"
 
 
 def vector_field(sys: ct.NonlinearIOSystem, u: np.ndarray | None = None,
