@@ -8,33 +8,15 @@ front; time-dependent fields are integrated with t.  Truths: exact solutions
 
 from __future__ import annotations
 
-import contextlib
-import signal
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
+from guards import deadline
 from scipy.integrate import solve_ivp
 
 import koopreach as kr
 from koopreach.koopman import flow as flow_module
 from koopreach.koopman.flow import IntegrationError, flow
 from koopreach.systems.dynamics import vector_field
-
-
-@contextlib.contextmanager
-def deadline(seconds: int) -> Iterator[None]:
-    """Turn a hang into a test failure (SIGALRM; the old code looped forever)."""
-    def fail(signum, frame):
-        raise AssertionError(f"still running after {seconds} s: hangs")
-
-    previous = signal.signal(signal.SIGALRM, fail)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, previous)
 
 
 def sqrt_field(X):
