@@ -74,6 +74,13 @@ def test_sensitivity_bad_inputs(car):
         kr.sensitivity(car, S0, 0.5, {"Kss": (1, 2)})
     with pytest.raises(ValueError, match="empty or reversed"):
         kr.sensitivity(car, S0, 0.5, {"Ks1": (7000, 4000)})
+    # Issue 9 item 10: a range that is not a pair names the parameter (was TypeError).
+    for rng in (5000.0, (4000.0,), (4000, 5000, 6000), "4000-7000"):
+        with pytest.raises(ValueError, match=r"range of parameter 'Ks1' must be an Interval "
+                                             r"or a \(lower, upper\) pair"):
+            kr.sensitivity(car, S0, 0.5, {"Ks1": rng})
+    with pytest.raises(ValueError, match="range of parameter .Kt.: Interval hi must be"):
+        kr.sensitivity(car, S0, 0.5, {"Kt": (1e5, float("inf"))})
     for plane in [(0, 0), (0, 4), (1,), (0.0, 1.0)]:
         with pytest.raises(ValueError, match="plane"):
             kr.sensitivity(car, S0, 0.5, ok, plane=plane)
