@@ -113,6 +113,10 @@ def test_time_dependent_field(sign):
     np.testing.assert_allclose(Y, exact, rtol=1e-8)
 
 
-def test_timepts_must_be_monotone():
+def test_flow_arguments():
     with pytest.raises(ValueError, match="strictly increasing or strictly decreasing"):
         flow(square, np.array([[0.1]]), [0.0, 0.5, 0.2])
+    with deadline(60), pytest.raises(ValueError, match="timepts must be finite"):
+        flow(square, np.array([[0.1]]), [0.0, np.inf])  # would integrate forever
+    with pytest.raises(ValueError, match=r"X0 must have shape \(n, N\)"):
+        flow(square, np.array([0.1, 0.2]), [0.0, 1.0])

@@ -135,7 +135,8 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     Raises
     ------
     ValueError
-        If `X0` is not finite, `timepts` is not monotone, the output would
+        If `X0` is not a finite (n, N) array, `timepts` is not finite and
+        strictly monotone, the output would
         exceed `MAX_OUTPUT_BYTES`, or the field returns a non-finite value at
         a finite state (the message names the trajectory, state and time).
     IntegrationError
@@ -144,6 +145,8 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
         trajectories, their states and the time).
     """
     X0 = np.asarray(X0, float)
+    if X0.ndim != 2:
+        raise ValueError(f"X0 must have shape (n, N), got {X0.shape}")
     n, N = X0.shape
     timepts = np.asarray(timepts, float).reshape(-1)
     T = timepts.size
@@ -154,6 +157,8 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     if bad.size:
         raise ValueError(f"X0 must be finite; trajectories {_listed(bad)} are not, e.g. "
                          f"x0={_fmt(X0[:, bad[0]])}")
+    if not np.all(np.isfinite(timepts)):
+        raise ValueError(f"timepts must be finite, got {timepts[~np.isfinite(timepts)][:3]}")
     if T == 0:
         return np.empty((n, N, 0))
     if T == 1 or np.all(timepts == timepts[0]):
@@ -162,6 +167,7 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     sign = 1.0 if steps[0] > 0 else -1.0
     if not np.all(sign * steps > 0):
         raise ValueError("timepts must be strictly increasing or strictly decreasing")
+
     def evaluate(t: float, Y: np.ndarray) -> np.ndarray:
         return np.asarray(field(t, Y) if time_dependent else field(Y), float).reshape(n, N)
 
