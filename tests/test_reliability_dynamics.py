@@ -149,3 +149,18 @@ def test_pointwise_calls_cannot_corrupt_the_batch():
 def test_vector_field_bad_time():
     with pytest.raises(ValueError, match="t must be a finite time"):
         vector_field(kr.quarter_car(), t=np.nan)
+
+
+def test_fitted_koopman_reach_pickles(fit_counter):
+    # Issue 9 item 14: the fitted estimator (its vector fields, and the linearization_
+    # StateSpace) pickles; the copy answers bit for bit as the original.
+    S = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+    reach = kr.KoopmanReach(kr.quarter_car())
+    R = reach.forward(S, 0.3)
+    copy = pickle.loads(pickle.dumps(reach))
+    X = S.sample(2000, seed=3) * 1.05
+    R2 = copy.forward(S, 0.3)
+    assert fit_counter == [1]  # served from the unpickled fit, no refit
+    np.testing.assert_array_equal(R2.level(X), R.level(X))
+    np.testing.assert_array_equal(copy.linearization_.A, reach.linearization_.A)
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(R)).level(X), R.level(X))
