@@ -300,10 +300,19 @@ class VectorField:
         return F.reshape(-1) if X.ndim == 1 else F
 
     def output(self, X: np.ndarray, t: float | None = None) -> np.ndarray:
-        """Evaluate the system's outputs on states X (n, N); shape (noutputs, N).
+        """Evaluate the system's outputs on states X.
 
-        `t` (s) is the time passed to the output function (default: the
-        field's own `t`).
+        Parameters
+        ----------
+        X : ndarray, shape (n, N) or (n,)
+            States.
+        t : float, optional
+            Time (s) passed to the output function.  Default: the field's own `t`.
+
+        Returns
+        -------
+        ndarray, shape (noutputs, N)
+            The outputs, in the units of the system's outputs.
         """
         X2 = np.asarray(X, float).reshape(self.nstates, -1)
         when = self.t if t is None else float(t)
