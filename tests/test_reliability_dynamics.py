@@ -7,6 +7,7 @@ Truths: the update functions called directly by python-control
 from __future__ import annotations
 
 import pickle
+from copy import deepcopy
 
 import control as ct
 import numpy as np
@@ -118,12 +119,16 @@ def test_python_control_linear_systems_pickle():
                            connections=[["k.u[0]", "lin.y[0]"]], inplist=["lin.u[0]"],
                            outlist=["k.y[0]"], name="lin_loop")
     x, u = np.array([0.3, -0.2, 0.7]), np.array([0.4])
-    for sys, state in ((ss, x[:2]), (loop, x)):
-        copy = pickle.loads(pickle.dumps(sys))
-        assert type(copy) is type(sys) and copy.name == sys.name
-        np.testing.assert_array_equal(copy._rhs(0.0, state, u), sys._rhs(0.0, state, u))
-        np.testing.assert_array_equal(copy._out(0.0, state, u), sys._out(0.0, state, u))
-        np.testing.assert_array_equal(vector_field(copy, u)(state), vector_field(sys, u)(state))
+    for sys, state in ((ss, x[:2]), (loop, x), (_closed_loop(), np.r_[x, 0.1, -0.3])):
+        u_sys = u[:sys.ninputs]
+        for copy in (pickle.loads(pickle.dumps(sys)), deepcopy(sys), sys.copy()):
+            assert type(copy) is type(sys)
+            np.testing.assert_array_equal(copy._rhs(0.0, state, u_sys),
+                                          sys._rhs(0.0, state, u_sys))
+            np.testing.assert_array_equal(copy._out(0.0, state, u_sys),
+                                          sys._out(0.0, state, u_sys))
+            np.testing.assert_array_equal(vector_field(copy, u_sys)(state),
+                                          vector_field(sys, u_sys)(state))
 
 
 def test_non_broadcasting_field_pickles_and_matches_broadcasting_one():
