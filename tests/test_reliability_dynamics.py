@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import koopreach as kr
-from koopreach.systems.dynamics import TIME_PROBES, vector_field
+from koopreach.systems.dynamics import vector_field
 
 RNG = np.random.default_rng(7)
 X_CAR = RNG.uniform(-1.0, 1.0, (4, 50))
@@ -70,7 +70,7 @@ def test_time_varying_field_is_detected_and_refused():
         vector_field(sys, require_autonomous=True)
     # The field at t: exactly -(1 + t) x, at any time, through VectorField.at.
     X = np.array([[0.3, -1.2]])
-    for t in (0.0, *TIME_PROBES):
+    for t in (0.0, *kr.config.defaults["dynamics.time_probes"]):
         np.testing.assert_array_equal(F.at(t, X), -(1.0 + t) * X)
     np.testing.assert_array_equal(F(X), -X)  # at its own t = 0
     np.testing.assert_array_equal(vector_field(sys, t=2.0)(X), -3.0 * X)

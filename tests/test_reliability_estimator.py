@@ -147,3 +147,25 @@ def test_one_aggregated_warning_per_query_and_no_runtime_warning():
 
 def _duffing(t, x, u, p):
     return np.stack([x[1], -x[0] - 0.5 * x[1] - x[0] ** 3])
+
+
+def _time_varying(t, x, u, p):
+    return -(1.0 + t) * x
+
+
+def _escape(t, x, u, p):
+    return x**3 - 0.1 * x  # finite-time escape from |x| > 0.32
+
+
+def test_time_varying_systems_are_refused():
+    """Before: the field was frozen at t = 0 (57 % agreement, no word)."""
+    sys = ct.nlsys(_time_varying, None, states=1, inputs=0, name="ramp")
+    with pytest.raises(ValueError, match="depends on time|autonomous"):
+        kr.KoopmanReach(sys).forward(kr.Ball([1.0], 0.2), 0.5)
+
+
+def test_blow_up_during_the_fit_names_the_fit():
+    """Before: a raw "integration failed: Required step size..." from scipy."""
+    sys = ct.nlsys(_escape, None, states=1, inputs=0, name="escape")
+    with pytest.raises(kr.IntegrationError, match="forward fit"):
+        kr.KoopmanReach(sys).forward(kr.Ball([0.8], 0.2), 5.0)

@@ -14,7 +14,6 @@ from guards import deadline
 from scipy.integrate import solve_ivp
 
 import koopreach as kr
-from koopreach.koopman import flow as flow_module
 from koopreach.koopman.flow import IntegrationError, flow
 from koopreach.systems.dynamics import vector_field
 
@@ -91,9 +90,9 @@ def test_output_size_is_refused_up_front(monkeypatch):
         calls.append(1)
         return -X
 
-    assert flow_module.MAX_OUTPUT_BYTES == 2 * 1024 ** 3
+    assert kr.config.defaults["flow.max_output_bytes"] == 2 * 1024 ** 3
     # 2 x 100 x 1000 float64 = 1.6 MB against a limit lowered to 1 MB.
-    monkeypatch.setattr(flow_module, "MAX_OUTPUT_BYTES", 10 ** 6)
+    monkeypatch.setitem(kr.config.defaults, "flow.max_output_bytes", 10 ** 6)
     with pytest.raises(ValueError, match=r"0.00149 GiB \(2 x 100 x 1000 states x "
                                          r"trajectories x times x 8 bytes\).*fewer output"):
         flow(field, np.ones((2, 100)), np.linspace(0.0, 1.0, 1000))

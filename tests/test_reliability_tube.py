@@ -14,7 +14,6 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 import koopreach as kr
-from koopreach.koopman import flow as flow_module
 from koopreach.koopman.flow import IntegrationError
 
 T = np.linspace(0.0, 1.0, 21)
@@ -106,7 +105,7 @@ def test_blow_up_in_tube_is_named():
 
 
 def test_tube_size_is_refused_up_front(monkeypatch):
-    monkeypatch.setattr(flow_module, "MAX_OUTPUT_BYTES", 10 ** 6)
+    monkeypatch.setitem(kr.config.defaults, "flow.max_output_bytes", 10 ** 6)
     # (4 states + 4 outputs + 1 input) x 1000 x 26 x 8 bytes = 1.87 MB > 1 MB.
     with pytest.raises(ValueError, match=r"the tube would take 0.00174 GiB \(9 x 1000 x 26"):
         kr.simulate_tube(kr.quarter_car(), S0, np.linspace(0.0, 0.5, 26), n=1000)

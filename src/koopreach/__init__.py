@@ -16,6 +16,7 @@ from .estimator.persistence import load
 from .estimator.reach import KoopmanReach
 from .estimator.reachable_set import ReachableSet
 from .estimator.union import reach_union
+from .koopman.flow import IntegrationError
 from .plot import reachable_set_plot
 from .sets.base import ProjectedSet, Set
 from .sets.convex import Ball, Box, Ellipsoid
@@ -27,5 +28,5 @@ __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet",
            "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet", "FitDiagnostics",
            "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
-           "design_sweep", "DesignPoint", "config", "load"]
+           "design_sweep", "DesignPoint", "config", "load", "IntegrationError"]
 __version__ = "0.1.0"

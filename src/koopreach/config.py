@@ -12,6 +12,20 @@ changed value is never silently ignored.  `reset_defaults` restores the
 values below.  Units: times in s; "relative" values are fractions of a set's
 size (half the smallest side of its bounds) unless stated.
 
+Systems and integration (`koopreach.systems.dynamics`, `koopreach.koopman.flow`)
+    ``dynamics.time_probes`` ((0.37, -2.3, 1.9, 13.7, 997.1))
+        Offsets (s) from a field's own time at which `VectorField.autonomous`
+        compares the update function with its value there: irregular, of both
+        signs and up to ~1e3 s, so that periodic, ramp and switched
+        dependences on t are seen.
+    ``dynamics.time_rtol`` (1e-9)
+        Relative difference of f between two times below which f is taken to
+        be independent of t (rounding in ``0 * t`` style terms).
+    ``flow.max_output_bytes`` (2 GiB)
+        Largest output `koopreach.koopman.flow.flow` and `simulate_tube`
+        allocate (n·N·T float64 values); it is the integration's peak memory
+        too, so larger requests are refused up front with the estimate.
+
 Fit (`koopreach.KoopmanReach`)
     ``fit.shell_margin`` (0.12)
         Half-width of the shell of initial states around the set's boundary
@@ -78,6 +92,9 @@ from typing import Any
 __all__ = ["defaults", "reset_defaults", "fit_settings"]
 
 _DEFAULTS: dict[str, Any] = {
+    "dynamics.time_probes": (0.37, -2.3, 1.9, 13.7, 997.1),
+    "dynamics.time_rtol": 1e-9,
+    "flow.max_output_bytes": 2 * 1024**3,
     "fit.shell_margin": 0.12,
     "fit.boundary_fraction": 0.7,
     "fit.n_validation": 256,

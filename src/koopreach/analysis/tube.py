@@ -100,7 +100,7 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
         array of finite times starting at 0, `direction` is unknown, the
         dimension of `initial_set` differs from ``sys.nstates``, `inputs` has
         the wrong size, the response would take more than
-        `koopreach.koopman.flow.MAX_OUTPUT_BYTES`, or the vector field is not
+        ``flow.max_output_bytes`` of `koopreach.config`, or the vector field is not
         finite on a visited state.
     koopreach.koopman.flow.IntegrationError
         If trajectories diverge within the horizon (the message names them).

@@ -20,12 +20,14 @@ from .._typing import FloatArray
 from ..config import defaults
 from ..koopman.conjugacy import Conjugacy, Segment
 from ..koopman.eigenfunctions import fit_eigenfunctions
-from ..koopman.flow import flow
+from ..koopman.flow import IntegrationError, flow
 from ..koopman.modes import ModeExpansion, fit_modes
 from .diagnostics import FitDiagnostics
 from .model import Model
 
 __all__ = ["Fit", "FitOptions", "fit_tube", "set_size"]
+
+_DIRECTION = {1: "forward", -1: "backward"}
 
 
 def set_size(S: Any) -> float:
@@ -175,13 +177,17 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     X0 = initial_states(S, n_traj, rng)
     Xv = S.sample_boundary(defaults["fit.n_validation"], seed=rng)
     times = time_grid(model, horizon)
-    traj = flow(model.field, np.vstack([X0, Xv]).T, sign * times,
-                rtol=defaults["fit.flow_rtol"], atol=defaults["fit.flow_atol"]
-                ).transpose(2, 1, 0)  # (T, traj, n)
-    if not np.all(np.isfinite(traj)):
-        raise ValueError("trajectories from the set diverge within the horizon; "
-                         "shorten t or shrink the set")
+    try:
+        traj = flow(model.field, np.vstack([X0, Xv]).T, sign * times,
+                    rtol=defaults["fit.flow_rtol"], atol=defaults["fit.flow_atol"]
+                    ).transpose(2, 1, 0)  # (T, traj, n)
+    except IntegrationError as exc:
+        raise IntegrationError(f"the data trajectories of the {_DIRECTION[sign]} fit from "
+                               f"{S!r} over t <= {horizon:g} s cannot be integrated: {exc}",
+                               exc.t, exc.trajectories) from exc
     data, valid = traj[:, :n_traj], traj[:, n_traj:]
+    # Probe states only see t at a few values: check the states the fit uses.
+    model.field.require_autonomous(data[::max(1, times.size // 4), ::8].reshape(-1, n).T)
     slices = np.stack([data.min(axis=1), data.max(axis=1)], axis=1)
     region = options.region
     fit_data = None if region is None else region.sample(

@@ -92,12 +92,13 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
     Raises
     ------
     ValueError
-        If `xeq` has the wrong shape, is not finite or not an equilibrium, no
-        equilibrium is found, or the linearization is not hyperbolic or not
-        diagonalizable.
+        If the system depends on time, `xeq` has the wrong shape, is not
+        finite or not an equilibrium, no equilibrium is found, or the
+        linearization is not hyperbolic or not diagonalizable.
     """
     n = sys.nstates
-    F = vector_field(sys, ueq, params)
+    # koopreach's sets are those of an autonomous flow: refuse f(t, x) clearly.
+    F = vector_field(sys, ueq, params, require_autonomous=True)
     if xeq is not None:
         x = np.asarray(xeq, float).reshape(-1)
         if x.shape != (n,):

@@ -14,17 +14,14 @@ from collections.abc import Callable
 import numpy as np
 from scipy.integrate import DOP853
 
-__all__ = ["MAX_OUTPUT_BYTES", "IntegrationError", "check_size", "flow",
-           "rk4"]
+from ..config import defaults
+
+__all__ = ["IntegrationError", "check_size", "flow", "rk4"]
 
 Field = Callable[[np.ndarray], np.ndarray]
 #: ``field(t, X)`` of a time-varying system: t (s), X (n, N) -> (n, N).
 TimeField = Callable[[float, np.ndarray], np.ndarray]
 
-#: Largest output `flow` allocates, in bytes (n·N·T float64 values of 8
-#: bytes): 2 GiB.  It is the integration's peak memory too (the DOP853
-#: stages take 13·n·N more values), so larger requests are refused up front.
-MAX_OUTPUT_BYTES = 2 * 1024**3
 
 _MAX_LISTED = 10  # trajectory indices named in an error message
 
@@ -51,7 +48,7 @@ class IntegrationError(RuntimeError):
 
 
 def check_size(shape: tuple[int, ...], what: str, names: str, advice: str) -> None:
-    """Refuse up front an output of float64 arrays above `MAX_OUTPUT_BYTES`.
+    """Refuse up front an output of float64 arrays above ``flow.max_output_bytes``.
 
     Parameters
     ----------
@@ -67,14 +64,16 @@ def check_size(shape: tuple[int, ...], what: str, names: str, advice: str) -> No
     Raises
     ------
     ValueError
-        If ``8·prod(shape)`` bytes exceed `MAX_OUTPUT_BYTES`, with the estimate.
+        If ``8·prod(shape)`` bytes exceed ``flow.max_output_bytes`` of
+        `koopreach.config`, with the estimate.
     """
     nbytes = 8 * math.prod(shape)
-    if nbytes > MAX_OUTPUT_BYTES:
+    limit = defaults["flow.max_output_bytes"]
+    if nbytes > limit:
         raise ValueError(
             f"{what} would take {nbytes / 2**30:.3g} GiB ({' x '.join(map(str, shape))} "
-            f"{names} x 8 bytes), above koopreach.koopman.flow.MAX_OUTPUT_BYTES = "
-            f"{MAX_OUTPUT_BYTES / 2**30:.3g} GiB; {advice}")
+            f"{names} x 8 bytes), above koopreach.config.defaults['flow.max_output_bytes'] = "
+            f"{limit / 2**30:.3g} GiB; {advice}")
 
 
 def _fmt(x: np.ndarray) -> str:
@@ -136,9 +135,9 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     ------
     ValueError
         If `X0` is not a finite (n, N) array, `timepts` is not finite and
-        strictly monotone, the output would
-        exceed `MAX_OUTPUT_BYTES`, or the field returns a non-finite value at
-        a finite state (the message names the trajectory, state and time).
+        strictly monotone, the output would exceed ``flow.max_output_bytes``
+        (`koopreach.config`), or the field returns a non-finite value at a
+        finite state (the message names the trajectory, state and time).
     IntegrationError
         If trajectories blow up: the step size falls below the spacing of
         floating-point times near a blow-up (the message names the fastest

@@ -32,20 +32,13 @@ from dataclasses import dataclass, field
 import control as ct
 import numpy as np
 
-__all__ = ["TIME_PROBES", "VectorField", "vector_field"]
+from ..config import defaults
+
+__all__ = ["VectorField", "vector_field"]
 
 #: ``fn(t, X, U) -> Y`` on batches: t (s), X (nstates, N), U (ninputs, N), Y (k, N).
 BatchFn = Callable[[float, np.ndarray, np.ndarray], np.ndarray]
 
-#: Offsets (s) from the field's own time at which `VectorField.autonomous`
-#: compares the update function with its value at that time.  Irregular, of
-#: both signs and up to ~1e3 s, so that periodic, ramp and switched
-#: dependences on t are seen.
-TIME_PROBES: tuple[float, ...] = (0.37, -2.3, 1.9, 13.7, 997.1)
-
-# Relative difference of f between two times below which f is taken to be
-# independent of t (rounding in a user's ``0 * t`` style terms).
-_TIME_RTOL = 1e-9
 
 
 class _OwnFunction:
@@ -336,10 +329,11 @@ class VectorField:
     def autonomous(self) -> bool:
         """Whether the update function does not depend on time, on probe states.
 
-        f is evaluated at `t` and at ``t + TIME_PROBES`` on 16 states spread
-        over [-10, 10]^n; it is autonomous if all values agree to a relative
-        1e-9.  Computed once, on first access.  To check on the states a
-        computation actually uses, call `require_autonomous` with them.
+        f is evaluated at `t` and at ``t + dynamics.time_probes``
+        (`koopreach.config`) on 16 states spread over [-10, 10]^n; it is
+        autonomous if all values agree to ``dynamics.time_rtol``.  Computed
+        once, on first access.  To check on the states a computation actually
+        uses, call `require_autonomous` with them.
         """
         return self._time_dependence(None) is None
 
@@ -355,8 +349,8 @@ class VectorField:
         Raises
         ------
         ValueError
-            If f differs between `t` and one of ``t + TIME_PROBES`` on one of
-            the states, naming the system, the state and the times.
+            If f differs between `t` and one of ``t + dynamics.time_probes``
+            (`koopreach.config`) on one of the states, naming the system, the state and the times.
         """
         if X is None and self.autonomous:
             return
@@ -378,9 +372,9 @@ class VectorField:
         S = np.concatenate(states, axis=1)
         with np.errstate(all="ignore"):
             F0 = self.at(self.t, S)
-            scale = _TIME_RTOL * (np.abs(F0) + np.nanmax(np.abs(F0), initial=0.0,
-                                                         where=np.isfinite(F0)))
-            for dt in TIME_PROBES:
+            scale = defaults["dynamics.time_rtol"] * (
+                np.abs(F0) + np.nanmax(np.abs(F0), initial=0.0, where=np.isfinite(F0)))
+            for dt in defaults["dynamics.time_probes"]:
                 t1 = self.t + dt
                 try:
                     F1 = self.at(t1, S)

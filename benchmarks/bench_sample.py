@@ -1,0 +1,46 @@
+"""Cost of `ReachableSet.sample` against one fit plus query, in one run.
+
+Case of issue 10: ``sample(4000)`` of the quarter car's backward set at
+0.5 s from the paper's ball with ``Mus = 20`` kg.  Rows: one fit + a
+membership query of 2·10⁴ states (the unit), the Jacobian-weighted rejection
+from flow-map images (`ReachableSet.sample`), and the generic rejection in
+`bounds()` it replaced (`Set.sample`), timed on fewer states and scaled.
+
+    python benchmarks/bench_sample.py
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+import koopreach as kr
+
+BALL = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+
+
+def main() -> None:
+    start = time.perf_counter()
+    R = kr.KoopmanReach(kr.quarter_car()).backward(BALL, 0.5, params={"Mus": 20.0})
+    lo, hi = R.bounds()
+    X = lo + np.random.default_rng(0).random((20_000, 4)) * (hi - lo)
+    R.contains(X)
+    unit = time.perf_counter() - start
+    start = time.perf_counter()
+    new = R.sample(4000, seed=1)
+    t_new = time.perf_counter() - start
+    n_old = 100
+    start = time.perf_counter()
+    kr.Set.sample(R, n_old, seed=1)
+    t_old = (time.perf_counter() - start) * 4000 / n_old
+    inside = R.contains(new).mean()
+    print(f"fit + query of 2e4 states: {unit:.2f} s (the unit)")
+    print(f"sample(4000), flow-map rejection: {t_new:.2f} s = {t_new / unit:.2f}x the unit "
+          f"({100 * inside:.2f} % inside)")
+    print(f"sample(4000), rejection in bounds(): {t_old:.1f} s (from {n_old} states) = "
+          f"{t_old / unit:.0f}x the unit")
+
+
+if __name__ == "__main__":
+    main()
