@@ -101,23 +101,25 @@ def _check_params(params: Mapping[str, float] | None) -> dict[str, float]:
 def _check_values(params: Mapping[str, float]) -> dict[str, float]:
     """The quarter-car entries of `params` as floats: finite, masses > 0, others >= 0.
 
-    Other entries (parameters of other subsystems of an interconnection,
-    which python-control passes to every subsystem) are ignored.
+    A value may also be an array (one value per state of a batch, which the
+    update function broadcasts).  Other entries (parameters of other
+    subsystems of an interconnection, which python-control passes to every
+    subsystem) are ignored.
     """
     merged = {}
     for name in DEFAULT_PARAMS:
         value = params[name]
         try:
-            value = float(value)
+            arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
             raise ValueError(f"parameter {name} must be a real number, got {value!r}") from None
-        if not math.isfinite(value):
+        if not np.all(np.isfinite(arr)):
             raise ValueError(f"parameter {name} must be finite, got {value}")
-        if name in _MASSES and value <= 0.0:
+        if name in _MASSES and not np.all(arr > 0.0):
             raise ValueError(f"mass {name} must be positive, got {value}")
-        if value < 0.0:
+        if not np.all(arr >= 0.0):
             raise ValueError(f"parameter {name} must be non-negative, got {value}")
-        merged[name] = value
+        merged[name] = float(arr) if arr.ndim == 0 else arr
     return merged
 
 
