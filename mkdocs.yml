@@ -9,6 +9,8 @@ nav:
   - Quarter-car model: quarter_car.md
   - Method: method.md
   - Sensitivity: sensitivity.md
+  - Your own set types: user_sets.md
+  - Architecture: architecture.md
   - API reference: api.md
 markdown_extensions:
   - tables
