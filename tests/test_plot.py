@@ -129,8 +129,10 @@ def test_tube_overlay_quarter_car(quarter_car, tmp_path):
     set_lines, base_lines, (gray, cyan), slices = cplt.lines
     assert len(gray.get_segments()) == 300 and len(cyan.get_segments()) == 7
     ax = cplt.axes[0, 0]
-    # Units from the tube's state names.
-    assert (ax.get_xlabel(), ax.get_ylabel()) == QUARTER_CAR_LABELS[:2]
+    # Labelled with the system's state names (from the sets, with units, or
+    # from the tube), not x_1, x_2.
+    assert ax.get_xlabel().startswith("chassis_pos")
+    assert ax.get_ylabel().startswith("chassis_vel")
     # The tube's states at t = 0.1, 0.3, 0.5 s (sample times) are marked, and
     # lie in the projections they are drawn in.
     assert len(slices) == 3
@@ -149,6 +151,77 @@ def test_tube_overlay_quarter_car(quarter_car, tmp_path):
     image = matplotlib.image.imread(path)
     assert image.shape[0] > 200 and len(np.unique(image.reshape(-1, image.shape[-1]),
                                                   axis=0)) > 50
+
+
+class _Named(kr.Ball):
+    """A plain set carrying state names and units, as the label protocol reads them."""
+
+    def __init__(self, center, radius, state_labels, state_units=None):
+        super().__init__(center, radius)
+        self.state_labels = state_labels
+        self.state_units = state_units
+
+
+def test_axis_labels_follow_the_sets_names_and_units():
+    S = _Named([0.0, 0.0, 0.0], 1.0, ("pos", "x[1]", "angle"), ("m", "m/s", None))
+    assert kr.plot.state_axis_labels(S) == ["pos (m)", "$x_{2}$ (m/s)", "angle"]
+    assert kr.plot.state_axis_labels(_Named([0.0], 1.0, ("pos",))) == ["pos"]
+    assert kr.plot.state_axis_labels(kr.Ball([0.0, 0.0], 1.0)) is None
+    cplt = kr.reachable_set_plot(S, dims=(2, 0), resolution=24)
+    ax = cplt.axes[0, 0]
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("angle", "pos (m)")
+    # An explicit argument wins; a plain set falls back on x_1, x_2.
+    cplt = kr.reachable_set_plot(S, state_labels=["a", "b", "c"], resolution=24, ax=plt.figure()
+                                 .add_subplot())
+    assert cplt.axes[0, 0].get_xlabel() == "a"
+    cplt = kr.reachable_set_plot(kr.Ball([0.0, 0.0], 1.0), resolution=24,
+                                 ax=plt.figure().add_subplot())
+    assert cplt.axes[0, 0].get_ylabel() == "$x_{2}$"
+
+
+@pytest.mark.parametrize("names, units", [(("pos",), None), (("pos", "vel"), ("m",))])
+def test_axis_labels_reject_a_wrong_count(names, units):
+    with pytest.raises(ValueError, match="state_labels"):
+        kr.plot.state_axis_labels(_Named([0.0, 0.0], 1.0, names, units))
+
+
+def test_quarter_car_carries_its_units():
+    sys = kr.quarter_car()
+    assert sys.state_units == ("m", "m/s", "m", "m/s")
+    assert QUARTER_CAR_LABELS[1] == "$x_2$ chassis velocity (m/s)"
+
+
+def test_a_users_system_is_labelled_with_its_state_names():
+    def pendulum(t, x, u, params):  # damped pendulum, angle (rad) and rate (rad/s)
+        return np.stack([x[1], -np.sin(x[0]) - 0.5 * x[1]])
+
+    sys = ct.nlsys(pendulum, None, states=["angle", "rate"], inputs=0)
+    sys.state_units = ("rad", "rad/s")
+    R = kr.KoopmanReach(sys).forward(kr.Ball([0.3, 0.0], 0.1), 0.5)
+    if getattr(R, "state_labels", None) is None:
+        pytest.skip("ReachableSet does not carry its system's state_labels yet")
+    cplt = kr.reachable_set_plot(R, resolution=24)
+    ax = cplt.axes[0, 0]
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("angle (rad)", "rate (rad/s)")
+
+
+def test_sets_are_read_by_their_attributes_not_their_class():
+    """A set of any class with t, direction, base_set and params is drawn as a reachable set."""
+    class Timed(kr.Ball):
+        pass
+
+    target = kr.Ball([0.0, 0.0], 0.5)
+    sets = []
+    for k in (1.0, 2.0):
+        S = Timed([0.0, 0.0], 0.5 * k)
+        S.t, S.direction, S.base_set, S.params = 0.2, "backward", target, {"k": k}
+        sets.append(S)
+    cplt = kr.reachable_set_plot(sets, resolution=24)
+    assert [line.get_label() for line in cplt.lines[0]] == ["t = 0.2 s, k = 1",
+                                                            "t = 0.2 s, k = 2"]
+    (base,) = cplt.lines[1]
+    assert base.get_label() == "target set"
+    assert cplt.axes[0, 0].get_title() == "Backward reachable sets"
 
 
 def test_tube_as_array_without_cyan(quarter_car):

@@ -23,18 +23,17 @@ from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
 
-from .estimator.reach import ReachableSet
 from .sets.base import Set, _check_count
 from .sets.projection import ProjectedSet
-from .systems.quarter_car import STATE_NAMES
+from .systems.quarter_car import STATE_DESCRIPTIONS, STATE_UNITS
 
-__all__ = ["QUARTER_CAR_LABELS", "reachable_set_plot"]
+__all__ = ["QUARTER_CAR_LABELS", "reachable_set_plot", "state_axis_labels"]
 
-#: Axis labels of the quarter car's states (paper Table 1), with units.
-QUARTER_CAR_LABELS: tuple[str, ...] = (
-    "$x_1$ chassis displacement (m)", "$x_2$ chassis velocity (m/s)",
-    "$x_3$ wheel displacement (m)", "$x_4$ wheel velocity (m/s)")
-_KNOWN_LABELS = dict(zip(STATE_NAMES, QUARTER_CAR_LABELS, strict=True))
+#: Axis labels of the quarter car's states in the paper's notation, with units
+#: (``"$x_1$ chassis displacement (m)"``, ...), built from the component's
+#: `koopreach.systems.quarter_car.STATE_DESCRIPTIONS` and ``STATE_UNITS``.
+QUARTER_CAR_LABELS: tuple[str, ...] = tuple(
+    f"{what} ({unit})" for what, unit in zip(STATE_DESCRIPTIONS, STATE_UNITS, strict=True))
 
 #: Colours of the sets: none of them red, blue, cyan or gray, which mark the
 #: initial set, the target set, the sample trajectories and the tube.
@@ -76,13 +75,14 @@ def reachable_set_plot(sets: Set | Sequence[Set], dims: Sequence[int] = (0, 1),
     n_cyan : int, optional
         Number of tube trajectories drawn in cyan (default 20).
     labels : sequence of str, optional
-        Legend labels, one per set.  Default for a `ReachableSet`
-        ``"t = 0.3 s"``, with the parameters whose values differ between the
-        sets appended (e.g. ``"t = 0.5 s, Ks1 = 4000"``); ``"set k"`` otherwise.
+        Legend labels, one per set.  Default for a set with a time ``S.t``
+        (a `ReachableSet` or `UnionSet`) ``"t = 0.3 s"``, with the parameters
+        ``S.params`` whose values differ between the sets appended (e.g.
+        ``"t = 0.5 s, Ks1 = 4000"``); ``"set k"`` otherwise.
     base_set : bool, optional
-        Draw the projection of each reachable set's base set (default True):
-        the initial set of a forward set dotted red, the target set of a
-        backward set dotted blue.
+        Draw the projection of each reachable set's base set ``S.base_set``
+        (default True): the initial set of a forward set (``S.direction ==
+        "forward"``) dotted red, the target set of a backward set dotted blue.
     resolution : int, optional
         Grid nodes per axis of each contour (default 120); see
         `ProjectedSet.contour`.
@@ -90,9 +90,11 @@ def reachable_set_plot(sets: Set | Sequence[Set], dims: Sequence[int] = (0, 1),
         Axes title.  Default (None): "Forward reachable sets" (or backward)
         when the axes were created here; False: none.
     state_labels : sequence of str, optional
-        Axis labels of all states, indexed by state.  Default: from the
-        tube's state names (with units for the quarter car's,
-        `QUARTER_CAR_LABELS`), else ``"$x_1$"``, ``"$x_2$"``, ...
+        Axis labels of all states, indexed by state.  Default: the first
+        set's state names and units (`state_axis_labels`: a reachable set
+        has its system's, e.g. ``"chassis_pos (m)"``), else the tube's state
+        names, else ``"$x_1$"``, ``"$x_2$"``, ...  `QUARTER_CAR_LABELS` gives
+        the quarter car's in the paper's notation.
     slices : bool, optional
         Mark the tube's states at the time of each forward set, where that
         time is one of the tube's sample times, as dots in the set's colour
@@ -129,7 +131,8 @@ def reachable_set_plot(sets: Set | Sequence[Set], dims: Sequence[int] = (0, 1),
         For an unknown keyword, or `sets` that are not koopreach sets.
     ValueError
         If `dims` is not two valid coordinates, `labels` or `state_labels`
-        has the wrong length, or `tube` has the wrong shape.
+        (or a set's own ``state_labels``/``state_units``) has the wrong
+        length, or `tube` has the wrong shape.
 
     Examples
     --------
@@ -167,7 +170,7 @@ def reachable_set_plot(sets: Set | Sequence[Set], dims: Sequence[int] = (0, 1),
     dims = projections[0].dims
     labels = _set_labels(sets, labels)
     states, times, names = _tube_states(tube, ndim)
-    axis_labels = _axis_labels(state_labels, names, ndim)
+    axis_labels = _axis_labels(state_labels, sets, names, ndim)
     n_cyan = _check_count(n_cyan)
 
     with plt.rc_context(rcParams):
@@ -267,21 +270,27 @@ def _get_axes(ax: Axes | None) -> tuple[Any, Axes, bool]:
 
 
 def _set_labels(sets: list[Set], labels: Sequence[str] | None) -> list[str]:
-    """The legend labels: given, or times (and differing parameters) of reachable sets."""
+    """The legend labels: given, or the times (and differing parameters) of timed sets.
+
+    A set is timed when it has a ``t`` attribute (s), as reachable sets have;
+    its ``params`` (a dict, default empty) are its parameter values.
+    """
     if labels is not None:
         labels = [str(s) for s in labels]
         if len(labels) != len(sets):
             raise ValueError(f"labels must have one entry per set ({len(sets)}), got "
                              f"{len(labels)}")
         return labels
-    reach = [S for S in sets if isinstance(S, ReachableSet)]
-    keys = sorted({k for S in reach for k in S.params})
-    differ = [k for k in keys if len({S.params.get(k) for S in reach}) > 1]
+    params = [dict(getattr(S, "params", None) or {}) for S in sets]
+    timed = [getattr(S, "t", None) is not None for S in sets]
+    keys = sorted({k for p, ok in zip(params, timed, strict=True) if ok for k in p})
+    differ = [k for k in keys
+              if len({p.get(k) for p, ok in zip(params, timed, strict=True) if ok}) > 1]
     out = []
-    for k, S in enumerate(sets):
-        if isinstance(S, ReachableSet):
-            parts = [f"t = {S.t:g} s"] + [f"{p} = {S.params[p]:g}" for p in differ
-                                          if p in S.params]
+    for k, (S, p, ok) in enumerate(zip(sets, params, timed, strict=True)):
+        if ok:
+            parts = [f"t = {S.t:g} s"] + [f"{name} = {p[name]:g}" for name in differ
+                                          if name in p]
             out.append(", ".join(parts))
         else:
             out.append(f"set {k}")
@@ -309,38 +318,100 @@ def _tube_states(tube: ct.TimeResponseData | np.ndarray | None, ndim: int
     return states, times, names
 
 
-def _axis_labels(state_labels: Sequence[str] | None, names: list[str] | None, ndim: int
-                 ) -> list[str]:
-    """Labels of all states: given, from the tube's state names, or x_1, x_2, ..."""
+def state_axis_labels(S: Set) -> list[str] | None:
+    """Axis labels of a set's states, from the names and units the set carries.
+
+    This is the protocol by which `reachable_set_plot` labels its axes; it
+    reads attributes only, so any `Set` can take part:
+
+    * ``S.state_labels``: a sequence of str, one name per state (a
+      `koopreach.ReachableSet` has its system's ``state_labels``);
+    * ``S.state_units``: None, or a sequence with one unit (str, or None or
+      ``""`` for none) per state (a reachable set has its system's
+      ``state_units`` attribute, e.g. `koopreach.quarter_car`'s ``("m",
+      "m/s", "m", "m/s")``; python-control systems have none unless you set
+      it, e.g. ``sys.state_units = ("m", "m/s")``).
+
+    Parameters
+    ----------
+    S : Set
+        The set.
+
+    Returns
+    -------
+    list of str or None
+        One label per state, ``"name (unit)"`` or just ``"name"`` where there
+        is no unit; python-control's generic names ``x[i]`` become
+        ``"$x_{i+1}$"``.  None if the set has no ``state_labels``.
+
+    Raises
+    ------
+    ValueError
+        If ``state_labels`` or ``state_units`` does not have one entry per
+        state of the set.
+
+    Examples
+    --------
+    >>> import koopreach as kr
+    >>> state_axis_labels(kr.Ball([0.0, 0.0], 1.0)) is None  # a plain set: no names
+    True
+    """
+    names = getattr(S, "state_labels", None)
+    if names is None:
+        return None
+    names = [str(name) for name in names]
+    units = getattr(S, "state_units", None)
+    units = [None] * len(names) if units is None else list(units)
+    if len(names) != S.ndim or len(units) != S.ndim:
+        raise ValueError(f"a set of {S.ndim} states must have one state_labels and one "
+                         f"state_units entry per state, got {len(names)} and {len(units)}")
+    labels = _named_labels(names)
+    return [f"{label} ({unit})" if unit else label
+            for label, unit in zip(labels, units, strict=True)]
+
+
+def _named_labels(names: Sequence[str]) -> list[str]:
+    """State names as labels: python-control's generic ``x[i]`` become ``$x_{i+1}$``."""
+    return [f"$x_{{{i + 1}}}$" if re.fullmatch(r"x\[\d+\]", name) else name
+            for i, name in enumerate(names)]
+
+
+def _axis_labels(state_labels: Sequence[str] | None, sets: list[Set],
+                 names: list[str] | None, ndim: int) -> list[str]:
+    """Labels of all states: given, from the sets, from the tube's names, or x_1, x_2, ..."""
     if state_labels is not None:
         state_labels = [str(s) for s in state_labels]
         if len(state_labels) != ndim:
             raise ValueError(f"state_labels must have one entry per state ({ndim}), got "
                              f"{len(state_labels)}")
         return state_labels
-    default = [f"$x_{{{i + 1}}}$" for i in range(ndim)]
-    if names is None or len(names) != ndim:
-        return default
-    # python-control's generic names "x[i]" carry no information.
-    return [_KNOWN_LABELS.get(name, d if re.fullmatch(r"x\[\d+\]", name) else name)
-            for name, d in zip(names, default, strict=True)]
+    for S in sets:
+        labels = state_axis_labels(S)
+        if labels is not None:
+            return labels
+    if names is not None and len(names) == ndim:
+        return _named_labels(names)
+    return [f"$x_{{{i + 1}}}$" for i in range(ndim)]
 
 
 def _time_index(times: np.ndarray | None, S: Set) -> int | None:
     """Index of a forward set's time among the tube's sample times, if it is one."""
-    if times is None or not isinstance(S, ReachableSet) or S.direction != "forward":
+    t = getattr(S, "t", None)
+    if times is None or t is None or getattr(S, "direction", None) != "forward":
         return None
-    k = int(np.argmin(np.abs(times - S.t)))
-    return k if abs(times[k] - S.t) <= 1e-9 * max(1.0, abs(S.t)) else None
+    k = int(np.argmin(np.abs(times - t)))
+    return k if abs(times[k] - t) <= 1e-9 * max(1.0, abs(t)) else None
 
 
 def _base_sets(sets: list[Set]) -> list[tuple[Set, str]]:
-    """The distinct base sets of the reachable sets, with their direction."""
+    """The distinct base sets (``S.base_set``) of the sets, with their ``S.direction``."""
     out: list[tuple[Set, str]] = []
     for S in sets:
-        if isinstance(S, ReachableSet) and not any(
-                B is S.base_set or (B == S.base_set and d == S.direction) for B, d in out):
-            out.append((S.base_set, S.direction))
+        B, direction = getattr(S, "base_set", None), getattr(S, "direction", None)
+        if B is None or direction not in ("forward", "backward"):
+            continue
+        if not any(C is B or (C == B and d == direction) for C, d in out):
+            out.append((B, direction))
     return out
 
 
@@ -370,7 +441,8 @@ def _set_limits(ax: Axes, extents: list[np.ndarray], previous: Any) -> None:
 
 
 def _default_title(sets: list[Set]) -> str:
-    directions = {S.direction for S in sets if isinstance(S, ReachableSet)}
+    """A title from the sets' ``direction`` attributes."""
+    directions = {getattr(S, "direction", None) for S in sets} - {None}
     if directions == {"forward"}:
         return "Forward reachable sets"
     if directions == {"backward"}:

@@ -65,7 +65,7 @@ from types import MappingProxyType
 import control as ct
 import numpy as np
 
-__all__ = ["DEFAULT_PARAMS", "STATE_NAMES", "quarter_car"]
+__all__ = ["DEFAULT_PARAMS", "STATE_DESCRIPTIONS", "STATE_NAMES", "STATE_UNITS", "quarter_car"]
 
 #: Paper Table 2: Ms (kg), C (N·s/m), Ks1 (N/m), Ks2 (N/m³), Mus (kg), Kt (N/m).
 DEFAULT_PARAMS: Mapping[str, float] = MappingProxyType(
@@ -73,6 +73,14 @@ DEFAULT_PARAMS: Mapping[str, float] = MappingProxyType(
 
 #: States of paper Table 1: x1 (m), x2 (m/s), x3 (m), x4 (m/s).
 STATE_NAMES: tuple[str, ...] = ("chassis_pos", "chassis_vel", "wheel_pos", "wheel_vel")
+#: Units of the states, in the order of `STATE_NAMES`.  `quarter_car` attaches
+#: them to its system as the attribute ``state_units``, which koopreach reads
+#: (with ``state_labels``) to label plots; see `koopreach.plot.state_axis_labels`.
+STATE_UNITS: tuple[str, ...] = ("m", "m/s", "m", "m/s")
+#: What the states are (paper Table 1), in the order of `STATE_NAMES`: axis
+#: labels for figures in the paper's notation (units are added from `STATE_UNITS`).
+STATE_DESCRIPTIONS: tuple[str, ...] = ("$x_1$ chassis displacement", "$x_2$ chassis velocity",
+                                       "$x_3$ wheel displacement", "$x_4$ wheel velocity")
 
 _MASSES = ("Ms", "Mus")
 
@@ -168,7 +176,12 @@ def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
     control.NonlinearIOSystem
         States and outputs ``chassis_pos`` (m), ``chassis_vel`` (m/s),
         ``wheel_pos`` (m), ``wheel_vel`` (m/s), in the order of paper Table 1;
-        inputs ``r`` road height (m) and, if `active`, ``F`` (N).
+        inputs ``r`` road height (m) and, if `active`, ``F`` (N).  Its
+        attribute ``state_units`` is `STATE_UNITS`, the states' units in the
+        order of ``state_labels`` (python-control has no units; koopreach's
+        plots read this attribute, and a system of your own may carry one
+        too).  Systems built from it, e.g. by ``control.interconnect``, do not
+        inherit it.
 
     Raises
     ------
@@ -178,5 +191,7 @@ def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
     """
     merged = _check_params(params)
     inputs = ["r", "F"] if active else ["r"]
-    return ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
-                    states=list(STATE_NAMES), params=merged, name=name)
+    sys = ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
+                   states=list(STATE_NAMES), params=merged, name=name)
+    sys.state_units = STATE_UNITS
+    return sys
