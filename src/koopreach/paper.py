@@ -56,6 +56,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.path import Path as PolygonPath
+from matplotlib.ticker import MaxNLocator
 from PIL import Image
 from scipy.spatial import cKDTree
 
@@ -100,6 +101,8 @@ DOMINANT_FRACTION = 0.5
 PNG_COLORS = 128
 #: Half-width of the shell of test states, relative to the radius.
 SHELL_WIDTH = 0.05
+#: Marker size of the tube states at each set's time (points²).
+DOT_SIZE = 4.0
 #: Grid nodes per axis of the sets' curves (`koopreach.ProjectedSet.contour`).
 CONTOUR_RESOLUTION = 60
 #: What the reproduction takes where the paper is ambiguous or inconsistent.
@@ -409,51 +412,70 @@ def _shell(S: Ball, n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, Any]:
-    """Draw and save one figure; check its curves against the true states."""
+    """Draw and save one figure; check its curves against the true states.
+
+    Each set's curve and its tube states at its time (the dots) share a
+    colour, and the legend shows both.  Figures 5, 7 and 8-17 have a lower
+    row with each set alone (`_panels`).
+    """
     dims = list(spec.dims)
     sets = [S for c in cases for S in c.sets]
     ends = [e for c in cases for e in c.ends]
     truths = [t for c in cases for t in c.truths]
+    forward = spec.direction == "forward"
+    plane = "chassis plane (x1, x2)" if dims == [0, 1] else "wheel plane (x3, x4)"
     if spec.parameter is None:
         labels = [f"t = {S.t:g} s" for S in sets]
         values = [{} for _ in sets]
-        what = f"{n} trajectories"
+        title = f"Figure {spec.number}: {spec.direction} reachable sets, {plane}"
     else:
         p = spec.parameter
         values = [{p: c.value.get(p, DEFAULT_PARAMS[p])} for c in cases]
         labels = [f"{p} = {v[p]:g} {UNITS[p]} ({end})"
                   for v, end in zip(values, ("lower", "base", "upper"), strict=True)]
-        what = f"{n} trajectories per value"
-    times = ", ".join(f"{t:g}" for t in sorted({S.t for S in sets}))
-    title = (f"Figure {spec.number}: {spec.direction} reachable sets at t = {times} s "
-             f"(x{dims[0] + 1}, x{dims[1] + 1})\ngray: time-domain tube, {what}")
-    fig = Figure(figsize=(9.5, 5.6), dpi=100, layout="constrained")
-    ax = fig.add_subplot()
+        title = (f"Figure {spec.number}: {spec.direction} reachable sets at "
+                 f"t = {T_PARAMETERS:g} s for three values of {p}")
+    # A row of panels, one per set, where the sets overlap (Figures 8-17) or
+    # are slivers on the tube's scale (Figures 5 and 7).
+    shear = dims == [2, 3]
+    row = spec.parameter is not None or shear
+    fig = Figure(figsize=(10.0, 9.8 if row else 7.2), dpi=100, layout="constrained")
+    top, bottom = fig.subfigures(2, 1, height_ratios=(2.3, 1.0)) if row else (fig, None)
+    ax = top.add_subplot()
     timing: dict[str, float] = {}
     with _timed(timing, "koopman_curves"):
         cplt = reachable_set_plot(sets, dims=spec.dims, ax=ax,
                                   tube=np.concatenate([c.tube for c in cases], axis=1),
-                                  labels=labels, title=title, state_labels=QUARTER_CAR_LABELS,
-                                  slices=False, base_set=False, resolution=CONTOUR_RESOLUTION)
+                                  labels=labels, title=False, state_labels=QUARTER_CAR_LABELS,
+                                  slices=False, base_set=False, resolution=CONTOUR_RESOLUTION,
+                                  show_legend=False)
     cplt.lines[2][0].set_antialiased(False)  # the gray tube: ~10⁶ segments, drawn faster
+    tube_handles = [Line2D([], [], color="0.65", linewidth=3, alpha=0.6,
+                           label=f"time-domain tube ({n} trajectories"
+                                 + (" per value)" if spec.parameter else ")")),
+                    Line2D([], [], color="c", linewidth=0.8, label="sample trajectories")]
+    set_handles = []
     for line, end in zip(cplt.lines[0], ends, strict=True):
-        ax.scatter(end[:, dims[0]], end[:, dims[1]], s=1.5, color=line.get_color(),
-                   alpha=0.5, linewidths=0, zorder=3)
+        color = line.get_color()
+        ax.scatter(end[:, dims[0]], end[:, dims[1]], s=DOT_SIZE, color=color, alpha=0.6,
+                   linewidths=0, zorder=3)
+        set_handles.append(Line2D([], [], color=color, linewidth=line.get_linewidth(),
+                                  marker="o", markersize=5, markeredgewidth=0,
+                                  label=line.get_label()))
     # The projection of the ball on any plane is the disc of its radius.
     angle = np.linspace(0.0, 2.0 * np.pi, 200)
-    forward = spec.direction == "forward"
     base, = ax.plot(CENTER[dims[0]] + RADIUS * np.cos(angle),
                     CENTER[dims[1]] + RADIUS * np.sin(angle), "r:" if forward else "b:",
-                    linewidth=1.5, zorder=5)
+                    linewidth=1.5, zorder=5, label="initial set" if forward else "target set")
     for limits, set_limits, c in ((ax.get_xlim(), ax.set_xlim, CENTER[dims[0]]),
                                   (ax.get_ylim(), ax.set_ylim, CENTER[dims[1]])):
         set_limits(min(limits[0], c - 1.05 * RADIUS), max(limits[1], c + 1.05 * RADIUS))
-    dots = Line2D([], [], marker="o", markersize=3, linestyle="none", color="0.3")
-    handles = [*cplt.legend.legend_handles, dots, base]
-    texts = [*(t.get_text() for t in cplt.legend.get_texts()), "tube states at the sets' t",
-             "initial set" if forward else "target set"]
-    cplt.legend.remove()
-    ax.legend(handles, texts, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    top.suptitle(title, fontsize=15)
+    top.legend(handles=[*tube_handles, *set_handles, base], loc="outside lower center",
+               ncols=3, fontsize=10, frameon=False,
+               title="curves: Koopman sets; dots: tube states at each set's t")
+    if bottom is not None:
+        _panels(bottom, cplt.lines[0], ends, dims, shear)
     with _timed(timing, "render"):
         _save_png(fig, out / spec.filename)
     checks = [ch for c in cases for ch in c.checks]
@@ -464,6 +486,42 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
             "plane": [f"x{d + 1}" for d in dims], "parameter": spec.parameter,
             "trajectories_per_tube": n, "sets": rows,
             "timing": timing}
+
+
+def _panels(fig: Any, lines: list[Line2D], ends: list[np.ndarray], dims: list[int],
+            shear: bool) -> None:
+    """A row of panels, one per set: its curve and its tube states, alone.
+
+    Figures 8-17 (``shear=False``): on common axes, so that each parameter
+    value's states can be matched to its curve.  Figures 5 and 7
+    (``shear=True``): the sets on the wheel plane are thin ellipses along
+    slanted lines; each panel draws its set in the coordinates
+    ``(x3, x4 - (a x3 + b))``, ``a x3 + b`` the least-squares line of x4 in
+    x3 through the set's tube states.  The shear keeps inside and outside (it
+    is linear and invertible) and decorrelates the two coordinates, so that
+    on axes fitted to each panel a thin ellipse shows as a round one.
+    """
+    fig.suptitle("Each set magnified: $x_4$ minus the least-squares line a $x_3$ + b through "
+                 "its tube states (a shear), axes fitted to each set" if shear else
+                 "Each parameter value alone: its set and its tube states", fontsize=11)
+    panels = np.atleast_1d(fig.subplots(1, len(lines), sharex=not shear, sharey=not shear))
+    for ax, line, end in zip(panels, lines, ends, strict=True):
+        x, y = end[:, dims[0]], end[:, dims[1]]
+        a, b = np.polyfit(x, y, 1) if shear else (0.0, 0.0)
+        curve = np.asarray(line.get_xydata(), float)
+        color = line.get_color()
+        ax.plot(curve[:, 0], curve[:, 1] - (a * curve[:, 0] + b), color=color,
+                linewidth=line.get_linewidth())
+        ax.scatter(x, y - (a * x + b), s=DOT_SIZE, color=color, alpha=0.6, linewidths=0)
+        ax.set_title(line.get_label(), color=color, fontsize=11)
+        ax.set_xlabel(QUARTER_CAR_LABELS[dims[0]])
+        ax.xaxis.set_major_locator(MaxNLocator(4))
+        ax.grid(True, alpha=0.3)
+        if shear:
+            ax.set_ylabel(f"$x_4$ − ({a:.3g} $x_3$ {'+' if b >= 0 else '−'} {abs(b):.2g}) "
+                          "(m/s)")
+    if not shear:
+        panels[0].set_ylabel(QUARTER_CAR_LABELS[dims[1]])
 
 
 def _save_png(fig: Figure, path: Path) -> None:
