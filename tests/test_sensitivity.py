@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import control as ct
 import numpy as np
 import pytest
 
@@ -87,3 +88,32 @@ def test_sensitivity_bad_inputs(car):
         kr.sensitivity(car, S0, 0.5, ok, n_samples=5)
     with pytest.raises(ValueError, match="direction"):
         kr.sensitivity(car, S0, 0.5, ok, "sideways")
+
+
+def test_scaled_distances_of_a_decoupled_linear_system():
+    """Exact answer: x1' = -a x1, x2' = -b x2 maps the unit disc to the ellipse of semi-axes
+    (exp(-a t), exp(-b t)); for two such ellipses sharing one semi-axis the Hausdorff distance
+    is the difference of the other, in the scaled plane too."""
+    def decay(t, x, u, params):
+        return np.stack([-params["a"] * x[0], -params["b"] * x[1]])
+
+    sys = ct.nlsys(decay, None, states=2, inputs=0, params={"a": 1.0, "b": 0.2})
+    ranges = {"a": (0.5, 2.0), "b": (0.1, 0.3)}
+    scale = (1.0, 0.01)
+    rows = kr.sensitivity(sys, kr.Ball([0.0, 0.0], 1.0), 1.0, ranges, method="simulation",
+                          n_samples=4000, progress=False, scale=scale)
+    for r in rows:
+        k = 0 if r["parameter"] == "a" else 1
+        base = np.exp(-r["base"])
+        for end in ("lower", "upper"):
+            exact = abs(np.exp(-r[end]) - base)
+            assert r[f"hausdorff_{end}"] == pytest.approx(exact, rel=1e-3)
+            assert r[f"hausdorff_scaled_{end}"] == pytest.approx(exact / scale[k], rel=1e-3)
+        assert r["scale"] == list(scale)
+    # The units decide the ranking: a moves the sets more in the raw plane, b in the scaled one.
+    assert rows[0]["hausdorff"] > rows[1]["hausdorff"]
+    assert rows[0]["hausdorff_scaled"] < rows[1]["hausdorff_scaled"]
+    assert "d_H scaled" in str(rows)
+    with pytest.raises(ValueError, match="scale"):
+        kr.sensitivity(sys, kr.Ball([0.0, 0.0], 1.0), 1.0, ranges, progress=False,
+                       scale=(1.0, 0.0))

@@ -20,7 +20,9 @@ of the order of the sample spacing near the regions' boundaries (with the
 default 20 000 + 20 000 samples, about 0.5 % of a projection's diameter);
 both clouds are images of the same base-set samples, which keeps the noise
 in the difference small.  Distances are in the plane's units (for the
-quarter car's (x1, x2): m and m/s treated as one Euclidean plane).
+quarter car's (x1, x2): m and m/s treated as one Euclidean plane), so a
+ranking of the parameters can depend on the units; ``scale=`` adds the
+distance with each coordinate divided by a stated scale.
 """
 
 from __future__ import annotations
@@ -95,17 +97,22 @@ class SensitivityTable(list):
 
     Each row has ``parameter``, ``lower``, ``base``, ``upper`` (the
     parameter's units), ``hausdorff_lower``, ``hausdorff_upper`` and
-    ``hausdorff`` (their maximum, the plane's units).
+    ``hausdorff`` (their maximum, the plane's units); with ``scale=``, also
+    ``scale`` and ``hausdorff_scaled_lower``, ``hausdorff_scaled_upper``,
+    ``hausdorff_scaled`` (the same with each coordinate divided by its scale).
     """
 
     def __str__(self) -> str:
         """The rows as a Markdown table, distances to four decimals."""
-        lines = ["| parameter | lower | base | upper | d_H lower | d_H upper | d_H |",
-                 "|---|---:|---:|---:|---:|---:|---:|"]
+        scaled = bool(self) and "hausdorff_scaled" in self[0]
+        lines = ["| parameter | lower | base | upper | d_H lower | d_H upper | d_H |"
+                 + (" d_H scaled |" if scaled else ""),
+                 "|---|---:|---:|---:|---:|---:|---:|" + ("---:|" if scaled else "")]
         for r in self:
             lines.append(f"| {r['parameter']} | {r['lower']:g} | {r['base']:g} | "
                          f"{r['upper']:g} | {r['hausdorff_lower']:.4f} | "
-                         f"{r['hausdorff_upper']:.4f} | {r['hausdorff']:.4f} |")
+                         f"{r['hausdorff_upper']:.4f} | {r['hausdorff']:.4f} |"
+                         + (f" {r['hausdorff_scaled']:.4f} |" if scaled else ""))
         return "\n".join(lines)
 
 
@@ -114,7 +121,7 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
                 direction: str = "forward", plane: tuple[int, int] = (0, 1), *,
                 method: str = "koopman", n_samples: int = 20000, seed: int = 0,
                 reach_options: Mapping[str, Any] | None = None, executor: Any = None,
-                progress: bool = True) -> SensitivityTable:
+                progress: bool = True, scale: ArrayLike | None = None) -> SensitivityTable:
     """Hausdorff distance of projected reachable sets at the ends of parameter ranges.
 
     See the module docstring for the procedure and its accuracy.  One work
@@ -153,6 +160,13 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
         Runs the work units in parallel; None (default): serially.
     progress : bool
         Show a progress bar (default True).
+    scale : (float, float), optional
+        Scales of the plane's two coordinates, in their units (e.g. for the
+        quarter car's (x1, x2), ``(1.0, 3.43)``: x2 divided by the body
+        mode's natural frequency, 3.43 rad/s, so that both are in m).  If
+        given, the rows also hold the distances between the clouds with each
+        coordinate divided by its scale (``hausdorff_scaled*``), from the
+        same samples.
 
     Returns
     -------
@@ -180,6 +194,10 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
                                   for i in plane) or plane[0] == plane[1]:
         raise ValueError(f"plane must be two distinct state indices in [0, {sys.nstates}), "
                          f"got {plane!r}")
+    if scale is not None:
+        scale = np.asarray(scale, dtype=float)
+        if scale.shape != (2,) or not np.all(np.isfinite(scale) & (scale > 0)):
+            raise ValueError(f"scale must be two positive finite numbers, got {scale!r}")
     reach_options = dict(reach_options or {})
     probe = KoopmanReach(sys, **reach_options)  # validates the options here
     sign = probe._sign(direction)
@@ -202,7 +220,12 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
     table = SensitivityTable()
     for name, iv in intervals.items():
         d = [hausdorff(clouds.get((name, v), clouds[()]), clouds[()]) for v in (iv.lo, iv.hi)]
-        table.append({"parameter": name, "lower": iv.lo, "base": float(base[name]),
-                      "upper": iv.hi, "hausdorff_lower": d[0], "hausdorff_upper": d[1],
-                      "hausdorff": max(d)})
+        row = {"parameter": name, "lower": iv.lo, "base": float(base[name]), "upper": iv.hi,
+               "hausdorff_lower": d[0], "hausdorff_upper": d[1], "hausdorff": max(d)}
+        if scale is not None:
+            d = [hausdorff(clouds.get((name, v), clouds[()]) / scale, clouds[()] / scale)
+                 for v in (iv.lo, iv.hi)]
+            row.update({"scale": scale.tolist(), "hausdorff_scaled_lower": d[0],
+                        "hausdorff_scaled_upper": d[1], "hausdorff_scaled": max(d)})
+        table.append(row)
     return table
