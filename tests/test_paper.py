@@ -68,6 +68,8 @@ def test_fixed_parameter_sets_agree_with_truth(job):
     fixed = [r for f in figures if f["parameter"] is None for r in f["sets"]]
     assert [r["t"] for r in fixed] == [0.1, 0.3, 0.5] * 2
     for r in fixed:
+        assert r["shell_agreement"] == 1.0 - r["shell_misclassified"] / r["n_shell"]
+        assert r["n_shell"] == SMALL.n_shell
         assert r["shell_agreement"] >= 0.99
         assert r["tube_inside"] >= 0.99
         assert r["contour_inside"] >= 0.99
@@ -89,14 +91,22 @@ def test_sensitivity(job):
         assert sens[direction]["dominant"][0] == sens[direction]["ranking"][0]
         assert isinstance(sens[direction]["claim_holds"], bool)
         assert sens[direction]["time_domain_ranking"] is None  # not all figures made
+        # Raw and scaled distances, each ranked: x2 divided by the body mode's |λ|.
+        assert sorted(sens[direction]["ranking_scaled"]) == sorted(RANGES)
+        for r in rows:
+            assert r["scale"] == pytest.approx([1.0, abs(-0.2863 + 3.414j)], rel=1e-3)
+            # x1 kept, x2 divided by 3.43: the scaled distance lies between d/3.43 and d.
+            assert r["hausdorff"] / 3.43 <= r["hausdorff_scaled"] <= r["hausdorff"] * 1.0001
         # Only the figures made (9: backward Ks1) give a time-domain cross-check.
-        cross = {r["parameter"]: r["time_domain_hausdorff"] for r in rows}
-        if direction == "backward":
-            assert cross["Ks1"] == pytest.approx(rows[0]["hausdorff"], rel=0.5)
-        assert all(v is None for p, v in cross.items() if (direction, p) != ("backward",
-                                                                              "Ks1"))
-    assert sens["claim_holds"] == (sens["forward"]["claim_holds"]
-                                   and sens["backward"]["claim_holds"])
+        for key in ("hausdorff", "hausdorff_scaled"):
+            cross = {r["parameter"]: r["time_domain_" + key] for r in rows}
+            if direction == "backward":
+                assert cross["Ks1"] == pytest.approx(rows[0][key], rel=0.5)
+            assert all(v is None for p, v in cross.items()
+                       if (direction, p) != ("backward", "Ks1"))
+    for suffix in ("", "_scaled"):
+        assert sens["claim_holds" + suffix] == (sens["forward"]["claim_holds" + suffix]
+                                                and sens["backward"]["claim_holds" + suffix])
     assert sens["conclusion"]
 
 

@@ -31,7 +31,15 @@ curve overshoots.
 The backward tube is made of trajectories from the target set integrated
 backward in time.  The time-domain tubes also give a cross-check of Table 3:
 the Hausdorff distance between the tube states and shell images at a range
-end and at the base value (all images of the same samples).
+end and at the base value (all images of the same samples).  Table 3's
+distances are reported raw (m and m/s as one plane) and scaled (x2 divided
+by the body mode's natural frequency, `sensitivity_scale`), each with its
+own ranking.
+
+Figures: each set's curve and its tube states at its time (dots) share a
+colour, the legend below the axes.  Figures 8-17 add a row with each
+parameter value's set and states alone, Figures 5 and 7 a row with each set
+sheared so that its width shows (see `_panels`).
 
 Run from the command line as ``koopreach paper --out DIR``.
 """
@@ -70,7 +78,7 @@ from .sets.base import Ball
 from .systems.dynamics import vector_field
 from .systems.quarter_car import DEFAULT_PARAMS, quarter_car
 
-__all__ = ["FIGURES", "RANGES", "FigureSpec", "Settings", "run"]
+__all__ = ["FIGURES", "RANGES", "FigureSpec", "Settings", "run", "sensitivity_scale"]
 
 #: The initial (forward) and target (backward) set of Section 6.1.
 CENTER: tuple[float, ...] = (0.5, 0.5, 0.0, 0.0)
@@ -117,8 +125,11 @@ NOTES: tuple[str, ...] = (
     "set in eigenfunction products of order 4 (Koopman modes); koopreach fits on the query's "
     "tube (degree 5-7) and composes the set's level function with the fitted flow map "
     "(docs/method.md).",
-    "On (x3, x4) the sets are thin (the tyre spring is stiff): the tube states at each time "
-    "are hidden under the curves; the table gives their fraction inside.",
+    "On (x3, x4) the sets are thin ellipses (the ball's 0.3 m/s of wheel velocity is small "
+    "against the wheel-hop mode's 48 rad/s x 0.3 m): Figures 5 and 7 add a row with each set "
+    "sheared (x4 minus its least-squares line in x3) on axes fitted to it.",
+    "The Hausdorff distances of Table 3 mix m and m/s; the report gives them raw and scaled "
+    "(x2 divided by the body mode's natural frequency), with a ranking from each.",
 )
 _DIRECTIONS = ("forward", "backward")
 _THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -266,7 +277,8 @@ def run(out: str | Path, settings: Settings | None = None,
         t0 = time.perf_counter()
         table3 = {d: [dict(row) for row in sensitivity(
             quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES, direction=d,
-            n_samples=settings.n_sensitivity, executor=executor, progress=progress)]
+            n_samples=settings.n_sensitivity, executor=executor, progress=progress,
+            scale=sensitivity_scale())]
             for d in _DIRECTIONS}
         sensitivity_s = time.perf_counter() - t0
 
@@ -274,7 +286,8 @@ def run(out: str | Path, settings: Settings | None = None,
                   key=lambda f: f["figure"])
     report = {
         "settings": {**asdict(settings), "jobs": jobs, "center": list(CENTER),
-                     "radius": RADIUS, "times": list(TIMES), "t_parameters": T_PARAMETERS},
+                     "radius": RADIUS, "times": list(TIMES), "t_parameters": T_PARAMETERS,
+                     "sensitivity_scale": list(sensitivity_scale())},
         "eigenvalues": _eigenvalues(),
         "figures": figs,
         "agreement": _worst(figs),
@@ -348,7 +361,7 @@ def _figure_group(specs: tuple[FigureSpec, ...], settings: Settings, out: str
     cases = [_case(direction, value, times, n, n_shell, settings.n_times, timing)
              for value in values]
     result: dict[str, Any] = {"direction": direction, "timing": timing, "figures": [],
-                              "time_domain_hausdorff": {}}
+                              "time_domain_hausdorff": {}}  # [raw, scaled] per parameter
     for i, spec in enumerate(specs):
         if fixed:
             shown = cases
@@ -358,7 +371,8 @@ def _figure_group(specs: tuple[FigureSpec, ...], settings: Settings, out: str
             shown = [cases[1 + 2 * i], cases[0], cases[2 + 2 * i]]
             base = shown[1].truths[0][:, :2]
             result["time_domain_hausdorff"][spec.parameter] = [
-                hausdorff(c.truths[0][:, :2], base) for c in (shown[0], shown[2])]
+                [hausdorff(c.truths[0][:, :2] / scale, base / scale)
+                 for c in (shown[0], shown[2])] for scale in (1.0, sensitivity_scale())]
         result["figures"].append(_draw(spec, shown, Path(out), n))
     return result
 
@@ -388,8 +402,10 @@ def _case(direction: str, value: dict[str, float], times: Sequence[float], n: in
         images = Y[:, :, k + 1].T
         case.ends.append(end)
         case.truths.append(np.vstack([end, images[inside]]))
+        wrong = int(np.sum(R.contains(images) != inside))
         case.checks.append({"t": float(R.t), **fit,
-                            "shell_agreement": float(np.mean(R.contains(images) == inside)),
+                            "shell_agreement": 1.0 - wrong / n_shell,
+                            "shell_misclassified": wrong, "n_shell": int(n_shell),
                             "tube_inside": float(np.mean(R.contains(end)))})
     return case
 
@@ -589,6 +605,23 @@ def _max_gap(eigenvalues: np.ndarray, printed: Sequence[complex]) -> float:
     return float(max(np.min(np.abs(eigenvalues - p)) for p in printed))
 
 
+def sensitivity_scale() -> tuple[float, float]:
+    """Scales of (x1, x2) for the scaled sensitivity: (1 m, |λ_body| · 1 m) = (1, 3.43).
+
+    Dividing the chassis velocity x2 (m/s) by the natural frequency |λ| of
+    the body mode of Table 2's linearization (the slow pair, -0.286 ± 3.41i:
+    3.43 rad/s) gives the amplitude of the chassis displacement (m) of a body
+    oscillation with that velocity, so that both coordinates are in metres.
+
+    Returns
+    -------
+    (float, float)
+        The scales of x1 (m) and x2 (m/s).
+    """
+    lam = np.linalg.eigvals(vector_field(quarter_car()).jacobian(np.zeros(4)))
+    return 1.0, float(np.min(np.abs(lam)))
+
+
 def _worst(figs: list[dict[str, Any]]) -> dict[str, Any]:
     """The worst value of each check over all sets, and where it occurs."""
     worst: dict[str, Any] = {}
@@ -618,7 +651,12 @@ def _timing(results: list[dict[str, Any]], figures_s: float, sensitivity_s: floa
 
 def _sensitivity_report(table3: dict[str, list[dict[str, Any]]],
                         results: list[dict[str, Any]]) -> dict[str, Any]:
-    """Table 3 rows, the time-domain cross-check and the conclusion computed from them."""
+    """Table 3 rows, the time-domain cross-check and the conclusions computed from them.
+
+    Each direction is ranked twice: by the raw distance (m and m/s as one
+    plane) and by the scaled one (`sensitivity_scale`, both in m); the
+    paper's claim is evaluated on each.
+    """
     cross = {(g["direction"], p): d for g in results
              for p, d in g["time_domain_hausdorff"].items()}
     report: dict[str, Any] = {}
@@ -626,31 +664,44 @@ def _sensitivity_report(table3: dict[str, list[dict[str, Any]]],
     for direction, rows in table3.items():
         for row in rows:
             d = cross.get((direction, row["parameter"]))
-            row["time_domain_hausdorff"] = None if d is None else max(d)
-        d = {row["parameter"]: row["hausdorff"] for row in rows}
-        td = {row["parameter"]: row["time_domain_hausdorff"] for row in rows}
-        ranking = sorted(d, key=d.get, reverse=True)
-        td_ranking = (sorted(td, key=td.get, reverse=True)
-                      if None not in td.values() else None)
-        ratio = min(d["Ks1"], d["Kt"]) / max(d["C"], d["Ms"], d["Mus"])
-        dominant = [p for p in ranking if d[p] >= DOMINANT_FRACTION * d[ranking[0]]]
-        report[direction] = {"rows": rows, "ranking": ranking,
-                             "time_domain_ranking": td_ranking, "dominant": dominant,
-                             "claim_ratio": ratio, "claim_holds": bool(ratio >= CLAIM_FACTOR)}
-        text = (f"{direction.capitalize()}: " + " > ".join(f"{p} ({d[p]:.3g})" for p in ranking)
-                + f"; dominant: {', '.join(dominant)}; min(Ks1, Kt) / max(C, Ms, Mus) = "
-                f"{ratio:.2f}")
-        if td_ranking is not None:
-            text += "; the time-domain tubes rank the parameters " + (
-                "the same way" if td_ranking == ranking else " > ".join(td_ranking))
-        sentences.append(text + ".")
+            row["time_domain_hausdorff"] = None if d is None else max(d[0])
+            row["time_domain_hausdorff_scaled"] = None if d is None else max(d[1])
+        report[direction] = {"rows": rows}
+        parts = []
+        for kind, key in (("raw", "hausdorff"), ("scaled", "hausdorff_scaled")):
+            d = {row["parameter"]: row[key] for row in rows}
+            td = {row["parameter"]: row["time_domain_" + key] for row in rows}
+            ranking = sorted(d, key=d.get, reverse=True)
+            td_ranking = (sorted(td, key=td.get, reverse=True)
+                          if None not in td.values() else None)
+            ratio = min(d["Ks1"], d["Kt"]) / max(d["C"], d["Ms"], d["Mus"])
+            dominant = [p for p in ranking if d[p] >= DOMINANT_FRACTION * d[ranking[0]]]
+            suffix = "" if kind == "raw" else "_scaled"
+            report[direction].update({
+                "ranking" + suffix: ranking, "time_domain_ranking" + suffix: td_ranking,
+                "dominant" + suffix: dominant, "claim_ratio" + suffix: ratio,
+                "claim_holds" + suffix: bool(ratio >= CLAIM_FACTOR)})
+            text = (f"{kind}: " + " > ".join(f"{p} ({d[p]:.3g})" for p in ranking)
+                    + f" (dominant: {', '.join(dominant)}; min(Ks1, Kt) / max(C, Ms, Mus) = "
+                    f"{ratio:.2f}")
+            if td_ranking is not None:
+                text += "; the time-domain tubes rank them " + (
+                    "the same way" if td_ranking == ranking else " > ".join(td_ranking))
+            parts.append(text + ")")
+        sentences.append(f"{direction.capitalize()}, " + "; ".join(parts) + ".")
     holds = all(report[d]["claim_holds"] for d in table3)
-    sentences.append("The paper's conclusion holds." if holds else
-                     "The paper's conclusion does not hold for these sets.")
+    holds_scaled = all(report[d]["claim_holds_scaled"] for d in table3)
+    sentences.append(
+        "The paper's conclusion holds in both distances." if holds and holds_scaled else
+        "The paper's conclusion does not hold for these sets, in either distance."
+        if not holds and not holds_scaled else
+        "The paper's conclusion holds in the " + ("raw" if holds else "scaled")
+        + " distance only.")
     report["claim"] = ("Ks1 and Kt have a significantly larger impact on (x1, x2) than C, "
                        f"Ms and Mus (taken as: min(Ks1, Kt) >= {CLAIM_FACTOR:g} x "
                        "max(C, Ms, Mus) in Hausdorff distance, in both directions)")
     report["claim_holds"] = holds
+    report["claim_holds_scaled"] = holds_scaled
     report["conclusion"] = " ".join(sentences)
     return report
 
@@ -658,6 +709,7 @@ def _sensitivity_report(table3: dict[str, list[dict[str, Any]]],
 def _markdown(report: dict[str, Any]) -> str:
     """The human-readable report."""
     s, ev, tm, sens = (report[k] for k in ("settings", "eigenvalues", "timing", "sensitivity"))
+    scale = s["sensitivity_scale"]
 
     def pairs(values: list[list[float]], digits: int = 4) -> str:
         return ", ".join(f"{re:.{digits}g} ± {im:.{digits}g}i" for re, im in values)
@@ -695,14 +747,13 @@ def _markdown(report: dict[str, Any]) -> str:
         "## Agreement with the ground truth",
         "",
         "shell: fraction of the shell states' images classified as the truth (pre-image in "
-        "the ball); tube: fraction of tube states at t inside the Koopman set; curve: fraction "
-        "of tube states inside the drawn curve; gap: largest distance of the drawn curve to "
-        "the projected true states, relative to their extent (an upper bound of any "
+        "the ball), and the number misclassified; gap: largest distance of the drawn curve "
+        "to the projected true states, relative to their extent (an upper bound of any "
         "overshoot, of the order of the states' spacing: a few per cent, more where a thin "
-        "part of the set holds few of them).",
+        "part of the set holds few of them); degree and segments of the eigenfunction fit.",
         "",
-        "| figure | set | shell | tube | curve | gap | degree | segments |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| figure | set | shell | misclassified | gap | degree | segments |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for f in report["figures"]:
         for r in f["sets"]:
@@ -710,11 +761,15 @@ def _markdown(report: dict[str, Any]) -> str:
                                                       r["params"].items()])
             lines.append(f"| {f['figure']} ({f['direction']}, {'/'.join(f['plane'])}) | "
                          f"{what} | {100 * r['shell_agreement']:.2f} % | "
-                         f"{100 * r['tube_inside']:.2f} % | {100 * r['contour_inside']:.2f} % "
-                         f"| {100 * r['contour_gap']:.1f} % | {r['degree']} | "
+                         f"{r['shell_misclassified']} of {r['n_shell']} | "
+                         f"{100 * r['contour_gap']:.1f} % | {r['degree']} | "
                          f"{r['n_segments']} |")
     w = report["agreement"]
-    lines += ["", "Worst: " + "; ".join(
+    lines += ["", "Tube states at t inside the Koopman set (`tube_inside`) and inside the "
+              "drawn curve (`contour_inside`), per set in report.json: worst "
+              f"{100 * w['tube_inside']['value']:.2f} % and "
+              f"{100 * w['contour_inside']['value']:.2f} % over all sets.", ""]
+    lines += ["Worst: " + "; ".join(
         f"{k} {100 * v['value']:.2f} % (figure {v['figure']}, t = {v['t']:g} s"
         + "".join(f", {p} = {x:g}" for p, x in v["params"].items()) + ")"
         for k, v in w.items()) + ".", ""]
@@ -748,19 +803,25 @@ def _markdown(report: dict[str, Any]) -> str:
         "Hausdorff distance d_H between the projection on (x1, x2) at a range end and at the "
         "base value, t = 0.5 s (`koopreach.sensitivity`, Koopman flow map); `time domain`: "
         "the same distance between the tubes' states and shell images (fewer samples, a "
-        "coarser estimate).  Units: m and m/s as one plane.",
+        "coarser estimate).  raw: m and m/s as one plane, so the ranking depends on the "
+        f"units; scaled: x2 divided by {scale[1]:.3g} rad/s, the natural frequency of the "
+        "body mode (so that both coordinates are in m: x2/|λ| is the displacement amplitude "
+        "of a body oscillation of velocity x2).  Rankings below say which distance they "
+        "come from.",
         "",
     ]
     for direction in _DIRECTIONS:
         lines += [f"**{direction}**", "",
-                  "| parameter | lower | base | upper | d_H lower | d_H upper | d_H | "
-                  "d_H time domain |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+                  "| parameter | lower | base | upper | d_H lower | d_H upper | d_H raw | "
+                  "d_H scaled | time domain raw | time domain scaled |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for r in sens[direction]["rows"]:
-            td = r["time_domain_hausdorff"]
+            td = [r["time_domain_hausdorff"], r["time_domain_hausdorff_scaled"]]
             lines.append(f"| {r['parameter']} ({UNITS[r['parameter']]}) | {r['lower']:g} | "
                          f"{r['base']:g} | {r['upper']:g} | {r['hausdorff_lower']:.4f} | "
                          f"{r['hausdorff_upper']:.4f} | {r['hausdorff']:.4f} | "
-                         + ("-" if td is None else f"{td:.4f}") + " |")
+                         f"{r['hausdorff_scaled']:.4f} | "
+                         + " | ".join("-" if v is None else f"{v:.4f}" for v in td) + " |")
         lines.append("")
     lines += [f"Paper's claim: {sens['claim']}.", "", f"Result: {sens['conclusion']}", ""]
     lines += ["## Notes", ""] + [f"* {note}" for note in report["notes"]] + [""]
