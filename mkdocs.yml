@@ -9,6 +9,10 @@ nav:
   - Quarter-car model: quarter_car.md
   - Method: method.md
   - Sensitivity: sensitivity.md
+  - Examples:
+      - "Quarter car, step by step": examples/quarter_car.ipynb
+      - "Closed loop: skyhook damping": examples/closed_loop.ipynb
+  - Limitations and troubleshooting: limitations.md
   - API reference: api.md
 markdown_extensions:
   - tables
@@ -17,6 +21,12 @@ markdown_extensions:
       permalink: true
 plugins:
   - search
+  # The example notebooks (docs/examples/ links to examples/), executed at
+  # every build: a notebook that fails fails the build.
+  - mkdocs-jupyter:
+      execute: true
+      allow_errors: false
+      include_source: true
   - mkdocstrings:
       handlers:
         python:
