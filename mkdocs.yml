@@ -22,10 +22,12 @@ markdown_extensions:
 plugins:
   - search
   # The example notebooks (docs/examples/ links to examples/), executed at
-  # every build: a notebook that fails fails the build.
+  # every build: a notebook that fails fails the build (about a minute).
   - mkdocs-jupyter:
+      include: ["*.ipynb"]
       execute: true
       allow_errors: false
+      cache: false  # always the outputs of the code as it is
       include_source: true
   - mkdocstrings:
       handlers:
