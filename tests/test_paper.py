@@ -11,9 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.colors import same_color
+from matplotlib.figure import Figure
+from matplotlib.path import Path as PolygonPath
 
 from koopreach.cli import main
-from koopreach.paper import FIGURES, RANGES, Settings, run
+from koopreach.paper import FIGURES, RANGES, Settings, _dots, _panels, run
 
 # Small samples: the job's logic, not its statistics.
 SMALL = Settings(n=300, n_parameter=100, n_shell=1000, n_shell_parameter=500,
@@ -40,6 +43,14 @@ def test_files(job):
     for name in expected:
         assert f"]({name})" in md
     assert "does not hold" in md or "holds" in md
+    # The agreement table counts the misclassified shell states; the tube checks (100 %
+    # for an exact set) are in the JSON and summarized in one line.
+    assert "| figure | set | shell | misclassified | gap | degree | segments |" in md
+    assert "| tube |" not in md and "worst" in md
+    row = report["figures"][0]["sets"][0]
+    assert f"{row['shell_misclassified']} of {row['n_shell']}" in md
+    # Table 3 raw and scaled, and a ranking from each.
+    assert "d_H raw | d_H scaled |" in md and "raw: " in md and "scaled: " in md
 
 
 def test_report_keys(job):
@@ -141,3 +152,68 @@ def test_run_validates(tmp_path):
         run(tmp_path, SMALL, jobs=0)
     with pytest.raises(ValueError, match="n must be"):
         Settings.for_run(5)
+
+
+def _thin_slanted_ellipses(k: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """k thin ellipses along the line x4 = -60 x3 (as on the wheel plane): boundary curves
+    (m, 2) and states strictly inside (n, 4), the plane being coordinates 2 and 3."""
+    rng = np.random.default_rng(7)
+    angle = np.linspace(0.0, 2.0 * np.pi, 400)
+    curves, ends = [], []
+    for i in range(k):
+        # Ellipse in (u, w): semi-axes 0.3 m along, 1 m/s across, then slanted.
+        u, w = 0.3 * np.cos(angle), 1.0 * np.sin(angle)
+        curves.append(np.column_stack([u + 0.1 * i, -60.0 * u + w + i]))
+        r = np.sqrt(rng.uniform(0.0, 0.95, 300))
+        t = rng.uniform(0.0, 2.0 * np.pi, 300)
+        pu, pw = 0.3 * r * np.cos(t), r * np.sin(t)
+        X = np.zeros((300, 4))
+        X[:, 2], X[:, 3] = pu + 0.1 * i, -60.0 * pu + pw + i
+        ends.append(X)
+    return curves, ends
+
+
+def test_dots_share_their_curves_colour_and_the_legend_shows_both():
+    curves, ends = _thin_slanted_ellipses(3)
+    ax = Figure().add_subplot()
+    lines = [ax.plot(c[:, 0], c[:, 1], color=color, linewidth=1.8, label=f"set {i}")[0]
+             for i, (c, color) in enumerate(zip(curves, ("tab:orange", "tab:green",
+                                                         "tab:purple"), strict=True))]
+    handles = _dots(ax, lines, ends, [2, 3])
+    assert len(ax.collections) == 3 and len(handles) == 3
+    for line, dots, handle, end in zip(lines, ax.collections, handles, ends, strict=True):
+        np.testing.assert_array_equal(dots.get_offsets(), end[:, [2, 3]])
+        assert same_color(dots.get_facecolor()[0][:3], line.get_color())
+        assert handle.get_label() == line.get_label() and handle.get_marker() == "o"
+        assert same_color(handle.get_color(), line.get_color())
+        assert same_color(handle.get_markerfacecolor(), line.get_color())
+
+
+@pytest.mark.parametrize("shear", [True, False])
+def test_panels_draw_each_set_alone(shear):
+    curves, ends = _thin_slanted_ellipses(3)
+    fig = Figure()
+    source = Figure().add_subplot()
+    lines = [source.plot(c[:, 0], c[:, 1], color=color, label=f"set {i}")[0]
+             for i, (c, color) in enumerate(zip(curves, ("r", "g", "b"), strict=True))]
+    _panels(fig, lines, ends, [2, 3], shear)
+    panels = fig.axes
+    assert len(panels) == 3
+    for ax, line, end in zip(panels, lines, ends, strict=True):
+        (curve,) = ax.lines
+        (dots,) = ax.collections
+        assert same_color(curve.get_color(), line.get_color())
+        assert ax.get_title() == line.get_label()
+        xy, pts = np.asarray(curve.get_xydata()), np.asarray(dots.get_offsets())
+        # Inside stays inside: every state strictly inside its curve before is inside after.
+        assert PolygonPath(xy).contains_points(pts).all()
+        if shear:
+            # The residual of the least-squares line is uncorrelated with x3: the slant is
+            # gone, the across-width (1 m/s) is what the vertical axis shows.
+            assert abs(np.corrcoef(pts[:, 0], pts[:, 1])[0, 1]) < 1e-9
+            assert np.ptp(pts[:, 1]) < 2.0 < np.ptp(end[:, 3])
+            np.testing.assert_array_equal(pts[:, 0], end[:, 2])
+        else:
+            np.testing.assert_array_equal(pts, end[:, [2, 3]])
+    shared = panels[0].get_shared_x_axes().joined(panels[0], panels[2])
+    assert shared is (not shear)

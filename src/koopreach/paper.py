@@ -470,14 +470,7 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
                            label=f"time-domain tube ({n} trajectories"
                                  + (" per value)" if spec.parameter else ")")),
                     Line2D([], [], color="c", linewidth=0.8, label="sample trajectories")]
-    set_handles = []
-    for line, end in zip(cplt.lines[0], ends, strict=True):
-        color = line.get_color()
-        ax.scatter(end[:, dims[0]], end[:, dims[1]], s=DOT_SIZE, color=color, alpha=0.6,
-                   linewidths=0, zorder=3)
-        set_handles.append(Line2D([], [], color=color, linewidth=line.get_linewidth(),
-                                  marker="o", markersize=5, markeredgewidth=0,
-                                  label=line.get_label()))
+    set_handles = _dots(ax, cplt.lines[0], ends, dims)
     # The projection of the ball on any plane is the disc of its radius.
     angle = np.linspace(0.0, 2.0 * np.pi, 200)
     base, = ax.plot(CENTER[dims[0]] + RADIUS * np.cos(angle),
@@ -502,6 +495,38 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
             "plane": [f"x{d + 1}" for d in dims], "parameter": spec.parameter,
             "trajectories_per_tube": n, "sets": rows,
             "timing": timing}
+
+
+def _dots(ax: Any, lines: list[Line2D], ends: list[np.ndarray], dims: list[int]
+          ) -> list[Line2D]:
+    """Draw each set's tube states in its curve's colour; legend handles showing both.
+
+    Parameters
+    ----------
+    ax : matplotlib.axes.Axes
+        The axes holding the sets' curves.
+    lines : list of Line2D
+        The sets' curves.
+    ends : list of ndarray, shape (n, 4)
+        Each set's tube states at its time.
+    dims : [int, int]
+        The plane.
+
+    Returns
+    -------
+    list of Line2D
+        One legend handle per set: its curve's colour, line width and label,
+        with a dot marker of the same colour.
+    """
+    handles = []
+    for line, end in zip(lines, ends, strict=True):
+        color = line.get_color()
+        ax.scatter(end[:, dims[0]], end[:, dims[1]], s=DOT_SIZE, color=color, alpha=0.6,
+                   linewidths=0, zorder=3)
+        handles.append(Line2D([], [], color=color, linewidth=line.get_linewidth(),
+                              marker="o", markersize=5, markeredgewidth=0,
+                              label=line.get_label()))
+    return handles
 
 
 def _panels(fig: Any, lines: list[Line2D], ends: list[np.ndarray], dims: list[int],
