@@ -7,6 +7,11 @@ and the target set of backward sets as a dotted blue one, and optionally the
 time-domain tube of `koopreach.simulate_tube` as gray trajectories with some
 in cyan.  Like python-control's plotting functions it returns a
 `control.ControlPlot` and rejects unknown keywords with TypeError.
+
+The plot reads the sets through attributes only, so that any `Set` can be
+drawn: ``t``, ``direction``, ``base_set`` and ``params`` for the legend, the
+title and the base set, and ``state_labels``/``state_units`` for the axis
+labels (`state_axis_labels`).
 """
 
 from __future__ import annotations
