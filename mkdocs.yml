@@ -12,6 +12,7 @@ nav:
   - Examples:
       - "Quarter car, step by step": examples/quarter_car.ipynb
       - "Closed loop: skyhook damping": examples/closed_loop.ipynb
+  - Your own set types: user_sets.md
   - Limitations and troubleshooting: limitations.md
   - API reference: api.md
 markdown_extensions:

@@ -129,10 +129,12 @@ def test_tube_overlay_quarter_car(quarter_car, tmp_path):
     set_lines, base_lines, (gray, cyan), slices = cplt.lines
     assert len(gray.get_segments()) == 300 and len(cyan.get_segments()) == 7
     ax = cplt.axes[0, 0]
-    # Labelled with the system's state names (from the sets, with units, or
-    # from the tube), not x_1, x_2.
-    assert ax.get_xlabel().startswith("chassis_pos")
-    assert ax.get_ylabel().startswith("chassis_vel")
+    # Labelled with the system's state names and units (from the sets), not x_1, x_2.
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("chassis_pos (m)", "chassis_vel (m/s)")
+    # A plain set (no names) over the tube: the tube's state names, without units.
+    plain = kr.reachable_set_plot(kr.Ball(CENTER, RADIUS), tube=tube, resolution=RES,
+                                  ax=plt.figure().add_subplot())
+    assert plain.axes[0, 0].get_xlabel() == "chassis_pos"
     # The tube's states at t = 0.1, 0.3, 0.5 s (sample times) are marked, and
     # lie in the projections they are drawn in.
     assert len(slices) == 3
@@ -158,8 +160,15 @@ class _Named(kr.Ball):
 
     def __init__(self, center, radius, state_labels, state_units=None):
         super().__init__(center, radius)
-        self.state_labels = state_labels
-        self.state_units = state_units
+        self._names, self._units = state_labels, state_units
+
+    @property
+    def state_labels(self):
+        return self._names
+
+    @property
+    def state_units(self):
+        return self._units
 
 
 def test_axis_labels_follow_the_sets_names_and_units():
@@ -198,8 +207,6 @@ def test_a_users_system_is_labelled_with_its_state_names():
     sys = ct.nlsys(pendulum, None, states=["angle", "rate"], inputs=0)
     sys.state_units = ("rad", "rad/s")
     R = kr.KoopmanReach(sys).forward(kr.Ball([0.3, 0.0], 0.1), 0.5)
-    if getattr(R, "state_labels", None) is None:
-        pytest.skip("ReachableSet does not carry its system's state_labels yet")
     cplt = kr.reachable_set_plot(R, resolution=24)
     ax = cplt.axes[0, 0]
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("angle (rad)", "rate (rad/s)")
@@ -231,7 +238,9 @@ def test_tube_as_array_without_cyan(quarter_car):
     (gray,) = cplt.lines[2]
     assert len(gray.get_segments()) == 50
     assert cplt.lines[3] == []  # no times: no slices
-    assert cplt.axes[0, 0].get_xlabel() == "$x_{3}$"
+    # The quarter car's set carries its state names and the component's units.
+    assert cplt.axes[0, 0].get_xlabel() == "wheel_pos (m)"
+    assert cplt.axes[0, 0].get_ylabel() == "wheel_vel (m/s)"
 
 
 @pytest.mark.parametrize("kwargs, error, match", [

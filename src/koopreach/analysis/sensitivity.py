@@ -36,9 +36,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from .._typing import check_sign
 from .._warnings import AccuracyWarning
-from ..analysis.params import Interval, run_tasks
+from ..estimator.parameters import Interval
 from ..estimator.reach import KoopmanReach
+from ..executors import run_tasks
 from ..koopman.flow import flow
 from ..sets.base import Set
 from ..systems.dynamics import vector_field
@@ -90,6 +92,19 @@ def _cloud(sys: ct.NonlinearIOSystem, reach_options: dict[str, Any], S: Set, t: 
         field = vector_field(sys, reach_options.get("ueq"), params)
         X = flow(field, X0.T, [0.0, sign * t])[:, :, -1].T
     return X[:, list(plane)]
+
+
+def _interval(name: str, rng: Any) -> Interval:
+    """The range of parameter `name` as an `Interval`, or a ValueError naming it."""
+    if isinstance(rng, Interval):
+        return rng
+    if isinstance(rng, str | bytes) or np.ndim(rng) != 1 or len(rng) != 2:
+        raise ValueError(f"the range of parameter {name!r} must be an Interval or a "
+                         f"(lower, upper) pair, got {rng!r}")
+    try:
+        return Interval(*rng)
+    except ValueError as err:
+        raise ValueError(f"the range of parameter {name!r}: {err}") from None
 
 
 class SensitivityTable(list):
@@ -178,8 +193,10 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
     TypeError
         If `reach_options` has an unknown keyword or `ranges` is not a mapping.
     ValueError
-        If a parameter has no base value, a range is empty or reversed, or
-        another argument is out of range.
+        If a parameter has no base value, a range is not an `Interval` or a
+        (lower, upper) pair of finite numbers (e.g. a scalar), is empty or
+        reversed (the message names the parameter), or another argument is
+        out of range.
     """
     if not isinstance(ranges, Mapping) or not ranges:
         raise TypeError("ranges must be a non-empty dict of parameter ranges")
@@ -200,14 +217,14 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
             raise ValueError(f"scale must be two positive finite numbers, got {scale!r}")
     reach_options = dict(reach_options or {})
     probe = KoopmanReach(sys, **reach_options)  # validates the options here
-    sign = probe._sign(direction)
+    sign = check_sign(direction)
     base = {**sys.params, **probe.params}
     intervals = {}
     for name, rng in ranges.items():
         if name not in base:
             raise ValueError(f"parameter {name!r} has no base value: {sys.name!r} has "
                              f"parameters {sorted(base)}")
-        intervals[name] = rng if isinstance(rng, Interval) else Interval(*rng)
+        intervals[name] = _interval(name, rng)
     values: dict[tuple, dict[str, float]] = {(): {}}
     for name, iv in intervals.items():
         for v in (iv.lo, iv.hi):
