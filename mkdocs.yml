@@ -9,7 +9,11 @@ nav:
   - Quarter-car model: quarter_car.md
   - Method: method.md
   - Sensitivity: sensitivity.md
+  - Examples:
+      - "Quarter car, step by step": examples/quarter_car.ipynb
+      - "Closed loop: skyhook damping": examples/closed_loop.ipynb
   - Your own set types: user_sets.md
+  - Limitations and troubleshooting: limitations.md
   - Architecture: architecture.md
   - API reference: api.md
 markdown_extensions:
@@ -19,6 +23,14 @@ markdown_extensions:
       permalink: true
 plugins:
   - search
+  # The example notebooks (docs/examples/ links to examples/), executed at
+  # every build: a notebook that fails fails the build (about a minute).
+  - mkdocs-jupyter:
+      include: ["*.ipynb"]
+      execute: true
+      allow_errors: false
+      cache: false  # always the outputs of the code as it is
+      include_source: true
   - mkdocstrings:
       handlers:
         python:
