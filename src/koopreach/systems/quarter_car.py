@@ -58,7 +58,6 @@ Discrepancies in the paper (checked numerically; see ``docs/quarter_car.md``):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from types import MappingProxyType
 
