@@ -547,7 +547,8 @@ class KoopmanReach:
 
     # -- queries ---------------------------------------------------------------
     def forward(self, initial_set: Set, t: float | Sequence[float],
-                params: Mapping[str, Any] | None = None) -> Set | list[Set]:
+                params: Mapping[str, Any] | None = None,
+                guarantee: tuple[float, float] | None = None) -> Set | list[Set]:
         """Forward reachable set(s) of `initial_set` at time(s) t.
 
         ``{x : g(s_{−t}(x)) <= 0}``: the states reached at time t from the set.
@@ -561,15 +562,23 @@ class KoopmanReach:
         params : dict, optional
             Parameter values for this query.  A `koopreach.Interval` value (or
             several: a box) gives the union over it, a `koopreach.UnionSet`.
+        guarantee : (epsilon, delta), optional
+            Return calibrated outer sets (`koopreach.CalibratedSet`, see
+            `koopreach.estimator.guarantee`): with confidence ``1 - delta``
+            a fresh true reachable state, drawn from the set's boundary (and
+            the intervals) as its ``statement`` says, lies outside with
+            probability at most ``epsilon``.  Both in (0, 1).
 
         Returns
         -------
-        ReachableSet or UnionSet, or a list of them when t is an array.
+        ReachableSet or UnionSet (CalibratedSet with a guarantee), or a list
+        of them when t is an array.
         """
-        return self._query(initial_set, t, 1, params)
+        return self._query(initial_set, t, 1, params, guarantee)
 
     def backward(self, target_set: Set, t: float | Sequence[float],
-                 params: Mapping[str, Any] | None = None) -> Set | list[Set]:
+                 params: Mapping[str, Any] | None = None,
+                 guarantee: tuple[float, float] | None = None) -> Set | list[Set]:
         """Backward reachable set(s) of `target_set` at time(s) t.
 
         ``{x : g(s_t(x)) <= 0}``: the states that reach the set after time t.
@@ -583,24 +592,37 @@ class KoopmanReach:
         params : dict, optional
             Parameter values for this query.  A `koopreach.Interval` value (or
             several: a box) gives the union over it, a `koopreach.UnionSet`.
+        guarantee : (epsilon, delta), optional
+            Return calibrated outer sets (`koopreach.CalibratedSet`, see
+            `koopreach.estimator.guarantee`): with confidence ``1 - delta``
+            a fresh true reachable state, drawn from the set's boundary (and
+            the intervals) as its ``statement`` says, lies outside with
+            probability at most ``epsilon``.  Both in (0, 1).
 
         Returns
         -------
-        ReachableSet or UnionSet, or a list of them when t is an array.
+        ReachableSet or UnionSet (CalibratedSet with a guarantee), or a list
+        of them when t is an array.
         """
-        return self._query(target_set, t, -1, params)
+        return self._query(target_set, t, -1, params, guarantee)
 
     def _query(self, S: Set, t: float | Sequence[float], sign: int,
-               params: Mapping[str, Any] | None) -> Set | list[Set]:
+               params: Mapping[str, Any] | None,
+               guarantee: tuple[float, float] | None = None) -> Set | list[Set]:
+        # not at the top: these modules import this one
+        from ..estimator.guarantee import apply_guarantee, check_guarantee
+        from ..estimator.union import union_query
+
         ts = self._times(t)
+        if guarantee is not None:
+            check_guarantee(guarantee)
         merged = {**self.params, **(params or {})}
         if any(isinstance(v, Interval) for v in merged.values()):
-            from ..estimator.union import union_query  # not at the top: union imports this module
-
             sets = union_query(self, S, ts, sign, merged)
-            return sets if np.ndim(t) else sets[0]
-        fit = self._get_fit(S, ts, sign, params)
-        sets = [ReachableSet(fit, tk, self.method, merged) for tk in ts]
+        else:
+            fit = self._get_fit(S, ts, sign, params)
+            sets = [ReachableSet(fit, tk, self.method, merged) for tk in ts]
+        sets = apply_guarantee(self, sets, guarantee)
         return sets if np.ndim(t) else sets[0]
 
 
