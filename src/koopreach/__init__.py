@@ -5,9 +5,18 @@ Use as ``import koopreach as kr``.
 
 from ._warnings import AccuracyWarning
 from .analysis.params import Interval
-from .analysis.safety import Bound, BoundCheck, DesignPoint, check_bounds, design_sweep, support
+from .analysis.safety import (
+           Bound,
+           BoundCheck,
+           DesignPoint,
+           GuaranteedBound,
+           check_bounds,
+           design_sweep,
+           support,
+)
 from .analysis.sensitivity import SensitivityTable, sensitivity
 from .analysis.tube import simulate_tube
+from .estimator.guarantee import CalibratedSet, calibrate
 from .estimator.reach import KoopmanReach, ReachableSet
 from .estimator.union import UnionSet, reach_union
 from .plot import reachable_set_plot
@@ -19,5 +28,5 @@ __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet",
            "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet",
            "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
-           "design_sweep", "DesignPoint"]
+           "design_sweep", "DesignPoint", "calibrate", "CalibratedSet", "GuaranteedBound"]
 __version__ = "0.1.0"

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,11 +36,14 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
 from ..analysis.params import Interval, run_tasks, split_params
+from ..estimator.guarantee import CalibratedSet, LevelShift, check_guarantee, sample_size
+from ..estimator.guarantee import statement as guarantee_statement
 from ..estimator.reach import KoopmanReach, ReachableSet
 from ..estimator.union import TOL, UnionSet, reach_union
 from ..sets.base import Ball, Box, Ellipsoid, Set
 
-__all__ = ["Bound", "BoundCheck", "DesignPoint", "check_bounds", "design_sweep", "support"]
+__all__ = ["Bound", "BoundCheck", "DesignPoint", "GuaranteedBound", "check_bounds",
+           "design_sweep", "support"]
 
 #: Boundary samples scored to pick the starting points of the local search.
 N_CANDIDATES = 4000
@@ -64,6 +67,49 @@ def _direction(c: ArrayLike, ndim: int) -> FloatArray:
     if c.shape != (ndim,) or not np.all(np.isfinite(c)):
         raise ValueError(f"c must be a finite array of shape ({ndim},), got {c!r}")
     return c
+
+
+@dataclass(frozen=True, eq=False)
+class _Output:
+    """A scalar output of the state: linear ``cᵀx`` (`c` set) or a callable ``g(X)``."""
+
+    c: FloatArray | None
+    g: Callable[[FloatArray], ArrayLike] | None = None
+
+    @property
+    def linear(self) -> bool:
+        return self.c is not None
+
+    @property
+    def label(self) -> str:
+        return f"c^T x (c = {self.c.tolist()})" if self.linear else "g(x)"
+
+    def __call__(self, X: FloatArray) -> FloatArray:
+        """Output values (N,) at the states X (N, n)."""
+        if self.linear:
+            return X @ self.c
+        return np.asarray(self.g(X), dtype=float).reshape(-1)
+
+    def value_and_gradient(self, x: FloatArray, step: float) -> tuple[float, FloatArray]:
+        """Output at x (n,) and its gradient (exact, or central differences of `step`)."""
+        if self.linear:
+            return float(x @ self.c), self.c
+        n = x.size
+        Y = self(np.vstack([x, x + step * np.eye(n), x - step * np.eye(n)]))
+        return float(Y[0]), (Y[1:n + 1] - Y[n + 1:]) / (2 * step)
+
+
+def _output(c: ArrayLike | Callable[[FloatArray], ArrayLike], S: Set) -> _Output:
+    """Validate a linear output's coefficients or a callable output on the set's bounds."""
+    if not callable(c):
+        return _Output(_direction(c, S.ndim))
+    lo, hi = S.bounds()
+    probe = np.vstack([lo, hi, (lo + hi) / 2])
+    shape = np.shape(c(probe))
+    if shape != (3,):
+        raise ValueError(f"the output g must map states of shape (N, {S.ndim}) to values of "
+                         f"shape (N,), got shape {shape} for N = 3")
+    return _Output(None, c)
 
 
 def _size(S: Set) -> float:
@@ -91,53 +137,87 @@ def _constraints(S: Set) -> dict[str, Any]:
                              "jac": lambda x: -S.gradient(x)}]}
 
 
-def _image_support(R: ReachableSet, c: FloatArray) -> tuple[float, FloatArray]:
-    """``max cᵀ R.pushforward(x0)`` over the base set, and the maximizing state."""
-    base = R.base_set
+def _image_support(R: ReachableSet, out: _Output, base: Set | None = None
+                   ) -> tuple[float, FloatArray]:
+    """Largest output of ``R.pushforward(x0)`` over the base set, and the maximizing state.
+
+    `base` replaces ``R.base_set`` (e.g. a `LevelShift` of it: the pushforward
+    of ``{g <= margin}`` is ``{R.level <= margin}``).  A linear output is
+    largest on the boundary; a callable one is searched from interior
+    samples too.
+    """
+    base = R.base_set if base is None else base
     X0 = base.sample_boundary(N_CANDIDATES, seed=0)
+    if not out.linear:
+        X0 = np.vstack([X0, base.sample(N_CANDIDATES, seed=1)])
     X, ok = R.pushforward(X0)
     X0, X = X0[ok], X[ok]
     if len(X) == 0:
         raise RuntimeError(f"the flow map of {R!r} failed on every boundary sample")
-    best = int(np.argmax(X @ c))
-    value, state = float(X[best] @ c), X[best]
+    values = out(X)
+    best = int(np.argmax(values))
+    value, state = float(values[best]), X[best]
     step = FD_STEP * _size(base)
     n = base.ndim
 
     def objective(x0: FloatArray) -> tuple[float, FloatArray]:
-        """``-cᵀ s(x0)`` and its central-difference gradient, in one pushforward."""
+        """``-out(s(x0))`` and its central-difference gradient, in one pushforward."""
         P = np.vstack([x0, x0 + step * np.eye(n), x0 - step * np.eye(n)])
-        Y = R.pushforward(P)[0] @ c
+        Y = out(R.pushforward(P)[0])
         return -Y[0], -(Y[1:n + 1] - Y[n + 1:]) / (2 * step)
 
-    for x0 in _starts(X0, X @ c, _size(base)):
+    for x0 in _starts(X0, values, _size(base)):
         res = minimize(objective, x0, jac=True, method="SLSQP",
                        options={"ftol": 1e-12, "maxiter": 100}, **_constraints(base))
         Y, ok1 = R.pushforward(res.x)
-        if ok1[0] and base.level(res.x)[0] <= 1e-9 and float(Y[0] @ c) > value:
-            value, state = float(Y[0] @ c), Y[0]
+        if ok1[0] and base.level(res.x)[0] <= 1e-9 and float(out(Y)[0]) > value:
+            value, state = float(out(Y)[0]), Y[0]
     return value, state
 
 
-def _level_support(S: Set, c: FloatArray) -> tuple[float, FloatArray]:
-    """``max cᵀx`` subject to ``S.level(x) <= 0`` by SLSQP from boundary samples."""
+def _level_support(S: Set, out: _Output) -> tuple[float, FloatArray]:
+    """Largest output subject to ``S.level(x) <= 0`` by SLSQP from samples of S."""
     X = S.sample_boundary(N_CANDIDATES // 4, seed=0)
-    best = int(np.argmax(X @ c))
-    value, state = float(X[best] @ c), X[best]
-    for x in _starts(X, X @ c, _size(S)):
-        res = minimize(lambda y: (-float(y @ c), -c), x, jac=True, method="SLSQP",
+    if not out.linear:
+        X = np.vstack([X, S.sample(N_CANDIDATES // 4, seed=1)])
+    values = out(X)
+    best = int(np.argmax(values))
+    value, state = float(values[best]), X[best]
+    step = FD_STEP * _size(S)
+
+    def objective(y: FloatArray) -> tuple[float, FloatArray]:
+        v, g = out.value_and_gradient(y, step)
+        return -v, -g
+
+    for x in _starts(X, values, _size(S)):
+        res = minimize(objective, x, jac=True, method="SLSQP",
                        options={"ftol": 1e-12, "maxiter": 100}, **_constraints(S))
-        if S.level(res.x)[0] <= 1e-9 and float(res.x @ c) > value:
-            value, state = float(res.x @ c), res.x
+        if S.level(res.x)[0] <= 1e-9 and float(out(res.x[None])[0]) > value:
+            value, state = float(out(res.x[None])[0]), res.x
     return value, state
 
 
-def _support(S: Set, c: FloatArray) -> tuple[float, FloatArray, int | None]:
+def _support(S: Set, out: _Output) -> tuple[float, FloatArray, int | None]:
     """Support, maximizing state and (for unions) the index of the maximizing member."""
     if isinstance(S, UnionSet):
-        found = S._supports.get(tuple(c.tolist())) or [_support(m, c)[:2] for m in S.members]
+        found = (S._supports.get(tuple(out.c.tolist())) if out.linear else None) or \
+            [_support(m, out)[:2] for m in S.members]
         i = int(np.argmax([h for h, _ in found]))
         return found[i][0], found[i][1], i
+    if isinstance(S, LevelShift):
+        if S.margin == math.inf:
+            return math.inf, np.full(S.ndim, np.nan), None
+        inner = S.inner
+        if isinstance(inner, ReachableSet):
+            return (*_image_support(inner, out, LevelShift(inner.base_set, S.margin)), None)
+        if isinstance(inner, UnionSet):
+            return _support(UnionSet([LevelShift(m, S.margin) for m in inner.members]), out)
+        return (*_level_support(S, out), None)
+    if isinstance(S, ReachableSet):
+        return (*_image_support(S, out), None)
+    if not out.linear:
+        return (*_level_support(S, out), None)
+    c = out.c
     if isinstance(S, Ball):
         norm = float(np.linalg.norm(c))
         u = c / norm if norm > 0 else np.zeros_like(c)
@@ -150,52 +230,157 @@ def _support(S: Set, c: FloatArray) -> tuple[float, FloatArray, int | None]:
         q = math.sqrt(max(float(c @ w), 0.0))
         x = S.center + (w / q if q > 0 else 0.0)
         return float(c @ S.center) + q, x, None
-    if isinstance(S, ReachableSet):
-        return (*_image_support(S, c), None)
-    return (*_level_support(S, c), None)
+    return (*_level_support(S, out), None)
 
 
-def support(S: Set, c: ArrayLike, return_state: bool = False
-            ) -> float | tuple[float, FloatArray]:
-    """Largest value of the linear output ``cᵀx`` over a set.
+def support(S: Set, c: ArrayLike | Callable[[FloatArray], ArrayLike],
+            return_state: bool = False, guarantee: tuple[float, float] | None = None
+            ) -> float | tuple[float, FloatArray] | GuaranteedBound:
+    """Largest value of an output, linear ``cᵀx`` or any ``g(x)``, over a set.
 
-    Exact for `Ball` (``cᵀx_c + r|c|``), `Box` (the best corner) and
-    `Ellipsoid` (``cᵀx_c + sqrt(cᵀM⁻¹c)``).  For a `ReachableSet` the flow
-    map is maximized over the base set's boundary: the best of 4000 boundary
+    Exact for a linear output on `Ball` (``cᵀx_c + r|c|``), `Box` (the best
+    corner) and `Ellipsoid` (``cᵀx_c + sqrt(cᵀM⁻¹c)``).  For a
+    `ReachableSet` the flow map is maximized over the base set (over its
+    boundary for a linear output, where the maximum is attained; over
+    boundary and interior samples for a callable one): the best of 4000
     samples, then SLSQP (central-difference derivatives of the flow map)
     from the best six samples at least a quarter of the set's size apart;
-    other sets are searched likewise with ``cᵀx`` under ``g(x) <= 0``.  The
-    numeric value is a lower bound of the exact support of the (fitted) set,
-    and a local search cannot exclude a better, narrower maximum elsewhere.
-    A `UnionSet` gives the largest support of its members.
+    other sets are searched likewise under ``g(x) <= 0``.  The numeric value
+    is a lower bound of the exact support of the (fitted) set, and a local
+    search cannot exclude a better, narrower maximum elsewhere.  A
+    `UnionSet` gives the largest support of its members; a
+    `koopreach.CalibratedSet` ``{L <= margin}`` of a reachable set is the
+    image of ``{g <= margin}`` of the base set and is searched so.
+
+    With ``guarantee=(ε, δ)`` (S a `koopreach.CalibratedSet`, which carries
+    the true system) the result is a `GuaranteedBound`: the support ``h`` of
+    the fitted set ``S.inner`` plus a margin from m = `sample_size` (ε, δ)
+    true reachable states drawn as S was calibrated (its own draws, then
+    fresh ones), ``margin = max(0, (k+1)-th largest of out(y_i) − h)``.  With
+    confidence ``1 − δ`` a fresh state drawn the same way has an output
+    above the bound with probability at most ε — whatever the fit and the
+    local search missed, since h does not depend on the draws.
 
     Parameters
     ----------
     S : Set
         The set.
-    c : array_like, shape (ndim,)
-        The output's coefficients (the output's units per state unit).
+    c : array_like, shape (ndim,), or callable
+        The output's coefficients (the output's units per state unit), or a
+        function ``g(X)`` mapping states X (N, ndim) to outputs (N,).
     return_state : bool
-        Also return a state attaining the maximum (default False).
+        Also return a state attaining the maximum (default False; ignored
+        with a guarantee, whose result holds the witness).
+    guarantee : (epsilon, delta), optional
+        Return a `GuaranteedBound` (see above).
 
     Returns
     -------
     float
-        ``max cᵀx`` over S, in the output's units.
+        The largest output over S, in the output's units.
     ndarray, shape (ndim,)
         The maximizing state, if `return_state`.
+    GuaranteedBound
+        With a guarantee, instead.
 
     Raises
     ------
     TypeError
-        If S is not a `koopreach.Set`.
+        If S is not a `koopreach.Set`, or a guarantee is asked of a set that
+        is not a `koopreach.CalibratedSet`.
     ValueError
-        If c is not a finite vector of the set's dimension.
+        If c is not a finite vector of the set's dimension, g does not map
+        (N, ndim) to (N,), or the guarantee is not a pair in (0, 1).
     """
     if not isinstance(S, Set):
         raise TypeError(f"S must be a koopreach.Set, got {type(S).__name__}")
-    value, state, _ = _support(S, _direction(c, S.ndim))
+    out = _output(c, S)
+    if guarantee is not None:
+        return _guaranteed(S, out, guarantee)
+    value, state, _ = _support(S, out)
     return (value, state) if return_state else value
+
+
+@dataclass(frozen=True)
+class GuaranteedBound:
+    """An upper bound on an output over the true reachable states, with its guarantee.
+
+    Made by ``support(S, c, guarantee=(ε, δ))`` and
+    ``check_bounds(S, bounds, guarantee=(ε, δ))``.
+
+    Attributes
+    ----------
+    value : float
+        The bound on the output (its units): ``support + margin``.
+    support : float
+        The output's largest value over the fitted (uncalibrated) set.
+    margin : float
+        ``value - support >= 0``, from the true simulations.
+    epsilon, delta : float
+        The guarantee; see `statement`.
+    n_samples : int
+        Number of true simulations m.
+    statement : str
+        The guarantee in one sentence.
+    witness : ndarray, shape (n,)
+        The simulated true state with the largest output (the closest to
+        the bound).
+    witness_initial : ndarray, shape (n,)
+        Its base-set state (initial for forward sets, target for backward).
+    witness_params : dict
+        Its parameter values.
+    bound : Bound or None
+        The bound checked (`check_bounds`), or None (`support`).
+    """
+
+    value: float
+    support: float
+    margin: float
+    epsilon: float
+    delta: float
+    n_samples: int
+    statement: str
+    witness: FloatArray = field(repr=False)
+    witness_initial: FloatArray = field(repr=False)
+    witness_params: dict[str, float] = field(default_factory=dict)
+    bound: Bound | None = None
+
+    @property
+    def slack(self) -> float:
+        """``bound.upper - value``: negative when the bound may be violated."""
+        if self.bound is None:
+            raise ValueError("slack needs a Bound: use check_bounds")
+        return self.bound.upper - self.value
+
+    @property
+    def satisfied(self) -> bool:
+        """Whether the bound holds with the stated guarantee (``slack >= 0``)."""
+        return self.slack >= 0
+
+
+def _guaranteed(S: Set, out: _Output, guarantee: Any,
+                bound: Bound | None = None) -> GuaranteedBound:
+    """The guaranteed bound of `support` (see there) for a calibrated set."""
+    eps, delta = check_guarantee(guarantee)
+    if not isinstance(S, CalibratedSet):
+        raise TypeError("guarantee= needs a koopreach.CalibratedSet (from forward/backward("
+                        f"..., guarantee=...) or koopreach.calibrate), got {type(S).__name__}")
+    value, _, _ = _support(S.inner, out)
+    k = S.discard
+    m = sample_size(eps, delta, k)
+    draws = S.truly_reachable(m)
+    Y = draws.states[0]
+    Z = out(Y)
+    Z = np.where(np.isfinite(Z), Z, np.inf)
+    top = float(np.partition(Z, m - 1 - k)[m - 1 - k])
+    margin = max(0.0, top - value)
+    i = int(np.argmax(Z))
+    upper = value + margin
+    text = guarantee_statement(S.truth, S.t, epsilon=eps, delta=delta, n_samples=m,
+                               discard=k, sample=S.sample,
+                               subject=f"has {out.label} <= {upper:.6g}")
+    return GuaranteedBound(upper, value, margin, eps, delta, m, text, Y[i],
+                           draws.initial[i], S.truth.params_at(draws.theta[i]), bound)
 
 
 @dataclass(frozen=True)
@@ -301,7 +486,9 @@ def _as_bounds(bounds: Sequence[Bound | tuple], ndim: int) -> list[Bound]:
     return out
 
 
-def check_bounds(S: Set, bounds: Sequence[Bound | tuple]) -> list[BoundCheck]:
+def check_bounds(S: Set, bounds: Sequence[Bound | tuple],
+                 guarantee: tuple[float, float] | None = None
+                 ) -> list[BoundCheck] | list[GuaranteedBound]:
     """Margins of linear output bounds ``cᵀx <= upper`` over a set.
 
     For fixed parameters pass a `ReachableSet`; for `Interval` parameters
@@ -313,30 +500,41 @@ def check_bounds(S: Set, bounds: Sequence[Bound | tuple]) -> list[BoundCheck]:
     Parameters
     ----------
     S : Set
-        The set, e.g. a reachable set at one time.
+        The set, e.g. a reachable set at one time (a
+        `koopreach.CalibratedSet` with a guarantee).
     bounds : sequence of Bound or (c, upper)
         The bounds; a single `Bound` is accepted too.
+    guarantee : (epsilon, delta), optional
+        Check each bound with the guarantee of `support` (see there).
 
     Returns
     -------
-    list of BoundCheck
+    list of BoundCheck, or of GuaranteedBound with a guarantee
         One per bound, in order: support, margin (negative = violated),
-        witness state and its parameter values.
+        witness state and its parameter values; with a guarantee the
+        guaranteed bound, its margin and statement, `slack` (negative =
+        possibly violated) and the simulated witness.
 
     Raises
     ------
     TypeError
-        If S is not a `koopreach.Set`.
+        If S is not a `koopreach.Set` (a `koopreach.CalibratedSet` with a
+        guarantee).
     ValueError
-        If a bound is malformed or does not match the set's dimension.
+        If a bound is malformed or does not match the set's dimension, or
+        the guarantee is not a pair in (0, 1).
     """
     if not isinstance(S, Set):
         raise TypeError(f"S must be a koopreach.Set, got {type(S).__name__}")
+    checked = _as_bounds(bounds, S.ndim)
+    if guarantee is not None:
+        return [_guaranteed(S, _Output(np.array(b.c)), guarantee, b) for b in checked]
     checks = []
-    for b in _as_bounds(bounds, S.ndim):
-        value, state, member = _support(S, np.array(b.c))
-        owner = S if member is None else S.members[member]
-        params = {**(S.values[member] if member is not None else {}),
+    for b in checked:
+        value, state, member = _support(S, _Output(np.array(b.c)))
+        union = S.inner if isinstance(S, LevelShift) else S
+        owner = S if member is None else union.members[member]
+        params = {**(union.values[member] if member is not None else {}),
                   **(getattr(owner, "params", None) or {})}
         checks.append(BoundCheck(b, value, b.upper - value, state, params))
     return checks
