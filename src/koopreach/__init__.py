@@ -6,13 +6,13 @@ Use as ``import koopreach as kr``.
 from ._warnings import AccuracyWarning
 from .analysis.params import Interval
 from .analysis.safety import (
-           Bound,
-           BoundCheck,
-           DesignPoint,
-           GuaranteedBound,
-           check_bounds,
-           design_sweep,
-           support,
+    Bound,
+    BoundCheck,
+    DesignPoint,
+    GuaranteedBound,
+    check_bounds,
+    design_sweep,
+    support,
 )
 from .analysis.sensitivity import SensitivityTable, sensitivity
 from .analysis.tube import simulate_tube
