@@ -8,6 +8,7 @@ nav:
   - Paper reproduction: paper.md
   - Quarter-car model: quarter_car.md
   - Method: method.md
+  - Guarantees: guarantees.md
   - Sensitivity: sensitivity.md
   - API reference: api.md
 markdown_extensions:

@@ -323,8 +323,9 @@ def statement(truth: TrueReach, t: float, *, epsilon: float, delta: float, n_sam
     else:
         state = (f"the state y = s_{{-t}}(x0) that reaches x0 at t = {t:g} s, x0 drawn "
                  f"{_distribution(truth.base_set, sample)}{theta}")
+    dropped = "none" if discard == 0 else f"the largest {discard}"
     return (f"With confidence at least 1 - {delta:.3g} over the {n_samples} calibration "
-            f"draws (the largest {discard} score(s) discarded), a fresh state drawn "
+            f"draws ({dropped} of their scores discarded), a fresh state drawn "
             f"independently the same way {subject} with probability at least 1 - "
             f"{epsilon:.3g}; the fresh state is {state}, s the true flow (DOP853, rtol "
             f"{RTOL:g}).")
