@@ -21,9 +21,9 @@ boundary draws).  For each set:
   all times of a case), both in this process.
 
 ``--peers`` adds immrax (optional extra ``[peers]``): the interval
-reachable box of its embedding system (natural inclusion, one box from the
+reachable box of its Jacobian-based embedding system (one box from the
 initial ball's bounding box) at each time — containment of the same fresh
-states, volume ratio box/true, and time.
+states, volume ratio box/true (inf: the embedding diverged), and time.
 
 ``--promise`` measures instead what the default (uncalibrated) set
 promises: states uniform in radius within ±5 % of the ball's radius are
@@ -96,9 +96,16 @@ def _volume_ratios(C: kr.CalibratedSet, field, S: kr.Ball, div: float, n_box: in
 
 
 def _immrax_boxes(sys_fn, S: kr.Ball, times: list[float]) -> tuple[list, float]:
-    """immrax interval boxes at the times from the ball's bounding box, and the time taken."""
+    """immrax boxes at the times from the ball's bounding box, and the time taken.
+
+    The Jacobian-based embedding (`immrax.jacemb`, tighter than the natural
+    one on these systems), Tsit5 at a fixed step of 2e-4 s, in double precision.
+    """
     import immrax as irx
+    import jax
     import jax.numpy as jnp
+
+    jax.config.update("jax_enable_x64", True)
 
     class Plant(irx.System):
         def __init__(self) -> None:
@@ -109,15 +116,17 @@ def _immrax_boxes(sys_fn, S: kr.Ball, times: list[float]) -> tuple[list, float]:
             return sys_fn(x)
 
     lo, hi = S.bounds()
-    emb = irx.natemb(Plant())
+    emb = irx.jacemb(Plant())
     t0 = time.perf_counter()
     boxes = []
     for tk in times:
-        traj = emb.compute_trajectory(0.0, tk, irx.i2ut(irx.interval(jnp.array(lo),
-                                                                    jnp.array(hi))),
-                                      dt=1e-4 if S.ndim == 4 else 1e-3)
-        final = irx.ut2i(traj.ys[-1] if hasattr(traj, "ys") else traj[-1])
-        boxes.append((np.asarray(final.lower), np.asarray(final.upper)))
+        x0 = irx.i2ut(irx.interval(jnp.array(lo), jnp.array(hi)))
+        ys = np.asarray(emb.compute_trajectory(0.0, tk, x0, dt=2e-4).to_convenience().ys)
+        final = irx.ut2i(jnp.array(ys[-1]))
+        box_lo, box_hi = np.asarray(final.lower), np.asarray(final.upper)
+        if not (np.all(np.isfinite(ys[-1])) and np.all(box_lo <= box_hi)):
+            box_lo, box_hi = np.full(S.ndim, -np.inf), np.full(S.ndim, np.inf)  # diverged
+        boxes.append((box_lo, box_hi))
     return boxes, time.perf_counter() - t0
 
 
@@ -173,6 +182,8 @@ def promise(n: int) -> None:
     cases = [("paper", car, kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), "forward", [0.1, 0.3, 0.5]),
              ("paper", car, kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), "backward", [0.1, 0.3, 0.5]),
              ("Ks2 = 20,000", stiff, kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), "forward",
+              [0.1, 0.3, 0.5]),
+             ("Ks2 = 20,000", stiff, kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), "backward",
               [0.1, 0.3, 0.5]),
              ("Duffing k3 = 1, c = 0.3", duff, kr.Ball([1.0, 0.0], 0.3), "forward", [1, 2, 4]),
              ("Duffing k3 = 1, c = 0.3", duff, kr.Ball([1.0, 0.0], 0.3), "backward", [1, 2, 4])]
