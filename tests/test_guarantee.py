@@ -110,10 +110,17 @@ def test_guarantee_keyword_calibrates_every_time(reach):
     assert back.direction == "backward" and back.diagnostics["calibration"]["epsilon"] == EPS
 
 
-def test_union_guarantee_covers_the_interval(reach):
-    mu = kr.Interval(0.7, 1.3)
-    C = reach.forward(S0, T, params={"mu": mu}, guarantee=(EPS, DELTA))
-    assert isinstance(C.inner, kr.UnionSet) and C.truth.intervals == {"mu": mu}
+MU = kr.Interval(0.7, 1.3)
+
+
+@pytest.fixture(scope="module")
+def union(reach):
+    return reach.forward(S0, T, params={"mu": MU}, guarantee=(EPS, DELTA))
+
+
+def test_union_guarantee_covers_the_interval(union):
+    C = union
+    assert isinstance(C.inner, kr.UnionSet) and C.truth.intervals == {"mu": MU}
     draws = C.draws.theta[:, 0]
     assert 0.7 <= draws.min() and draws.max() <= 1.3 and np.ptp(draws) > 0.5
     # The draws flowed each at its own mu: check a few against separate solves.
@@ -125,6 +132,44 @@ def test_union_guarantee_covers_the_interval(reach):
     fresh = accurate_flow(_field(mus), S0.sample_boundary(N_FRESH, seed=22), [T])[-1]
     assert np.mean(~C.contains(fresh)) <= EPS
     assert "mu uniform in [0.7, 1.3]" in C.statement
+
+
+@pytest.fixture(scope="module")
+def near_union(union):
+    """2000 states within ±5 % of the radius of the member boundaries, and the truth:
+    pre-image in the ball for one of 121 evenly spaced mu or a member's."""
+    U = union.inner
+    rng = np.random.default_rng(2)
+    B = np.vstack([kr.estimator.union.boundary_points(m, 200, seed=i)
+                   for i, m in enumerate(U.members)])
+    B = B[rng.choice(len(B), 2000, replace=False)]
+    normal = U.gradient(B)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    X = B + normal * (0.05 * S0.radius * rng.uniform(-1, 1, (len(B), 1)))
+    grid = np.unique(np.concatenate([np.linspace(MU.lo, MU.hi, 121),
+                                     [v["mu"] for v in U.values]]))
+    truth = np.zeros(len(X), bool)
+    for mu in grid:
+        truth |= S0.contains(accurate_flow(_field(mu), X, [-T])[-1])
+    assert 0.3 < truth.mean() < 0.99
+    return X, truth
+
+
+def test_calibrated_union_is_outer_near_the_boundary(union, near_union):
+    X, truth = near_union
+    pred = union.contains(X)
+    assert np.sum(truth & ~pred) <= np.sum(~truth & pred)  # false negatives <= positives
+    assert np.mean(pred == truth) >= 0.997
+
+
+@pytest.mark.xfail(strict=True, reason="issue 11 item 2: the default union over a finite "
+                   "sample of mu misses the bulges between members (measured: 5 false "
+                   "negatives, 0 false positives of 4000)")
+def test_default_union_does_not_miss_systematically(union, near_union):
+    X, truth = near_union
+    pred = union.inner.contains(X)
+    assert np.sum(truth & ~pred) <= np.sum(~truth & pred)
+    assert np.mean(pred == truth) >= 0.999
 
 
 # -- guaranteed bounds -----------------------------------------------------------------------
