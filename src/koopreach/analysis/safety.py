@@ -19,7 +19,16 @@ fitted flow map, the maximum of ``cᵀ s(x0)`` is searched over the base set
 reachable set's boundary) from many boundary samples, then refined locally
 by SLSQP; for other sets (`koopreach.LevelSet`) ``cᵀx`` is maximized by
 SLSQP subject to ``g(x) <= 0`` from the best boundary samples.  A
-`koopreach.UnionSet` takes the largest support of its members.
+`koopreach.UnionSet` takes the largest support of its members.  The output
+may also be any callable ``g(X)`` of the state (shape (N, n) to (N,)),
+searched likewise from interior samples too.
+
+These are numeric values for the fitted set.  With ``guarantee=(ε, δ)`` on a
+`koopreach.CalibratedSet`, `support` and `check_bounds` return a
+`GuaranteedBound` instead: the fitted set's value plus a margin from true
+simulations, which a fresh true reachable state (drawn as the set was
+calibrated) exceeds with probability at most ε, with confidence 1 − δ; see
+`koopreach.estimator.guarantee` and docs/guarantees.md.
 """
 
 from __future__ import annotations
