@@ -121,7 +121,8 @@ def _immrax_boxes(sys_fn, S: kr.Ball, times: list[float]) -> tuple[list, float]:
     boxes = []
     for tk in times:
         x0 = irx.i2ut(irx.interval(jnp.array(lo), jnp.array(hi)))
-        ys = np.asarray(emb.compute_trajectory(0.0, tk, x0, dt=2e-4).to_convenience().ys)
+        dt = max(2e-4, tk / 4000)  # immrax saves every step, up to diffrax's 4096
+        ys = np.asarray(emb.compute_trajectory(0.0, tk, x0, dt=dt).to_convenience().ys)
         final = irx.ut2i(jnp.array(ys[-1]))
         box_lo, box_hi = np.asarray(final.lower), np.asarray(final.upper)
         if not (np.all(np.isfinite(ys[-1])) and np.all(box_lo <= box_hi)):
