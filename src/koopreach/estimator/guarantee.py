@@ -4,9 +4,10 @@ A Koopman reachable set ``R = {x : L(x) <= 0}`` is an approximation: its
 boundary is off the true one by the fit error, in either direction.
 `calibrate` turns it into ``C = {x : L(x) <= margin}`` with a guarantee
 that holds whatever the fit error, from fresh simulations of the true
-system (the scenario approach; Campi & Garatti 2008, Theorem 2.4, here for
-a one-parameter family of sets, where it is the distribution-free
-order-statistics bound of conformal prediction):
+system (the scenario approach of Campi & Garatti, SIAM J. Optim. 2008 and,
+with discarded draws, J. Optim. Theory Appl. 2011, here with one decision
+variable — the level — where it is the distribution-free order-statistics
+bound of split conformal prediction):
 
 1. draw ``m`` states ``x0_i`` of the base set, independently of each other
    and of the fit — uniformly on its boundary (``sample="boundary"``, the
