@@ -163,8 +163,8 @@ def test_calibrated_union_is_outer_near_the_boundary(union, near_union):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 11 item 2: the default union over a finite "
-                   "sample of mu misses the bulges between members (measured: 5 false "
-                   "negatives, 0 false positives of 4000)")
+                   "sample of mu misses the bulges between members (measured here: 2 "
+                   "false negatives, 0 false positives of 2000 states)")
 def test_default_union_does_not_miss_systematically(union, near_union):
     X, truth = near_union
     pred = union.inner.contains(X)
