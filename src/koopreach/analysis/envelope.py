@@ -492,7 +492,8 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
     # (2) the fit; see the docstring for the tolerance
     reach = KoopmanReach(sys, params=params, degree=degree, region=region,
                          tol=_PULLBACK_TOL, n_trajectories=n_trajectories, seed=seed)
-    sets = reach.forward(S, ts)
+    with np.errstate(over="ignore", invalid="ignore"):  # the pullback check overflows
+        sets = reach.forward(S, ts)
     # (3) forward check
     ref = ref[np.searchsorted(grid, ts)]
     X0c = events.states(Qc)
@@ -523,8 +524,8 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
                          t: float | Sequence[float], n: int = 100_000,
                          outputs: Sequence[RoadOutput] | None = None,
                          params: Mapping[str, float] | None = None, *, seed: int = 0,
-                         rtol: float = 1e-8, atol: float = 1e-12,
-                         batch: int = MC_BATCH) -> Envelope:
+                         coords: ArrayLike | None = None, rtol: float = 1e-8,
+                         atol: float = 1e-12, batch: int = MC_BATCH) -> Envelope:
     """Envelopes of outputs over n random bumps, each simulated by DOP853.
 
     Events are drawn uniformly in (h, L, v) and integrated in batches of
@@ -546,6 +547,9 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
         Parameter overrides.
     seed : int
         Seed of the events.
+    coords : array_like, shape (N, 2), optional
+        Simulate these events (h m, T s; e.g. a grid of `BumpEvents.box`)
+        instead of n random ones.
     rtol, atol : float
         DOP853 tolerances (defaults 1e-8, 1e-12 m).
     batch : int
@@ -567,7 +571,16 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
         raise ValueError(f"batch must be a positive integer, got {batch!r}")
     outs = _outputs(sys, outputs, params)
     field_ = vector_field(sys, params=params)
-    Q = events.sample(n, seed=seed)
+    if coords is None:
+        Q = events.sample(n, seed=seed)
+    else:
+        Q = np.atleast_2d(np.asarray(coords, dtype=float))
+        lo, hi = events.box[:, 0], events.box[:, 1]
+        if Q.ndim != 2 or Q.shape[1] != 2 or np.any(Q < lo * (1 - 1e-12)) \
+                or np.any(Q > hi * (1 + 1e-12)):
+            raise ValueError(f"coords must be events (h, T) of shape (N, 2) inside the box "
+                             f"{events.box.tolist()}")
+        n = Q.shape[0]
     m, T = len(outs), ts.size
     lower, upper = np.full((T, m), np.inf), np.full((T, m), -np.inf)
     amin, amax = np.zeros((T, m, 2)), np.zeros((T, m, 2))

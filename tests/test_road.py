@@ -1,0 +1,269 @@
+"""Road events: bump generators, the composed car, and envelopes over uncertain bumps.
+
+Every envelope is checked against DOP853 simulations (rtol 1e-10) of events
+on a dense grid of the events' coordinates (h, T = L/v), which include the
+box's edges: the truth here, independent of the Koopman fit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import quad, solve_ivp
+
+import koopreach as kr
+from koopreach.koopman.flow import flow
+from koopreach.systems.dynamics import vector_field
+from koopreach.systems.quarter_car import DEFAULT_PARAMS, _updfcn
+
+KMH = 1 / 3.6
+#: The envelope test case: bumps up to 8 cm, 0.5-1 m long, at 30-60 km/h.
+H, L, V = kr.Interval(0.0, 0.08), kr.Interval(0.5, 1.0), kr.Interval(30 * KMH, 60 * KMH)
+TIMES = np.linspace(0.0, 0.8, 41)
+
+
+@pytest.fixture(scope="module")
+def road() -> kr.BumpRoad:
+    return kr.BumpRoad()
+
+
+@pytest.fixture(scope="module")
+def events(road: kr.BumpRoad) -> kr.BumpEvents:
+    return kr.BumpEvents(road, H, L, V)
+
+
+def grid(events: kr.BumpEvents, nh: int = 5, nT: int = 161) -> np.ndarray:
+    """Events (h, T) on a grid of the box, edges included."""
+    (h0, h1), (T0, T1) = events.box
+    hh, TT = np.meshgrid(np.linspace(h0, h1, nh), np.linspace(T0, T1, nT), indexing="ij")
+    return np.column_stack([hh.ravel(), TT.ravel()])
+
+
+# -- the generator ---------------------------------------------------------------
+@pytest.mark.parametrize("h, length, v", [(0.08, 0.5, 60 * KMH), (0.03, 1.0, 30 * KMH),
+                                          (0.05, 0.7, 12.0)])
+def test_profile_has_the_height_and_duration(road, h, length, v):
+    """Peak h (rel. 1e-7) and haversine-equivalent duration 2∫r/h = L/v (rel. 1e-9)."""
+    t = np.linspace(0.0, 0.5, 200001)
+    r = road.profile(t, h, length, v)
+    assert r[0] == pytest.approx(0.0, abs=1e-15)
+    assert r.min() >= -1e-12 * h
+    assert r.max() == pytest.approx(h, rel=1e-7)
+    area = quad(lambda s: road.profile(s, h, length, v), 0.0, np.inf, limit=200)[0]
+    assert 2 * area / h == pytest.approx(length / v, rel=1e-9)
+    k = int(np.argmax(r))  # single peak: rises, then falls
+    assert np.all(np.diff(r[:k + 1]) >= 0) and np.all(np.diff(r[k:]) <= 0)
+
+
+def test_generator_system_reproduces_the_profile(road):
+    """The python-control generator's free response is the profile (rtol 1e-9)."""
+    z0 = road.initial_state(0.06, 0.8, 40 * KMH)[0]
+    t = np.linspace(0.0, 0.4, 401)
+    resp = kr.road_car(road).syslist[1]
+    sol = solve_ivp(lambda _t, z: resp.updfcn(_t, z, np.zeros(0), resp.params), (0, 0.4), z0,
+                    t_eval=t, rtol=1e-12, atol=1e-15, method="DOP853")
+    r = resp.outfcn(0.0, sol.y, np.zeros(0), resp.params)[0]
+    np.testing.assert_allclose(r, road.profile(t, 0.06, 0.8, 40 * KMH), rtol=0, atol=1e-9 * 0.06)
+
+
+def test_durations_band_and_linearity_in_height(road):
+    lo, hi = road.durations
+    assert 0.02 < lo < 0.03 and 0.12 < hi < 0.13
+    c1 = road.initial_state(0.02, 0.6, 10.0)
+    c2 = road.initial_state(0.06, 0.6, 10.0)
+    np.testing.assert_allclose(c2, 3 * c1, rtol=1e-14)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"h": -0.01, "L": 0.6, "v": 10.0}, r"^h \(bump height"),
+    ({"h": 0.05, "L": 0.6, "v": 0.0}, r"^v \(speed"),
+    ({"h": 0.05, "L": 0.0, "v": 10.0}, r"^L \(bump length"),
+    ({"h": 0.05, "L": 3.0, "v": 10.0}, r"^L=3 m at v=10 m/s .* poles"),
+    ({"h": 0.05, "L": 0.1, "v": 10.0}, r"^L=0.1 m at v=10 m/s"),
+])
+def test_bad_events_name_the_argument(road, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        road.initial_state(**kwargs)
+    with pytest.raises(ValueError, match=match):
+        kr.BumpEvents(road, **{k: kr.Interval(val, val + 0.01) if k == "h" and val >= 0 else val
+                               for k, val in kwargs.items()})
+
+
+def test_bad_event_sets(road):
+    with pytest.raises(ValueError, match="h"):
+        kr.BumpEvents(road, kr.Interval(-0.02, 0.05), 0.6, 10.0)
+    with pytest.raises(ValueError, match="v"):
+        kr.BumpEvents(road, 0.05, 0.6, kr.Interval(-1.0, 10.0))
+    with pytest.raises(ValueError, match="L="):
+        kr.BumpEvents(road, 0.05, kr.Interval(0.5, 2.0), 10.0)
+    with pytest.raises(ValueError, match="h must be a number"):
+        kr.BumpEvents(road, "high", 0.6, 10.0)
+    with pytest.raises(TypeError, match="road"):
+        kr.BumpEvents("road", 0.05, 0.6, 10.0)
+
+
+@pytest.mark.parametrize("poles", [(-1.0, -2.0), (-24.0, 120.0, -600.0), (-24.0, -30.0, -600.0),
+                                   (-24.0, -120.0, np.inf)])
+def test_bad_poles(poles):
+    with pytest.raises(ValueError, match="poles"):
+        kr.BumpRoad(poles)
+
+
+# -- the composed system -----------------------------------------------------------
+def test_road_car_is_the_quarter_car_driven_by_the_road(road):
+    sys = kr.road_car(road, params={"C": 800.0})
+    assert sys.nstates == 7 and sys.ninputs == 0
+    F = vector_field(sys)
+    rng = np.random.default_rng(3)
+    X = rng.normal(scale=0.05, size=(7, 6))
+    params = {**DEFAULT_PARAMS, "C": 800.0}
+    r = X[4:].sum(axis=0)
+    expected = np.vstack([_updfcn(0.0, X[:4], r[None], params), np.array(road.poles)[:, None]
+                          * X[4:]])
+    np.testing.assert_allclose(F(X), expected, rtol=1e-13, atol=1e-13)
+    # hyperbolic equilibrium at the origin: the car's eigenvalues and the poles
+    lam = np.sort_complex(np.linalg.eigvals(F.jacobian(np.zeros(7))))
+    car = vector_field(kr.quarter_car({"C": 800.0}))
+    want = np.sort_complex(np.r_[np.linalg.eigvals(car.jacobian(np.zeros(4))), road.poles])
+    np.testing.assert_allclose(lam, want, rtol=1e-7)
+
+
+def test_road_car_arguments(road):
+    with pytest.raises(TypeError, match="road"):
+        kr.road_car("bump")
+    with pytest.raises(ValueError, match="params"):
+        kr.road_car(road, kr.quarter_car(), params={"C": 1.0})
+    active = kr.road_car(road, kr.quarter_car(active=True))
+    assert active.input_labels == ["F"]
+
+
+def test_outputs(road):
+    sys = kr.road_car(road)
+    travel, tyre, accel = kr.road_outputs(sys, {"C": 500.0})
+    X = np.random.default_rng(0).normal(scale=0.2, size=(5, 7))  # large: cubic spring matters
+    np.testing.assert_allclose(travel(X), X[:, 0] - X[:, 2], rtol=1e-15)
+    p = {**DEFAULT_PARAMS, "C": 500.0}
+    static = (p["Ms"] + p["Mus"]) * kr.systems.road.GRAVITY
+    np.testing.assert_allclose(tyre(X), p["Kt"] * (X[:, 2] - X[:, 4:].sum(axis=1)) / static,
+                               rtol=1e-13)
+    d = X[:, 0] - X[:, 2]
+    want = -(p["C"] * (X[:, 1] - X[:, 3]) + p["Ks1"] * d + p["Ks2"] * d**3) / p["Ms"]
+    np.testing.assert_allclose(accel(X), want, rtol=1e-13)
+    assert accel.c is None and travel.c is not None
+
+
+# -- envelopes -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sys(road: kr.BumpRoad):
+    return kr.road_car(road)
+
+
+@pytest.fixture(scope="module")
+def envelope(sys, events) -> kr.Envelope:
+    return kr.reach_envelope(sys, events, TIMES)
+
+
+@pytest.fixture(scope="module")
+def truth(sys, events) -> kr.Envelope:
+    return kr.monte_carlo_envelope(sys, events, TIMES, coords=grid(events), rtol=1e-10,
+                                   atol=1e-14)
+
+
+def test_monte_carlo_envelope_matches_a_direct_solve(sys, events):
+    """One event through `monte_carlo_envelope` against solve_ivp of the car alone."""
+    q = np.array([[0.05, 0.07]])
+    env = kr.monte_carlo_envelope(sys, events, TIMES, coords=q, rtol=1e-10, atol=1e-14)
+    c = events.road.coefficients(q[:, 0], q[:, 1])[0]
+
+    def rhs(t, x):
+        r = np.exp(np.array(events.road.poles) * t) @ c
+        return _updfcn(t, x, np.array([r]), DEFAULT_PARAMS)
+
+    sol = solve_ivp(rhs, (0, TIMES[-1]), np.zeros(4), t_eval=TIMES, rtol=1e-11, atol=1e-14,
+                    method="DOP853")
+    np.testing.assert_allclose(env.upper[:, 0], sol.y[0] - sol.y[2], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(env.upper, env.lower, rtol=0, atol=0)
+
+
+def test_envelope_against_simulated_grid(envelope, truth):
+    """Within 0.1 % of the grid truth, and never inside it by more than 0.02 %.
+
+    Both relative to each output's largest magnitude over time.  The grid
+    (5 heights × 161 durations) is itself slightly inside the exact envelope,
+    so the Koopman envelope may exceed it by its discretization error.
+    """
+    cmp_ = envelope.compare(truth)
+    assert np.all(cmp_["error"] <= 1e-3), cmp_
+    assert np.all(cmp_["inside"] <= 2e-4), cmp_
+    assert envelope.check_error <= 1e-4
+
+
+def test_envelope_is_attained(sys, events, envelope):
+    """The events found by the search, simulated by DOP853, give the envelope (1e-5 rel.)."""
+    Q = np.concatenate([envelope.argmax.reshape(-1, 2), envelope.argmin.reshape(-1, 2)])
+    X = flow(vector_field(sys), events.states(Q).T, TIMES, rtol=1e-10,
+             atol=1e-14).transpose(2, 1, 0)  # (T, 2 T m, n)
+    outs = kr.road_outputs(sys)
+    T, m = envelope.upper.shape
+    k = np.arange(T)
+    scale = envelope.scale()
+    for j, o in enumerate(outs):
+        Y = np.stack([o(X[i]) for i in range(T)])  # (T, 2 T m)
+        hi = Y[k, k * m + j]
+        lo = Y[k, T * m + k * m + j]
+        np.testing.assert_allclose(hi, envelope.upper[:, j], rtol=0, atol=1e-5 * scale[j])
+        np.testing.assert_allclose(lo, envelope.lower[:, j], rtol=0, atol=1e-5 * scale[j])
+
+
+def test_random_events_stay_inside(sys, events, envelope):
+    """No random event leaves the envelope (by more than 1e-5 of the scale)."""
+    mc = kr.monte_carlo_envelope(sys, events, TIMES, n=3000, seed=7)
+    s = envelope.scale()
+    assert np.all(mc.upper <= envelope.upper + 1e-5 * s)
+    assert np.all(mc.lower >= envelope.lower - 1e-5 * s)
+
+
+def test_fixed_height_and_speed(sys, road):
+    """One uncertain coordinate (T through L only): against a 1-D grid of events."""
+    ev = kr.BumpEvents(road, 0.05, kr.Interval(0.5, 1.0), 12.0)
+    ts = TIMES[:21]
+    env = kr.reach_envelope(sys, ev, ts)
+    (h0, _), (T0, T1) = ev.box
+    Q = np.column_stack([np.full(401, h0), np.linspace(T0, T1, 401)])
+    truth = kr.monte_carlo_envelope(sys, ev, ts, coords=Q, rtol=1e-10, atol=1e-14)
+    cmp_ = env.compare(truth)
+    assert np.all(cmp_["error"] <= 1e-3) and np.all(cmp_["inside"] <= 2e-4), cmp_
+
+
+def test_envelope_arguments(sys, events, road):
+    with pytest.raises(ValueError, match="t must"):
+        kr.reach_envelope(sys, events, [0.2, 0.1])
+    with pytest.raises(ValueError, match="states"):
+        kr.reach_envelope(kr.road_car(road, kr.quarter_car()), kr.BumpEvents(road, H, L, V, 5),
+                          TIMES)
+    with pytest.raises(ValueError, match="coords"):
+        kr.monte_carlo_envelope(sys, events, TIMES, coords=[[0.2, 0.05]])
+    with pytest.raises(ValueError, match="start at 0"):
+        kr.monte_carlo_envelope(sys, events, TIMES[1:], n=10)
+
+
+# -- the design question -------------------------------------------------------------
+def test_smallest_damping_keeping_tyre_contact(sys, events):
+    """Smallest C with the tyre load below the static load for every bump, by simulation.
+
+    The answer C* (bracket 5 %) holds on the grid of events at C*, and fails
+    on it at the bracket's lower end C*/1.05.
+    """
+    ts = np.linspace(0.0, 0.4, 81)
+    C, env = kr.smallest_design(sys, events, ts, "C", 2000.0, 4000.0, rtol=0.05)
+    assert 2000.0 < C < 4000.0
+    assert env.upper.max() < 1.0
+
+    def worst(c: float) -> float:
+        outs = [o for o in kr.road_outputs(sys, {"C": c}) if o.name == "tyre_load"]
+        mc = kr.monte_carlo_envelope(sys, events, ts, outputs=outs, params={"C": c},
+                                     coords=grid(events, 3, 121), rtol=1e-10, atol=1e-14)
+        return float(mc.upper.max())
+
+    assert worst(C) < 1.0
+    assert worst(C / 1.05) >= 1.0
