@@ -186,15 +186,15 @@ def test_monte_carlo_envelope_matches_a_direct_solve(sys, events):
 
 
 def test_envelope_against_simulated_grid(envelope, truth):
-    """Within 0.1 % of the grid truth, and never inside it by more than 0.02 %.
+    """Within 1e-4 of the grid truth, and never inside it by more than 1e-6.
 
     Both relative to each output's largest magnitude over time.  The grid
-    (5 heights × 161 durations) is itself slightly inside the exact envelope,
-    so the Koopman envelope may exceed it by its discretization error.
+    (5 heights × 161 durations) is itself inside the exact envelope by up to
+    3e-5, so the Koopman envelope may exceed it by that much.
     """
     cmp_ = envelope.compare(truth)
-    assert np.all(cmp_["error"] <= 1e-3), cmp_
-    assert np.all(cmp_["inside"] <= 2e-4), cmp_
+    assert np.all(cmp_["error"] <= 1e-4), cmp_
+    assert np.all(cmp_["inside"] <= 1e-6), cmp_
     assert envelope.check_error <= 1e-4
 
 
@@ -232,7 +232,7 @@ def test_fixed_height_and_speed(sys, road):
     Q = np.column_stack([np.full(401, h0), np.linspace(T0, T1, 401)])
     truth = kr.monte_carlo_envelope(sys, ev, ts, coords=Q, rtol=1e-10, atol=1e-14)
     cmp_ = env.compare(truth)
-    assert np.all(cmp_["error"] <= 1e-3) and np.all(cmp_["inside"] <= 2e-4), cmp_
+    assert np.all(cmp_["error"] <= 1e-4) and np.all(cmp_["inside"] <= 1e-6), cmp_
 
 
 def test_envelope_arguments(sys, events, road):

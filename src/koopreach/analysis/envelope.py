@@ -48,10 +48,12 @@ FloatArray = NDArray[np.float64]
 
 #: Grid of events per uncertain coordinate that starts the search.
 N_GRID = 13
-#: Rounds of the quadratic-model search, and the factor by which its trust
-#: region (in coordinates scaled to the unit box) shrinks each round.
-N_ROUNDS = 6
-SHRINK = 0.2
+#: Local maxima of the start grid searched from, per output and side.
+N_STARTS = 3
+#: Rounds of the quadratic-model search, and the largest factor by which its
+#: trust region (in coordinates scaled to the unit box) shrinks in one round.
+N_ROUNDS = 8
+SHRINK = 0.1
 #: Events per DOP853 batch in `monte_carlo_envelope` (memory: ~13 arrays of
 #: nstates × batch floats inside the solver).
 MC_BATCH = 20000
@@ -325,7 +327,8 @@ def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: Fl
     current best point of every objective and the maximizer of the previous
     round's model; it fits a quadratic to the stencil by least squares and
     maximizes it on a fine grid of the stencil's box ``[u ± δ] ∩ [0, 1]^d``;
-    δ shrinks by `SHRINK` per round.
+    δ becomes twice the last move (the best point's, or the model's
+    proposal), within ``[SHRINK δ, δ]``.
 
     Returns
     -------
@@ -339,11 +342,11 @@ def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: Fl
     stencil = np.array(np.meshgrid(*[[-1.0, 0.0, 1.0]] * d, indexing="ij")).reshape(d, -1).T
     fine = np.array(np.meshgrid(*[np.linspace(-1.0, 1.0, 41 if d <= 2 else 11)] * d,
                                 indexing="ij")).reshape(d, -1).T
-    delta = 0.5 / (N_GRID - 1)
+    delta = np.full(J, 0.5 / (N_GRID - 1))
     cand = U.copy()
     rows = np.arange(J)
     for _ in range(N_ROUNDS + 1):
-        S = np.concatenate([np.clip(U[:, None, :] + delta * stencil, 0.0, 1.0),
+        S = np.concatenate([np.clip(U[:, None, :] + delta[:, None, None] * stencil, 0.0, 1.0),
                             cand[:, None, :]], axis=1)  # (J, 3^d + 1, d)
         FS = values(S)
         allU = np.concatenate([S, U[:, None, :]], axis=1)
@@ -352,16 +355,20 @@ def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: Fl
         center = U
         U, F = allU[rows, k], allF[rows, k]
         # Quadratic model of the stencil in local coordinates (u - center) / δ.
-        A = _quadratic_terms((S[:, :-1] - center[:, None, :]) / delta)
-        G = np.clip(center[:, None, :] + delta * fine, 0.0, 1.0)
-        M = _quadratic_terms((G - center[:, None, :]) / delta)
+        local = (S[:, :-1] - center[:, None, :]) / delta[:, None, None]
+        A = _quadratic_terms(local)
+        G = np.clip(center[:, None, :] + delta[:, None, None] * fine, 0.0, 1.0)
+        M = _quadratic_terms((G - center[:, None, :]) / delta[:, None, None])
         ok = np.isfinite(FS[:, :-1])
         cand = U.copy()
         for j in range(J):
             if ok[j].sum() >= A.shape[2]:
                 coef = np.linalg.lstsq(A[j, ok[j]], FS[j, :-1][ok[j]], rcond=None)[0]
                 cand[j] = G[j, int(np.argmax(M[j] @ coef))]
-        delta *= SHRINK
+        # Trust region: twice the last move (or the model's proposed one),
+        # between SHRINK and 1 times the current size.
+        move = np.maximum(np.abs(U - center).max(axis=1), np.abs(cand - U).max(axis=1))
+        delta = np.clip(2.0 * move, SHRINK * delta, delta)
     return U, F
 
 
@@ -395,10 +402,46 @@ def _extremes(R: ReachableSet, events: BumpEvents, outputs: Sequence[RoadOutput]
     F = evaluate(np.broadcast_to(grid, (2 * m,) + grid.shape))
     if not np.all(np.isfinite(F).any(axis=1)):
         raise RuntimeError(f"the flow map of {R!r} failed on every event of the start grid")
-    best = np.argmax(F, axis=1)
-    U, F = _maximize(evaluate, grid[best], F[np.arange(2 * m), best])
+    J = 2 * m
+    starts = _grid_maxima(F, n_grid, d)  # (J, N_STARTS) grid indices
+    U0 = grid[starts].reshape(J * N_STARTS, d)
+    F0 = np.take_along_axis(F, starts, axis=1).reshape(-1)
+
+    def evaluate_starts(U: FloatArray) -> FloatArray:
+        """`evaluate` for N_STARTS searches per objective (rows grouped by objective)."""
+        P = U.shape[1]
+        V = evaluate(U.reshape(J, N_STARTS * P, d))
+        return V.reshape(J * N_STARTS, P)
+
+    U, F = _maximize(evaluate_starts, U0, F0)
+    best = np.argmax(F.reshape(J, N_STARTS), axis=1)
+    U = U.reshape(J, N_STARTS, d)[np.arange(J), best]
+    F = F.reshape(J, N_STARTS)[np.arange(J), best]
     Q = coords(U)
     return -F[m:], F[:m], Q[m:], Q[:m]
+
+
+def _grid_maxima(F: FloatArray, n_grid: int, d: int) -> NDArray[np.int64]:
+    """Indices of the N_STARTS best local maxima of each row of F on the start grid.
+
+    F (J, n_grid^d): values on the grid (C order).  A point is a local
+    maximum when no neighbour (3^d − 1 of them) is larger; rows with fewer
+    local maxima are filled with their best points.
+    """
+    J = F.shape[0]
+    if d == 0:
+        return np.zeros((J, N_STARTS), dtype=np.int64)
+    G = F.reshape((J,) + (n_grid,) * d)
+    padded = np.pad(G, [(0, 0)] + [(1, 1)] * d, constant_values=-np.inf)
+    is_max = np.ones_like(G, dtype=bool)
+    for shift in np.ndindex(*(3,) * d):
+        window = tuple([slice(None)] + [slice(s, s + n_grid) for s in shift])
+        is_max &= G >= padded[window]
+    score = np.where(is_max.reshape(J, -1), F, -np.inf)
+    order = np.argsort(-score, axis=1, kind="stable")[:, :N_STARTS]
+    fallback = np.argsort(-F, axis=1, kind="stable")[:, :N_STARTS]
+    found = np.isfinite(np.take_along_axis(score, order, axis=1))
+    return np.where(found, order, fallback)
 
 
 def _corners_and_sample(events: BumpEvents, n: int, seed: int) -> FloatArray:
@@ -515,7 +558,7 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
     rows = [_extremes(R, events, outs, n_grid) for R in sets]
     lower, upper, amin, amax = (np.array(a) for a in zip(*rows, strict=True))
     d = int(_scaled_box(events)[0].sum())
-    n_eval = n_grid**d + (N_ROUNDS + 1) * (3**d + 1) * 2 * len(outs) if d else 1
+    n_eval = n_grid**d + (N_ROUNDS + 1) * (3**d + 1) * 2 * len(outs) * N_STARTS if d else 1
     return Envelope(ts, tuple(o.name for o in outs), tuple(o.unit for o in outs), lower, upper,
                     amin, amax, n_eval, check)
 
