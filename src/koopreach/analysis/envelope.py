@@ -8,15 +8,16 @@ is, at each time t, the largest and smallest value of ``y(s_t(x0))`` over the
 events' initial states x0.
 
 `reach_envelope` computes it from the Koopman flow map: the eigenfunctions
-are fitted once on trajectories from a full-dimensional box around the
-events (`BumpEvents.fit_set`; the events themselves are a two-parameter
-family, the car at rest, and the flow preserves dimension, so no
-full-dimensional set consists of events only), and at each t the output is
-maximized over the events' coordinates (h, T) through
-`ReachableSet.pushforward`: the best of a grid of events, then a few rounds
-of a batched quadratic-model trust-region search (`_maximize`).  The values
-are attained by events, so up to the fit's error they lie inside the exact
-envelope, which they approach from inside as the search converges.
+are fitted once, for a full-dimensional box around the events
+(`BumpEvents.fit_set`; the events themselves are a two-parameter family, the
+car at rest, and the flow preserves dimension, so no full-dimensional set
+consists of events only), and at each t the output is maximized over the
+events' coordinates (h, T) through `ReachableSet.pushforward`: the best local
+maxima of a grid of events, then a few rounds of a batched quadratic-model
+trust-region search (`_maximize`).  The values are attained by events, so up
+to the fit's error they lie inside the exact envelope, which they approach
+from inside as the search converges.  `smallest_design` bisects a design
+parameter on such envelopes.
 
 `monte_carlo_envelope` is the reference: many events drawn uniformly in
 (h, L, v), integrated in batches by DOP853 (`koopreach.koopman.flow.flow`).
@@ -278,7 +279,7 @@ class Envelope:
         """
         if reference.names != self.names or not np.allclose(reference.times, self.times):
             raise ValueError("the envelopes must have the same outputs and times")
-        s = reference.scale()
+        s = np.maximum(reference.scale(), 1e-300)
         err = np.maximum(np.abs(self.upper - reference.upper).max(axis=0),
                          np.abs(self.lower - reference.lower).max(axis=0)) / s
         inside = np.maximum((reference.upper - self.upper).max(axis=0),

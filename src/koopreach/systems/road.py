@@ -160,14 +160,14 @@ class BumpRoad:
             return bool(r[k] > 0 and np.all(r >= -1e-12 * r[k]) and np.all(d[:k] >= 0)
                         and np.all(d[k:] <= 0))
 
-        lo, hi = -math.pi / 2, math.pi / 2  # lo fails (c = -w... has a dip), hi is valid
+        lo, hi = -math.pi / 2, math.pi / 2  # lo: c = -w, a negative pulse; hi: the shortest
         for _ in range(45):
             mid = 0.5 * (lo + hi)
             if single_peak(mid):
                 hi = mid
             else:
                 lo = mid
-        # Stay a little inside the band's long end, where the shapes flatten.
+        # Stay a little inside the long end, where r' has a double zero (a plateau).
         thetas = np.linspace(hi + 1e-3 * (math.pi / 2 - hi), math.pi / 2, _N_TABLE)
         C = np.cos(thetas)[:, None] * u + np.sin(thetas)[:, None] * w
         _, peak = self._peak(C, p)
