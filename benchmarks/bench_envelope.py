@@ -31,6 +31,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: see bench_tube.py
 
 import argparse  # noqa: E402
+import math  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -69,10 +70,12 @@ def rk4_envelope(sys, events: kr.BumpEvents, ts: np.ndarray, n: int, dt: float,
 
 
 def row(label: str, seconds: float, env: kr.Envelope, truth: kr.Envelope,
-        koopman_seconds: float) -> None:
+        koopman_seconds: float) -> float:
+    """Print one row; return the envelope's error relative to the truth (worst output)."""
     c = env.compare(truth)
     print(f"{label:<34s} {seconds:8.2f} s  {seconds / koopman_seconds:7.1f}x   error "
           f"{100 * c['error'].max():8.4f} %   inside {100 * c['inside'].max():8.4f} %")
+    return float(c["error"].max())
 
 
 def main() -> None:
@@ -95,15 +98,17 @@ def main() -> None:
     env = kr.reach_envelope(sys, events, ts)
     tk = time.perf_counter() - start
     print(f"\n{'':<34s} {'time':>10s}  {'vs Koopman':>8s}")
-    row(f"Koopman reach_envelope ({env.n_events}/t)", tk, env, truth, tk)
+    err_k = row(f"Koopman reach_envelope ({env.n_events}/t)", tk, env, truth, tk)
     print(f"  (forward check: {env.check_error:.1e} of the output scale)")
 
     sizes = [n for n in (1000, 10_000, 100_000) if n < args.n] + [args.n]
+    errors, seconds = [], []
     for n in sizes:
         start = time.perf_counter()
         mc = kr.monte_carlo_envelope(sys, events, ts, n=n, seed=1, rtol=1e-6, atol=1e-10,
                                      batch=n)
-        row(f"Monte Carlo DOP853 n={n}", time.perf_counter() - start, mc, truth, tk)
+        seconds.append(time.perf_counter() - start)
+        errors.append(row(f"Monte Carlo DOP853 n={n}", seconds[-1], mc, truth, tk))
     n_rk4 = min(args.n, 10_000)  # keeps the run under ~2 min; cost is linear in n
     start = time.perf_counter()
     mc = rk4_envelope(sys, events, ts, n_rk4, dt=1e-3, seed=1)
@@ -113,6 +118,16 @@ def main() -> None:
     g = kr.monte_carlo_envelope(sys, events, ts, coords=grid(events, 5, 161), rtol=1e-6,
                                 atol=1e-10)
     row(f"grid in (h, T) DOP853 n={g.n_events}", time.perf_counter() - start, g, truth, tk)
+
+    # Monte Carlo of matching accuracy, extrapolated: error ~ a n^(-b) fitted to
+    # the DOP853 rows, time linear in n from the largest run.
+    b, log_a = np.polyfit(np.log(sizes), np.log(errors), 1)
+    print(f"\nMonte Carlo error ~ n^{b:.2f} (fit to n = {sizes})")
+    for target, label in ((0.01, "1 % (the issue's target)"), (err_k, "the Koopman error")):
+        n_needed = math.exp((math.log(target) - log_a) / b)
+        t_needed = seconds[-1] * n_needed / sizes[-1]
+        print(f"  to reach {label}: n ≈ {n_needed:.1e} events, ≈ {t_needed:.1e} s "
+              f"= {t_needed / tk:.1e} × Koopman")
 
 
 if __name__ == "__main__":
