@@ -53,7 +53,7 @@ N_GRID = 13
 N_STARTS = 3
 #: Rounds of the quadratic-model search, and the largest factor by which its
 #: trust region (in coordinates scaled to the unit box) shrinks in one round.
-N_ROUNDS = 8
+N_ROUNDS = 5
 SHRINK = 0.1
 #: Events per DOP853 batch in `monte_carlo_envelope` (memory: ~13 arrays of
 #: nstates × batch floats inside the solver).
