@@ -7,6 +7,7 @@ box's edges: the truth here, independent of the Koopman fit.
 
 from __future__ import annotations
 
+import control as ct
 import numpy as np
 import pytest
 from scipy.integrate import quad, solve_ivp
@@ -269,3 +270,30 @@ def test_smallest_damping_keeping_tyre_contact(sys, events):
 
     assert worst(C) < 1.0
     assert worst(C / 1.05) >= 1.0
+
+
+# -- the half car's rear wheel (docs/road_events.md) ----------------------------------
+@pytest.mark.parametrize("order", [8, 20])
+def test_pade_delayed_road_misses_the_rear_bump(road, order):
+    """A Padé delay of the road output is far from the exact delayed bump (as documented).
+
+    2.7 m wheelbase at 60 km/h (τ = 0.162 s), 8 cm bump of 0.5 m (T = 0.03 s):
+    the largest error over 1 s is above 40 % of the height at orders 8 and 20.
+    """
+    v, h, length = 60 * KMH, 0.08, 0.5
+    tau = 2.7 / v
+    t = np.linspace(0.0, 1.0, 4001)
+    c = road.initial_state(h, length, v)[0]
+    p = np.array(road.poles)
+    exact = np.where(t >= tau, np.exp(np.outer(np.clip(t - tau, 0, None), p)) @ c, 0.0)
+    pade = ct.tf2ss(ct.tf(*ct.pade(tau, order)))
+    A, B, C, D = (np.asarray(M, dtype=float) for M in (pade.A, pade.B, pade.C, pade.D))
+    assert np.all(np.linalg.eigvals(A).real < 0)  # stable: the composition stays hyperbolic
+
+    def rhs(_t, y):
+        return np.r_[p * y[:3], A @ y[3:] + B[:, 0] * y[:3].sum()]
+
+    sol = solve_ivp(rhs, (0.0, 1.0), np.r_[c, np.zeros(A.shape[0])], t_eval=t,
+                    method="DOP853", rtol=1e-10, atol=1e-14)
+    delayed = (C @ sol.y[3:])[0] + D[0, 0] * sol.y[:3].sum(axis=0)
+    assert np.abs(delayed - exact).max() / h > 0.4
