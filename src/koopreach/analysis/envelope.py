@@ -190,7 +190,10 @@ class BumpEvents:
         return np.column_stack([P[:, 0], P[:, 1] / P[:, 2]])
 
     def fit_set(self, car_margin: float = 0.25, road_margin: float = 0.1) -> Box:
-        """A full-dimensional box of composed states around the events, to fit on.
+        """A full-dimensional box of composed states around the events.
+
+        The base set of `reach_envelope`'s Koopman query (the events
+        themselves are not full-dimensional).
 
         Generator coordinates: the events' range, padded by `road_margin`
         of it; car coordinates: ``±car_margin`` times the largest height (m)
@@ -277,7 +280,8 @@ class Envelope:
             self.upper`` or ``self.lower − reference.lower``), per output
             (negative when it is outside everywhere).  Shape (m,) each.
         """
-        if reference.names != self.names or not np.allclose(reference.times, self.times):
+        if reference.names != self.names or reference.times.shape != self.times.shape \
+                or not np.allclose(reference.times, self.times):
             raise ValueError("the envelopes must have the same outputs and times")
         s = np.maximum(reference.scale(), 1e-300)
         err = np.maximum(np.abs(self.upper - reference.upper).max(axis=0),
