@@ -7,6 +7,13 @@ estimator, analyses, plots, and the paper job with its command line.
 
 from . import config
 from ._warnings import AccuracyWarning
+from .analysis.envelope import (
+    BumpEvents,
+    Envelope,
+    monte_carlo_envelope,
+    reach_envelope,
+    smallest_design,
+)
 from .analysis.safety import (
     Bound,
     BoundCheck,
@@ -33,11 +40,14 @@ from .sets.level import LevelSet
 from .sets.shift import LevelShift
 from .sets.union import UnionSet
 from .systems.quarter_car import quarter_car
+from .systems.road import BumpRoad, RoadOutput, road_car, road_outputs
 
 __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet", "LevelShift",
            "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet", "FitDiagnostics",
            "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
            "design_sweep", "DesignPoint", "config", "load", "IntegrationError",
-           "calibrate", "CalibratedSet", "GuaranteedBound"]
+           "calibrate", "CalibratedSet", "GuaranteedBound", "BumpRoad", "RoadOutput", "road_car",
+           "road_outputs", "BumpEvents", "Envelope", "reach_envelope", "monte_carlo_envelope",
+           "smallest_design"]
 __version__ = "0.1.0"
