@@ -13,6 +13,7 @@ nav:
   - Examples:
       - "Quarter car, step by step": examples/quarter_car.ipynb
       - "Closed loop: skyhook damping": examples/closed_loop.ipynb
+      - "Road bumps: output envelopes": examples/bump_envelope.ipynb
   - Road events: road_events.md
   - Your own set types: user_sets.md
   - Limitations and troubleshooting: limitations.md
