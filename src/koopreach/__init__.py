@@ -13,10 +13,11 @@ from .estimator.union import UnionSet, reach_union
 from .plot import reachable_set_plot
 from .sets.base import Ball, Box, Ellipsoid, LevelSet, Set
 from .sets.projection import ProjectedSet
+from .systems.half_car import half_car
 from .systems.quarter_car import quarter_car
 
 __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet",
-           "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet",
+           "quarter_car", "half_car", "simulate_tube", "KoopmanReach", "ReachableSet",
            "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
            "design_sweep", "DesignPoint"]

@@ -33,6 +33,7 @@ import qpsolvers
 
 from .._warnings import AccuracyWarning
 from ..analysis.params import Interval
+from ..koopman.basis import LegendreBasis
 from ..koopman.conjugacy import Conjugacy, Segment
 from ..koopman.eigenfunctions import fit_eigenfunctions, spectrum
 from ..koopman.flow import flow
@@ -516,15 +517,14 @@ class KoopmanReach:
         else:
             X = tube.data[max(a - 1, 0):b + 2].reshape(-1, n)
             # About 25 data points per basis function are plenty for the fit.
-            M = math.comb(n + degree, n)  # basis size
+            M = LegendreBasis.count(n, degree)
             if X.shape[0] > 25 * M:
                 X = X[rng.choice(X.shape[0], 25 * M, replace=False)]
         FX = tube.model.field(X.T).T
         hold = rng.random(X.shape[0]) < 0.15
-        lo, hi = X.min(axis=0), X.max(axis=0)
-        pad = 0.05 * (hi - lo) + 1e-12
-        ef, cond = fit_eigenfunctions(tube.model.A, tube.model.xeq, X[~hold], FX[~hold],
-                                      degree, lo - pad, hi + pad, solver=self.solver)
+        ef, report = fit_eigenfunctions(tube.model.A, tube.model.xeq, X[~hold], FX[~hold],
+                                        LegendreBasis.on_data(X, degree), solver=self.solver)
+        cond = report.condition
         seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)
         # The segment's own error: validation states at its end mapped back
         # over its length, against their true states at its start, in units

@@ -1,49 +1,77 @@
-"""Tensor Legendre polynomial basis on a scaled box.
+"""Polynomial bases on a scaled box: the `Basis` protocol and its Legendre member.
 
 The nonlinear part of each principal eigenfunction is a polynomial in the
 state.  Monomials of raw states are badly conditioned (the quarter car's wheel
 velocity is ~50× its chassis displacement), so states are scaled to
-``s = (x − m)/h ∈ [−1, 1]^n`` on the box that holds the data, and the basis is
-the products of Legendre polynomials
+``s = (x − m)/h ∈ [−1, 1]^n`` on the box that holds the data, and a basis is
+the products of univariate polynomials
 
-    ψ_α(s) = Π_j P_{α_j}(s_j),   |α| = Σ_j α_j ≤ d,
+    ψ_α(s) = Π_j p_{α_j}(s_j),   |α| = Σ_j α_j ≤ d,
 
-which are orthogonal on that box.  The constant and linear members are kept
-here; `koopreach.eigenfunctions` removes the affine part at the equilibrium.
+over the total-degree multi-indices α (`total_degree_exponents`).  A family
+(`Basis` subclass) chooses the univariate polynomials p_k; `LegendreBasis`
+(Legendre polynomials, orthogonal on the box) is the default.  Every family
+keeps the constant and linear members (p_0 = 1, p_1 = s), so an affine map
+of x is a combination of the first ``1 + n`` members (`Basis.fold_affine`);
+`koopreach.koopman.eigenfunctions` fits only the members of degree >= 2
+(`Basis.nonlinear`).
 """
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from itertools import product
+from functools import lru_cache
+from math import comb
 
 import numpy as np
 
-__all__ = ["LegendreBasis"]
+__all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "total_degree_exponents"]
+
+#: Rows of a batch processed at once by `Basis.derivative_along` and
+#: `Basis.gram`, as a number of (row, member) entries: bounds the temporaries
+#: to a few arrays of this many floats (8 MB each).
+CHUNK_ENTRIES = 1 << 20
 
 
-def _exponents(n: int, degree: int) -> np.ndarray:
-    """Multi-indices of total degree <= `degree`, sorted by degree."""
-    rows = [a for a in product(range(degree + 1), repeat=n) if sum(a) <= degree]
-    rows.sort(key=lambda a: (sum(a), tuple(-v for v in a)))
-    return np.array(rows, dtype=int).reshape(-1, n)
+@lru_cache(maxsize=64)
+def _compositions(n: int, k: int) -> np.ndarray:
+    """All α in N^n with |α| = k, lexicographically descending (read-only)."""
+    if n == 1:
+        out = np.array([[k]], dtype=np.int64)
+    else:
+        out = np.vstack([np.column_stack([np.full(comb(n - 2 + k - a, n - 2), a),
+                                          _compositions(n - 1, k - a)])
+                         for a in range(k, -1, -1)])
+    out.setflags(write=False)
+    return out
 
 
-def _legendre(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """P_k(s) and P'_k(s), k = 0..degree, by the three-term recurrences.
+def total_degree_exponents(n: int, degree: int) -> np.ndarray:
+    """Multi-indices α of n variables with total degree ``|α| <= degree``.
 
-    Returns arrays of shape ``(degree + 1,) + s.shape`` (degree first, so each
-    step of the recurrence writes a contiguous block).
+    Sorted by total degree, and within one degree lexicographically
+    descending (``(1, 0)`` before ``(0, 1)``), so row 0 is the constant and
+    rows ``1..n`` are the unit vectors ``e_1..e_n``.  Built degree by degree
+    from cached blocks: O(M·n) work for the ``M = C(n + d, d)`` rows, never
+    the ``(d + 1)^n`` candidates.
+
+    Parameters
+    ----------
+    n : int
+        Number of variables, >= 1.
+    degree : int
+        Largest total degree, >= 0.
+
+    Returns
+    -------
+    ndarray of int, shape (C(n + degree, degree), n)
     """
-    P = np.empty((degree + 1,) + s.shape)
-    dP = np.empty_like(P)
-    P[0], dP[0] = 1.0, 0.0
-    if degree >= 1:
-        P[1], dP[1] = s, 1.0
-    for k in range(1, degree):
-        P[k + 1] = ((2 * k + 1) * s * P[k] - k * P[k - 1]) / (k + 1)
-        dP[k + 1] = dP[k - 1] + (2 * k + 1) * P[k]
-    return P, dP
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if not isinstance(degree, (int, np.integer)) or degree < 0:
+        raise ValueError(f"degree must be a non-negative integer, got {degree!r}")
+    return np.vstack([_compositions(int(n), k) for k in range(int(degree) + 1)])
 
 
 def _product(F: list[np.ndarray]) -> np.ndarray:
@@ -55,8 +83,13 @@ def _product(F: list[np.ndarray]) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class LegendreBasis:
-    """Products of Legendre polynomials of total degree <= `degree`.
+class Basis(ABC):
+    """A total-degree tensor polynomial basis on a box (abstract).
+
+    A subclass supplies the univariate family (`univariate`), whose members
+    0 and 1 must be ``1`` and ``s``; everything else (values, Lie
+    derivatives, Gram matrices, Jacobians, the affine fold-back, polynomial
+    evaluation) is generic.
 
     Parameters
     ----------
@@ -72,13 +105,47 @@ class LegendreBasis:
     exponents: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        lower = np.asarray(self.lower, float)
-        upper = np.asarray(self.upper, float)
+        lower = np.asarray(self.lower, float).reshape(-1)
+        upper = np.asarray(self.upper, float).reshape(-1)
+        if lower.shape != upper.shape or lower.size == 0:
+            raise ValueError(f"lower and upper must be equal-length vectors, got shapes "
+                             f"{np.shape(self.lower)} and {np.shape(self.upper)}")
         if not np.all(upper > lower):
             raise ValueError(f"upper must exceed lower, got {lower} and {upper}")
+        if not isinstance(self.degree, (int, np.integer)) or self.degree < 1:
+            raise ValueError(f"degree must be an integer >= 1, got {self.degree!r}")
         object.__setattr__(self, "lower", lower)
         object.__setattr__(self, "upper", upper)
-        object.__setattr__(self, "exponents", _exponents(lower.size, self.degree))
+        object.__setattr__(self, "exponents", total_degree_exponents(lower.size, self.degree))
+
+    # -- the family ----------------------------------------------------------
+    @staticmethod
+    @abstractmethod
+    def univariate(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+        """p_k(s) and p'_k(s), k = 0..degree, shape ``(degree + 1,) + s.shape``."""
+
+    @classmethod
+    def count(cls, n: int, degree: int) -> int:
+        """Basis size ``C(n + degree, degree)`` without building the basis."""
+        return comb(n + degree, degree)
+
+    def with_box(self, lower: np.ndarray, upper: np.ndarray, degree: int | None = None
+                 ) -> Basis:
+        """The same family on another box (and degree, if given)."""
+        return type(self)(lower, upper, self.degree if degree is None else degree)
+
+    @classmethod
+    def on_data(cls, X: np.ndarray, degree: int, pad: float = 0.05) -> Basis:
+        """A basis on the bounding box of states X (N, n), widened by `pad` per side."""
+        lo, hi = X.min(axis=0), X.max(axis=0)
+        margin = pad * (hi - lo) + 1e-12
+        return cls(lo - margin, hi + margin, degree)
+
+    # -- geometry ------------------------------------------------------------
+    @property
+    def ndim(self) -> int:
+        """State dimension n."""
+        return self.lower.size
 
     @property
     def size(self) -> int:
@@ -86,59 +153,203 @@ class LegendreBasis:
         return self.exponents.shape[0]
 
     @property
+    def nonlinear(self) -> slice:
+        """The members of total degree >= 2 (all but the first ``1 + n``)."""
+        return slice(1 + self.ndim, None)
+
+    @property
     def halfwidth(self) -> np.ndarray:
         """h, half the box's side in each coordinate (state units)."""
         return 0.5 * (self.upper - self.lower)
 
+    @property
+    def center(self) -> np.ndarray:
+        """m, the box's centre (state units)."""
+        return 0.5 * (self.upper + self.lower)
+
     def scale(self, X: np.ndarray) -> np.ndarray:
         """Scaled coordinates s = (x − m)/h of states X (N, n)."""
-        return (X - 0.5 * (self.upper + self.lower)) / self.halfwidth
+        return (X - self.center) / self.halfwidth
 
-    def _factors(self, X: np.ndarray, derivative: bool
-                 ) -> tuple[list[np.ndarray], list[np.ndarray] | None]:
-        """Per-coordinate factors P_{α_j}(s_j) (and P'), each (N, M)."""
-        P, dP = _legendre(self.scale(X).T, self.degree)  # (d+1, n, N)
-        F = [P[a, j].T for j, a in enumerate(self.exponents.T)]
-        dF = [dP[a, j].T for j, a in enumerate(self.exponents.T)] if derivative else None
-        return F, dF
-
-    def _partials(self, F: list[np.ndarray], dF: list[np.ndarray]) -> list[np.ndarray]:
-        """∂ψ_α/∂x_j for each j, (N, M) each, by prefix and suffix products."""
-        n = len(F)
-        prefix = [None, F[0]]
-        for j in range(1, n - 1):
-            prefix.append(prefix[-1] * F[j])
-        out: list[np.ndarray] = [None] * n
-        suffix = None
-        for j in reversed(range(n)):
-            part = dF[j] * (1.0 / self.halfwidth[j])
-            if prefix[j] is not None:
-                part *= prefix[j]
-            if suffix is not None:
-                part *= suffix
-            out[j] = part
-            suffix = F[j] if suffix is None else suffix * F[j]
-        return out
+    # -- evaluation ----------------------------------------------------------
+    def _tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Univariate values and derivatives, (d+1, n, N) each."""
+        return self.univariate(self.scale(X).T, self.degree)
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         """Basis values Ψ(X), shape (N, M)."""
-        return _product(self._factors(X, False)[0])
+        P, _ = self._tables(X)
+        return _product([P[a, j].T for j, a in enumerate(self.exponents.T)])
 
     def derivative_along(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ψ(X) and the Lie derivative ∂Ψ/∂x · f, both (N, M), for FX = f(X) (N, n)."""
-        F, dF = self._factors(X, True)
-        V = _product(F)
-        G = sum(Dj * FX[:, j:j + 1] for j, Dj in enumerate(self._partials(F, dF)))
+        """Ψ(X) and the Lie derivative ``∂Ψ/∂x · f``, both (N, M), for FX = f(X) (N, n).
+
+        By the product rule one coordinate at a time, ``G ← G·p_j + V·f_j p'_j/h_j``,
+        ``V ← V·p_j``: two accumulators instead of the n partial derivatives.
+        """
+        N, M = X.shape[0], self.size
+        V, G = np.empty((N, M)), np.empty((N, M))
+        rows = max(1, CHUNK_ENTRIES // M)
+        for a in range(0, N, rows):
+            sl = slice(a, a + rows)
+            V[sl], G[sl] = self._lie_chunk(X[sl], FX[sl])
         return V, G
 
+    def _lie_chunk(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        P, dP = self._tables(X)  # (d+1, n, N)
+        E = self.exponents
+        V = P[E[:, 0], 0].T.copy()
+        G = dP[E[:, 0], 0].T * (FX[:, :1] / self.halfwidth[0])
+        for j in range(1, E.shape[1]):
+            Fj = P[E[:, j], j].T
+            G *= Fj
+            G += V * dP[E[:, j], j].T * (FX[:, j:j + 1] / self.halfwidth[j])
+            V *= Fj
+        return V, G
+
+    def gram(self, X: np.ndarray, FX: np.ndarray, Y: np.ndarray, members: slice | None = None,
+             affine: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Gram matrix of ``Z = [U, G]`` and ``Zᵀ Y``, accumulated over row chunks.
+
+        ``U`` holds the selected members' values and ``G`` their Lie
+        derivatives along f (FX = f(X)); the L×M tables are never formed.
+
+        Parameters
+        ----------
+        X, FX : ndarray (L, n)
+            States and f at them.
+        Y : ndarray (L, k)
+            Right-hand sides.
+        members : slice, optional
+            Members to use (default all).
+        affine : (x0, a0, B), optional
+            Subtract an affine function per member: ``U = Ψ − a0 − (x − x0) Bᵀ``
+            and ``G = DΨ f − f Bᵀ`` (a0 (M,), B (M, n) for the selected members).
+
+        Returns
+        -------
+        ndarray (2M, 2M)
+            ``ZᵀZ``, blocks ``[[UᵀU, UᵀG], [GᵀU, GᵀG]]``.
+        ndarray (2M, k)
+            ``ZᵀY``.
+        """
+        members = members or slice(None)
+        M = len(range(*members.indices(self.size)))
+        ZZ = np.zeros((2 * M, 2 * M))
+        ZY = np.zeros((2 * M, Y.shape[1]))
+        rows = max(1, CHUNK_ENTRIES // self.size)
+        for a in range(0, X.shape[0], rows):
+            sl = slice(a, a + rows)
+            V, G = self._lie_chunk(X[sl], FX[sl])
+            V, G = V[:, members], G[:, members]
+            if affine is not None:
+                x0, a0, B = affine
+                V = V - a0 - (X[sl] - x0) @ B.T
+                G = G - FX[sl] @ B.T
+            Z = np.hstack([V, G])
+            ZZ += Z.T @ Z
+            ZY += Z.T @ Y[sl]
+        return ZZ, ZY
+
     def jacobian(self, X: np.ndarray) -> np.ndarray:
-        """∂Ψ/∂x (N, M, n) in state units."""
-        F, dF = self._factors(X, True)
-        return np.stack(self._partials(F, dF), axis=-1)
+        """∂Ψ/∂x (N, M, n) in state units (for small batches: n² products)."""
+        P, dP = self._tables(X)
+        E = self.exponents
+        F = [P[a, j].T for j, a in enumerate(E.T)]
+        out = np.empty((X.shape[0], self.size, self.ndim))
+        for j in range(self.ndim):
+            out[:, :, j] = _product([dP[E[:, j], j].T] + F[:j] + F[j + 1:]) / self.halfwidth[j]
+        return out
+
+    # -- coefficients --------------------------------------------------------
+    def fold_affine(self, coef: np.ndarray, linear: np.ndarray, const: np.ndarray,
+                    x0: np.ndarray) -> np.ndarray:
+        """Coefficients over the whole basis of ``Ψ_nl(x) coef + (x − x0) linear + const``.
+
+        Parameters
+        ----------
+        coef : ndarray (M − 1 − n, k)
+            Coefficients of the nonlinear members (`nonlinear`).
+        linear : ndarray (n, k)
+            Linear part in state units.
+        const : ndarray (k,)
+            Constant part.
+        x0 : ndarray (n,)
+            Expansion point (state units).
+
+        Returns
+        -------
+        ndarray (M, k)
+            Uses ``x_j = m_j ψ_0 + h_j ψ_{e_j}`` (members 0 and 1..n are 1 and s).
+        """
+        n = self.ndim
+        full = np.zeros((self.size, coef.shape[1]))
+        full[0] = const + (self.center - x0) @ linear
+        full[1:1 + n] = self.halfwidth[:, None] * linear
+        full[self.nonlinear] = coef
+        return full
 
     def polynomial(self, coef: np.ndarray) -> Polynomial:
         """The vector polynomial ``x ↦ Ψ(x) @ coef`` (coef of shape (M, k))."""
         return Polynomial(self, np.asarray(coef, float))
+
+
+def _legendre(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """P_k(s) and P'_k(s), k = 0..degree, by the three-term recurrences."""
+    P = np.empty((degree + 1,) + s.shape)
+    dP = np.empty_like(P)
+    P[0], dP[0] = 1.0, 0.0
+    if degree >= 1:
+        P[1], dP[1] = s, 1.0
+    for k in range(1, degree):
+        P[k + 1] = ((2 * k + 1) * s * P[k] - k * P[k - 1]) / (k + 1)
+        dP[k + 1] = dP[k - 1] + (2 * k + 1) * P[k]
+    return P, dP
+
+
+@dataclass(frozen=True, eq=False)
+class LegendreBasis(Basis):
+    """Products of Legendre polynomials P_k of total degree <= `degree`.
+
+    Orthogonal on the box, hence well conditioned for data spread over it.
+
+    Parameters
+    ----------
+    lower, upper : ndarray, shape (n,)
+        The box mapped onto ``[−1, 1]^n`` (in state units).
+    degree : int
+        Maximal total degree d >= 1.
+    """
+
+    @staticmethod
+    def univariate(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+        """P_k(s) and P'_k(s), k = 0..degree, shape ``(degree + 1,) + s.shape``."""
+        return _legendre(s, degree)
+
+
+@dataclass(frozen=True, eq=False)
+class MonomialBasis(Basis):
+    """Monomials ``s^α`` of the scaled state (the paper's basis, on the data box).
+
+    Parameters
+    ----------
+    lower, upper : ndarray, shape (n,)
+        The box mapped onto ``[−1, 1]^n`` (in state units).
+    degree : int
+        Maximal total degree d >= 1.
+    """
+
+    @staticmethod
+    def univariate(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+        """s^k and k s^(k−1), k = 0..degree, shape ``(degree + 1,) + s.shape``."""
+        P = np.empty((degree + 1,) + s.shape)
+        dP = np.empty_like(P)
+        P[0], dP[0] = 1.0, 0.0
+        for k in range(1, degree + 1):
+            P[k] = P[k - 1] * s
+            dP[k] = k * P[k - 1]
+        return P, dP
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,34 +357,37 @@ class Polynomial:
     """A vector polynomial ``p(x) = Ψ(x) @ coef``, evaluated by a split contraction.
 
     The coordinates are split in two halves H₁, H₂; each basis member is
-    ``ψ_α = a_{α₁}(s_{H₁}) · b_{α₂}(s_{H₂})`` with a, b the products of Legendre
-    factors over each half.  So ``p_k(x) = Σ_u a_u(x) Σ_v b_v(x) C_k[v, u]``:
+    ``ψ_α = a_{α₁}(s_{H₁}) · b_{α₂}(s_{H₂})`` with a, b the products of
+    univariate factors over each half.  So ``p_k(x) = Σ_u a_u(x) Σ_v b_v(x) C_k[v, u]``:
     a small matrix product and a row-wise dot product, instead of forming
     the N×M table of basis values — about an order of magnitude faster for
-    the large batches of the set queries.
+    the large batches of the set queries.  Members whose coefficients are all
+    zero (pruned by a sparse fit) are left out of the halves.
 
     Parameters
     ----------
-    basis : LegendreBasis
+    basis : Basis
         The basis.
     coef : ndarray (M, k)
         Coefficients of the k components.
     """
 
-    basis: LegendreBasis
+    basis: Basis
     coef: np.ndarray
     _split: int = field(init=False, repr=False)
     _u: tuple = field(init=False, repr=False)
     _tensor: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        E = self.basis.exponents
+        keep = np.any(self.coef != 0.0, axis=1)
+        keep[0] = True  # at least one member, so empty halves stay well formed
+        E = self.basis.exponents[keep]
         h = (E.shape[1] + 1) // 2
         u1, p = np.unique(E[:, :h], axis=0, return_inverse=True)
         u2, q = np.unique(E[:, h:], axis=0, return_inverse=True)
         k = self.coef.shape[1]
         C = np.zeros((u2.shape[0], k, u1.shape[0]))
-        C[q.reshape(-1), :, p.reshape(-1)] = self.coef
+        C[q.reshape(-1), :, p.reshape(-1)] = self.coef[keep]
         object.__setattr__(self, "_split", h)
         object.__setattr__(self, "_u", (u1, u2))
         object.__setattr__(self, "_tensor", C.reshape(u2.shape[0], -1))
@@ -187,7 +401,7 @@ class Polynomial:
         D = np.empty((N, k, n)) if jacobian else None
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            P, dP = _legendre(self.basis.scale(X[sl]).T, self.basis.degree)  # (d+1, n, N)
+            P, dP = self.basis._tables(X[sl])  # (d+1, n, N)
             halves = [_half(P, dP, u, j0, jacobian)
                       for u, j0 in zip(self._u, (0, self._split), strict=True)]
             (A1, dA1), (A2, dA2) = halves

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..koopman.basis import LegendreBasis, Polynomial
+from ..koopman.basis import Polynomial
 from ..koopman.eigenfunctions import Eigenfunctions
 
 __all__ = ["Conjugacy", "Segment"]
@@ -44,7 +44,7 @@ class Segment:
         The eigenfunctions on this segment's region.
     inverse : Polynomial
         Least-squares polynomial ``x ≈ inverse(Φ(x))`` on the segment's data
-        (Legendre basis on the box of Φ(data)): the initial guess of Newton's
+        (the eigenfunctions' basis family on the box of Φ(data)): the initial guess of Newton's
         method, which then only polishes it (most rows need no step at all).
     chord : ndarray (n, n)
         Inverse of the mean Jacobian of Φ on the data, for chord steps.
@@ -60,9 +60,7 @@ class Segment:
     def fit(cls, start: float, stop: float, ef: Eigenfunctions, X: np.ndarray) -> Segment:
         """Add the least-squares inverse guess of `ef` on data X (L, n)."""
         P = ef(X)
-        lo, hi = P.min(axis=0), P.max(axis=0)
-        pad = 0.05 * (hi - lo) + 1e-12
-        basis = LegendreBasis(lo - pad, hi + pad, ef.basis.degree)
+        basis = ef.basis.on_data(P, ef.basis.degree)  # the same family, on Φ's box
         V = basis(P)
         G = V.T @ V
         # Normal equations with a tiny ridge: LAPACK's SVD/QR least squares is

@@ -1,4 +1,4 @@
-r"""Principal Koopman eigenfunctions by a QP-regularized least-squares fit.
+r"""Principal Koopman eigenfunctions by a sparse (ℓ1) QP fit, or a ridge solve.
 
 Around a hyperbolic equilibrium x* of ``dx/dt = f(x)`` with linearization
 ``A = Df(x*)`` and left eigenvectors ``w_iᵀ A = λ_i w_iᵀ``, the principal
@@ -6,26 +6,35 @@ eigenfunctions (paper eq. 11–12) are
 
     φ_i(x) = w_iᵀ (x − x*) + c_iᵀ Υ(x),
 
-with Υ a polynomial basis that vanishes with its gradient at x*
-(``h(x*) = 0, Dh(x*) = 0``; here ``c_i = Uᵀ w_i`` in the paper's notation).
-They satisfy ``∇φ_i · f = λ_i φ_i``, so, with ``n(x) = f(x) − A(x − x*)``,
+with Υ the basis members of degree >= 2, each minus its value and gradient at
+x* (``Υ(x*) = 0, DΥ(x*) = 0``).  They satisfy ``∇φ_i · f = λ_i φ_i``, so,
+with ``n(x) = f(x) − A(x − x*)``,
 
     c_iᵀ [DΥ(x) f(x) − λ_i Υ(x)] = −w_iᵀ n(x)         (paper eq. 13)
 
-is linear in c_i and the paper's problem (eq. 14) splits per eigenvalue.  On
-data points ``x_1..x_L`` it is the least-squares problem ``min ‖R c − s‖²``;
-we add a small Tikhonov term and solve
-
-    min_c ½ ‖R̃ c̃ − s‖² + ½ ρ ‖c̃‖²,     R̃ = R D⁻¹ (unit columns), c = D⁻¹ c̃,
-
-as a quadratic program through qpsolvers (OSQP by default, polished so the
-answer is the exact minimizer).  A complex pair λ = a ± ib is fitted in real
-arithmetic: with c = c_r + i c_c and G = DΥ f,
+is linear in c_i and the paper's problem (eq. 14) splits per eigenvalue into
+``min ‖R c − s‖²`` on data points ``x_1..x_L``.  Every such problem is built
+from one Gram matrix of ``[Υ, DΥ f]`` (`Basis.gram`, accumulated over row
+chunks), so the L×M tables are never held.  A complex pair λ = a ± ib is
+fitted in real arithmetic: with c = c_r + i c_c and G = DΥ f,
 
     [G − aΥ,  bΥ] [c_r; c_c] = −Re(wᵀ n),   [−bΥ,  G − aΥ] [c_r; c_c] = −Im(wᵀ n),
 
 and the pair becomes two real coordinates (Re φ, Im φ) that evolve by the
 rotation-scaling block ``e^{at} [[cos bt, −sin bt], [sin bt, cos bt]]``.
+
+Two routes solve each problem (columns scaled to unit norm, ``c̃ = D c``):
+
+* ``route="ridge"`` (default): ``(R̃ᵀR̃ + ρI) c̃ = R̃ᵀs`` by Cholesky, every
+  member kept.
+* ``route="l1"``, through a qpsolvers backend (``solver``, default OSQP): the elastic net
+  ``min ½‖R̃c̃ − s‖² + ½ρ‖c̃‖² + μ Σ_k t_k`` subject to ``−t <= c̃ <= t`` — a QP
+  in (c̃, t) whose 2M inequality constraints are what make it sparse —
+  solved along the path ``μ = μ_max·10^{-1}, 10^{-2}, …`` (``μ_max = ‖R̃ᵀs‖_∞``,
+  where c̃ = 0), each solve warm-started from the last.  At each μ the kept
+  members (the inactive constraints) are refitted by ridge (debiasing), and the
+  path stops at the first, sparsest, support whose residual is within
+  ``1 + sparsity_tol`` of the ridge fit on every member.
 """
 
 from __future__ import annotations
@@ -38,111 +47,149 @@ import qpsolvers
 import scipy.linalg
 import scipy.sparse
 
-from ..koopman.basis import LegendreBasis, Polynomial
+from ..koopman.basis import Basis, Polynomial
+from ..koopman.spectrum import real_rows, spectrum
 
-__all__ = ["Eigenfunctions", "fit_eigenfunctions", "spectrum"]
+__all__ = ["Eigenfunctions", "FitReport", "fit_eigenfunctions", "spectrum"]
+
+#: Regularization path of the ℓ1 weight, relative to μ_max (decades).
+L1_PATH = tuple(10.0 ** -k for k in range(1, 10))
+#: OSQP's absolute and relative tolerances on the ℓ1 route.
+QP_EPS = 1e-6
+#: A member counts as kept by the QP when |c̃_k| exceeds this fraction of max |c̃|.
+KEEP_THRESHOLD = 1e-7
 
 
-def spectrum(A: np.ndarray, *, hyperbolic_tol: float = 1e-9,
-             max_condition: float = 1e8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eigenvalues and left eigenvectors of A in the real-coordinate order.
+@dataclass(frozen=True)
+class FitReport:
+    """What one `fit_eigenfunctions` call did, per eigenvalue problem (real or pair).
 
-    Returns ``(eigenvalues, W, kinds)``: `eigenvalues` (n,) complex with each
-    conjugate pair adjacent (positive imaginary part first), ``W`` (n, n)
-    complex whose column i is the left eigenvector of eigenvalue i, and `kinds`
-    (n,) with 0 for a real eigenvalue, 1 and 2 for the Re and Im coordinates of
-    a pair.
-
-    Raises
-    ------
-    ValueError
-        If A is not hyperbolic (an eigenvalue with ``|Re λ| <= tol·max|λ|``,
-        the paper's Assumption 1) or not diagonalizable (ill-conditioned
-        eigenvector matrix); the message names the eigenvalue.
+    Attributes
+    ----------
+    route : str
+        ``"ridge"`` or ``"l1"``.
+    solver : str
+        The qpsolvers backend of the ℓ1 route.
+    terms : tuple of int
+        Nonlinear members kept (a pair counts its real and imaginary
+        coefficients separately, so up to 2M).
+    candidates : tuple of int
+        Members available (M, or 2M for a pair).
+    residual : tuple of float
+        Relative training residual ``‖Rc − s‖/‖s‖`` of the returned fit.
+    ridge_residual : tuple of float
+        The same for the ridge fit on every member.
+    l1_weight : tuple of float
+        μ/μ_max of the accepted point of the path (0: the ridge fit).
+    iterations : tuple of int
+        QP solver iterations summed over the path (0 for ridge).
+    condition : float
+        Largest condition estimate of the scaled design matrices.
     """
-    lam, V = np.linalg.eig(A.T)  # Aᵀ v = λ v  ⇔  vᵀ A = λ vᵀ
-    scale = max(np.max(np.abs(lam)), 1.0)
-    for val in lam:
-        if abs(val.real) <= hyperbolic_tol * scale:
-            raise ValueError(
-                f"the linearization is not hyperbolic: eigenvalue {val:.6g} lies on the "
-                "imaginary axis (Assumption 1 of the method)")
-    cond = np.linalg.cond(V)
-    if not np.isfinite(cond) or cond > max_condition:
-        gaps = np.abs(lam[:, None] - lam[None, :])
-        np.fill_diagonal(gaps, np.inf)
-        i = np.unravel_index(np.argmin(gaps), gaps.shape)[0]
-        raise ValueError(
-            f"the linearization is not diagonalizable: eigenvalue {lam[i]:.6g} is repeated "
-            f"(eigenvector condition number {cond:.3g})")
-    order = np.lexsort((-lam.imag, lam.real))
-    out_lam, out_w, kinds = [], [], []
-    for k in order:
-        if lam[k].imag < 0 and np.any(np.isclose(lam, lam[k].conjugate(), rtol=1e-10)):
-            continue  # represented by its conjugate
-        if abs(lam[k].imag) > 1e-12 * scale:
-            w = V[:, k] / np.linalg.norm(V[:, k])
-            out_lam += [lam[k], lam[k].conjugate()]
-            out_w += [w, w.conjugate()]
-            kinds += [1, 2]
-        else:
-            w = np.real(V[:, k])
-            out_lam.append(complex(lam[k].real))
-            out_w.append(w / np.linalg.norm(w))
-            kinds.append(0)
-    return np.array(out_lam), np.array(out_w).T, np.array(kinds)
+
+    route: str
+    solver: str
+    terms: tuple[int, ...]
+    candidates: tuple[int, ...]
+    residual: tuple[float, ...]
+    ridge_residual: tuple[float, ...]
+    l1_weight: tuple[float, ...]
+    iterations: tuple[int, ...]
+    condition: float
 
 
-def _real_rows(W: np.ndarray, kinds: np.ndarray) -> np.ndarray:
-    """T (n, n): column i is Re w or Im w, the linear part of coordinate i.
+@dataclass(frozen=True)
+class _Solved:
+    c: np.ndarray
+    terms: int
+    residual: float
+    ridge_residual: float
+    l1_weight: float
+    iterations: int
+    condition: float
 
-    Column i of W for ``kinds[i] == 2`` holds conj(w), hence the sign.
+
+def _ridge(Hn: np.ndarray, qn: np.ndarray, rho: float) -> tuple[np.ndarray, float]:
+    """argmin ½c̃ᵀH̃c̃ + q̃ᵀc̃ + ½ρ‖c̃‖² by Cholesky (ρ raised tenfold until it factors).
+
+    Returns the minimizer and a condition estimate of the scaled R (the spread
+    of the Cholesky diagonal, a lower bound).
     """
-    return np.where(kinds == 2, -W.imag, W.real)
+    m = Hn.shape[0]
+    if m == 0:
+        return np.zeros(0), 1.0
+    while True:
+        try:
+            L = np.linalg.cholesky(Hn + rho * np.eye(m))
+            break
+        except np.linalg.LinAlgError:
+            rho *= 10.0
+    c = scipy.linalg.cho_solve((L, True), -qn)
+    diag = np.abs(np.diag(L))
+    return c, float(diag.max() / max(diag.min(), 1e-300))
 
 
-def _qp_least_squares(H: np.ndarray, q: np.ndarray, regularization: float,
-                      solver: str) -> tuple[np.ndarray, float]:
-    """argmin ½cᵀHc + qᵀc + ½ρ‖Dc‖² through qpsolvers, ``D² = diag(H)``.
+def _residual(Hn: np.ndarray, qn: np.ndarray, ss: float, c: np.ndarray) -> float:
+    """Relative residual ``‖R̃c̃ − s‖/‖s‖`` from the normal equations."""
+    r2 = float(c @ Hn @ c + 2.0 * qn @ c + ss)
+    return float(np.sqrt(max(r2, 0.0) / ss)) if ss > 0 else 0.0
 
-    ``H = RᵀR`` and ``q = −Rᵀs`` are the normal equations of ``min ½‖Rc − s‖²``.
-    The column-normalized Hessian is nearly singular (the data admit
-    near-eigenfunctions besides the principal ones), which stalls first-order
-    QP solvers such as OSQP, so the QP is posed in ``y = Lᵀc̃`` with
-    ``H̃ + ρI = L Lᵀ`` (Cholesky), where its Hessian is the identity; ρ is
-    raised tenfold until the factorization succeeds.
 
-    Returns the minimizer and an estimate of the condition number of the
-    normalized R (the spread of the Cholesky diagonal, a lower bound).
-    """
+def _elastic_net(Hn: np.ndarray, qn: np.ndarray, mu: float, rho: float, solver: str,
+                 warm: np.ndarray | None) -> tuple[np.ndarray, int]:
+    """The ℓ1 QP in (c̃, t): min ½c̃ᵀ(H̃ + ρI)c̃ + q̃ᵀc̃ + μ1ᵀt, −t <= c̃ <= t."""
+    m = qn.size
+    eye = scipy.sparse.identity(m, format="csc")
+    P = scipy.sparse.block_diag([scipy.sparse.csc_matrix(Hn + rho * np.eye(m)),
+                                 scipy.sparse.csc_matrix((m, m))], format="csc")
+    G = scipy.sparse.bmat([[eye, -eye], [-eye, -eye]], format="csc")
+    problem = qpsolvers.Problem(P, np.concatenate([qn, np.full(m, mu)]), G, np.zeros(2 * m))
+    kwargs = {}
+    if solver == "osqp":
+        # The support is what the QP decides (the kept members are refitted by
+        # ridge), so moderate tolerances suffice; polishing makes zeros exact.
+        kwargs = {"eps_abs": QP_EPS, "eps_rel": QP_EPS, "max_iter": 20000, "polishing": True,
+                  "raise_error": False}
+    x0 = None if warm is None else np.concatenate([warm, np.abs(warm)])
+    sol = qpsolvers.solve_problem(problem, solver=solver, initvals=x0, **kwargs)
+    if sol.x is None or not np.all(np.isfinite(sol.x)):
+        raise RuntimeError(f"the QP solver {solver!r} returned no solution (μ = {mu:.3g})")
+    info = (sol.extras or {}).get("info")
+    return sol.x[:m], int(getattr(info, "iter", 0))
+
+
+def _solve_problem(H: np.ndarray, q: np.ndarray, ss: float, rho: float, route: str,
+                   solver: str, sparsity_tol: float) -> _Solved:
+    """One eigenvalue problem ``min ½cᵀHc + qᵀc`` (+ regularization) by the chosen route."""
     d = np.sqrt(np.diag(H)).copy()
     d[d == 0.0] = 1.0
     Hn = H / np.outer(d, d)
     qn = q / d
-    rho = regularization
-    while True:
-        try:
-            L = np.linalg.cholesky(Hn + rho * np.eye(Hn.shape[0]))
-            break
-        except np.linalg.LinAlgError:
-            rho *= 10.0
-    qy = scipy.linalg.solve_triangular(L, qn, lower=True)
-    kwargs = {"eps_abs": 1e-13, "eps_rel": 1e-13, "raise_error": False} if solver == "osqp" \
-        else {}
-    y = qpsolvers.solve_qp(scipy.sparse.identity(qy.size, format="csc"), qy,
-                           solver=solver, **kwargs)
-    if y is None or not np.all(np.isfinite(y)):
-        raise RuntimeError(f"the QP solver {solver!r} returned no solution")
-    diag = np.abs(np.diag(L))
-    cond = float(diag.max() / max(diag.min(), 1e-300))
-    return scipy.linalg.solve_triangular(L.T, y, lower=False) / d, cond
+    c_full, cond = _ridge(Hn, qn, rho)
+    r_full = _residual(Hn, qn, ss, c_full)
+    m = qn.size
+    mu_max = float(np.abs(qn).max(initial=0.0))
+    if route == "ridge" or mu_max == 0.0:
+        c = c_full if mu_max > 0.0 else np.zeros(m)
+        return _Solved(c / d, int(np.count_nonzero(c)), r_full, r_full, 0.0, 0, cond)
+    warm, iters = None, 0
+    for rel in L1_PATH:
+        x, it = _elastic_net(Hn, qn, rel * mu_max, rho, solver, warm)
+        warm, iters = x, iters + it
+        keep = np.abs(x) > KEEP_THRESHOLD * np.abs(x).max(initial=0.0)
+        c = np.zeros(m)
+        c[keep] = _ridge(Hn[np.ix_(keep, keep)], qn[keep], rho)[0]
+        r = _residual(Hn, qn, ss, c)
+        if r <= (1.0 + sparsity_tol) * r_full + 1e-12:
+            return _Solved(c / d, int(keep.sum()), r, r_full, rel, iters, cond)
+    return _Solved(c_full / d, m, r_full, r_full, 0.0, iters, cond)
 
 
 @dataclass(frozen=True, eq=False)
 class Eigenfunctions:
     """n principal eigenfunctions in real coordinates.
 
-    ``Φ(x) = Ψ(x) C``: Ψ the whole Legendre basis (its constant and linear
+    ``Φ(x) = Ψ(x) C``: Ψ the whole basis (its constant and linear
     members carry the affine part ``Wᵀ(x − x*)``, corrected so that the rest
     vanishes to second order at x*).
 
@@ -154,7 +201,7 @@ class Eigenfunctions:
         λ_i, conjugate pairs adjacent.
     kinds : ndarray (n,) int
         0: real eigenvalue; 1, 2: real and imaginary part of a pair.
-    basis : LegendreBasis
+    basis : Basis
         The polynomial basis.
     coef : ndarray (M, n)
         Coefficients C of the real coordinates.
@@ -163,7 +210,7 @@ class Eigenfunctions:
     xeq: np.ndarray
     eigenvalues: np.ndarray
     kinds: np.ndarray
-    basis: LegendreBasis
+    basis: Basis
     coef: np.ndarray
 
     @cached_property
@@ -270,9 +317,9 @@ def _solve(D: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 
 def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.ndarray,
-                       degree: int,
-                       lower: np.ndarray, upper: np.ndarray, *, solver: str = "osqp",
-                       regularization: float = 1e-12) -> tuple[Eigenfunctions, float]:
+                       basis: Basis, *, route: str = "ridge", solver: str = "osqp",
+                       regularization: float = 1e-12, sparsity_tol: float = 0.05
+                       ) -> tuple[Eigenfunctions, FitReport]:
     """Fit the principal eigenfunctions on data X (L, n) with FX = f(X).
 
     Parameters
@@ -280,71 +327,80 @@ def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.nda
     A : ndarray (n, n)
         Linearization at `xeq`.
     xeq : ndarray (n,)
-        Equilibrium.
+        Equilibrium (state units).
     X, FX : ndarray (L, n)
         Data states and f at them.
-    degree : int
-        Total degree of the polynomial basis (>= 2).
-    lower, upper : ndarray (n,)
-        Box on which the basis is scaled.
+    basis : Basis
+        Polynomial basis (box and degree >= 2) the eigenfunctions are expanded in.
+    route : {'ridge', 'l1'}
+        Cholesky on every member, or the sparse ℓ1 QP path (module docstring).
     solver : str
-        qpsolvers backend name.
+        qpsolvers backend of the ℓ1 route.
     regularization : float
         ρ, relative to the unit-normalized columns.
+    sparsity_tol : float
+        Relative residual increase accepted for a sparser support (QP route).
 
     Returns
     -------
     Eigenfunctions
         The fitted eigenfunctions.
-    float
-        The largest condition number of the per-eigenvalue design matrices.
+    FitReport
+        Terms kept, residuals, QP iterations and condition, per eigenvalue problem.
     """
+    if route not in ("ridge", "l1"):
+        raise ValueError(f"route must be 'ridge' or 'l1', got {route!r}")
+    if route == "l1" and solver not in qpsolvers.available_solvers:
+        raise ValueError(f"solver must be an installed qpsolvers backend "
+                         f"{qpsolvers.available_solvers}, got {solver!r}")
+    if not isinstance(basis, Basis):
+        raise TypeError(f"basis must be a koopreach Basis, got {type(basis).__name__}")
+    if basis.degree < 2:
+        raise ValueError(f"basis degree must be >= 2, got {basis.degree}")
     n = xeq.size
     lam, W, kinds = spectrum(A)
-    basis = LegendreBasis(lower, upper, degree)
-    nl = slice(1 + n, None)
+    nl = basis.nonlinear
     # Affine part of each member at x*: Υ = Ψ − Ψ(x*) − DΨ(x*)(x − x*).
     a0, B = basis(xeq[None, :])[0, nl], basis.jacobian(xeq[None, :])[0, nl]  # (M,), (M, n)
-    V, G = basis.derivative_along(X, FX)
-    dX = X - xeq
-    U = V[:, nl] - a0 - dX @ B.T
-    GU = G[:, nl] - FX @ B.T
-    N = FX - dX @ A.T  # nonlinear part of f
-    T = _real_rows(W, kinds)
-    M = U.shape[1]
+    N = FX - (X - xeq) @ A.T  # nonlinear part of f
+    ZZ, ZN = basis.gram(X, FX, N, members=nl, affine=(xeq, a0, B))
+    NN = N.T @ N
+    M = a0.size
+    UU, UG, GG = ZZ[:M, :M], ZZ[:M, M:], ZZ[M:, M:]
+    UN, GN = ZN[:M], ZN[M:]
     C = np.zeros((M, n))
-    conds = []
-    UU = U.T @ U
+    solved = []
     i = 0
     while i < n:
         w = W[:, i]
-        s = -(N @ w)
+        ss = float(np.real(np.conj(w) @ NN @ w))
+        a = lam[i].real
+        KK = GG - a * (UG + UG.T) + a * a * UU  # KᵀK, K = G − aU
+        Ks = -(GN - a * UN) @ w  # Kᵀs with s = −N w
         if kinds[i] == 0:
-            K = GU - lam[i].real * U
-            C[:, i], cond = _qp_least_squares(K.T @ K, -K.T @ s.real, regularization, solver)
-            conds.append(cond)
+            sol = _solve_problem(KK, -Ks.real, ss, regularization, route, solver,
+                                 sparsity_tol)
+            C[:, i] = sol.c
             i += 1
-            continue
-        # R = [[K, bU], [−bU, K]] with K = G − aU; RᵀR and Rᵀs by blocks.
-        a, b = lam[i].real, lam[i].imag
-        K = GU - a * U
-        KK, KU = K.T @ K, K.T @ U
-        D1 = KK + b * b * UU
-        D2 = b * (KU - KU.T)
-        H = np.block([[D1, D2], [D2.T, D1]])
-        q = -np.concatenate([K.T @ s.real - b * (U.T @ s.imag),
-                             b * (U.T @ s.real) + K.T @ s.imag])
-        c, cond = _qp_least_squares(H, q, regularization, solver)
-        conds.append(cond)
-        C[:, i], C[:, i + 1] = c[:M], c[M:]
-        i += 2
-    # Φ(x) = Ψ_nl C + (x − x*) L + k, with L, k from the affine correction;
-    # x_j = m_j ψ_0 + h_j ψ_{e_j} folds the affine part into the basis.
-    lin = T - B.T @ C
-    const = -a0 @ C
-    mid = 0.5 * (basis.lower + basis.upper)
-    full = np.zeros((basis.size, n))
-    full[0] = const + (mid - xeq) @ lin
-    full[1:1 + n] = basis.halfwidth[:, None] * lin
-    full[nl] = C
-    return Eigenfunctions(xeq, lam, kinds, basis, full), max(conds)
+        else:
+            # R = [[K, bU], [−bU, K]]; RᵀR and Rᵀs by blocks.
+            b = lam[i].imag
+            KU = UG.T - a * UU  # KᵀU
+            D1 = KK + b * b * UU
+            D2 = b * (KU - KU.T)
+            H = np.block([[D1, D2], [D2.T, D1]])
+            Us = -UN @ w
+            q = -np.concatenate([Ks.real - b * Us.imag, b * Us.real + Ks.imag])
+            sol = _solve_problem(H, q, ss, regularization, route, solver,
+                                 sparsity_tol)
+            C[:, i], C[:, i + 1] = sol.c[:M], sol.c[M:]
+            i += 2
+        solved.append(sol)
+    # Φ(x) = Ψ_nl C + (x − x*) L + k with L, k from the affine correction.
+    full = basis.fold_affine(C, real_rows(W, kinds) - B.T @ C, -a0 @ C, xeq)
+    report = FitReport(route, solver, tuple(s.terms for s in solved),
+                       tuple(s.c.size for s in solved), tuple(s.residual for s in solved),
+                       tuple(s.ridge_residual for s in solved),
+                       tuple(s.l1_weight for s in solved), tuple(s.iterations for s in solved),
+                       max(s.condition for s in solved))
+    return Eigenfunctions(xeq, lam, kinds, basis, full), report

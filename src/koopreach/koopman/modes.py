@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..koopman.basis import _exponents
+from ..koopman.basis import total_degree_exponents
 from ..koopman.eigenfunctions import Eigenfunctions
 from ..sets.base import Set
 
@@ -92,7 +92,7 @@ def _products(phi: np.ndarray, exponents: np.ndarray) -> np.ndarray:
 def fit_modes(ef: Eigenfunctions, S: Set, X: np.ndarray, sign: int, order: int
               ) -> ModeExpansion:
     """Least-squares Koopman modes (eq. 17) of S's level function on states X (L, n)."""
-    exps = _exponents(X.shape[1], order)
+    exps = total_degree_exponents(X.shape[1], order)
     G = _products(_complex(ef, ef(X)), exps)
     zeta = np.linalg.lstsq(G, S.level(X).astype(complex), rcond=None)[0]
     return ModeExpansion(ef, exps, zeta, sign)
