@@ -32,8 +32,8 @@ Two routes solve each problem (columns scaled to unit norm, ``c̃ = D c``):
   in (c̃, t) whose 2M inequality constraints are what make it sparse —
   solved along the path ``μ = μ_max·10^{-1}, 10^{-2}, …`` (``μ_max = ‖R̃ᵀs‖_∞``,
   where c̃ = 0), each solve warm-started from the last.  At each μ the kept
-  members (the inactive constraints) are refitted by ridge (debiasing), and the
-  path stops at the first, sparsest, support whose residual is within
+  members (the inactive constraints) are refitted by ridge (debiasing; members
+  the refit leaves at zero are dropped and refitted once more), and the path stops at the first, sparsest, support whose residual is within
   ``1 + sparsity_tol`` of the ridge fit on every member.
 """
 
@@ -54,6 +54,9 @@ __all__ = ["Eigenfunctions", "FitReport", "fit_eigenfunctions", "spectrum"]
 
 #: Regularization path of the ℓ1 weight, relative to μ_max (decades).
 L1_PATH = tuple(10.0 ** -k for k in range(1, 10))
+#: Relative residuals below this are exact: the normal-equations residual
+#: ``c̃ᵀH̃c̃ + 2q̃ᵀc̃ + ‖s‖²`` cancels to about √ε of ‖s‖.
+RESIDUAL_FLOOR = 1e-7
 #: OSQP's absolute and relative tolerances on the ℓ1 route.
 QP_EPS = 1e-6
 #: A member counts as kept by the QP when |c̃_k| exceeds this fraction of max |c̃|.
@@ -135,6 +138,13 @@ def _residual(Hn: np.ndarray, qn: np.ndarray, ss: float, c: np.ndarray) -> float
     return float(np.sqrt(max(r2, 0.0) / ss)) if ss > 0 else 0.0
 
 
+def _refit(Hn: np.ndarray, qn: np.ndarray, rho: float, keep: np.ndarray) -> np.ndarray:
+    """Ridge on the members `keep` only (the others zero): the debiasing step."""
+    c = np.zeros(qn.size)
+    c[keep] = _ridge(Hn[np.ix_(keep, keep)], qn[keep], rho)[0]
+    return c
+
+
 def _elastic_net(Hn: np.ndarray, qn: np.ndarray, mu: float, rho: float, solver: str,
                  warm: np.ndarray | None) -> tuple[np.ndarray, int]:
     """The ℓ1 QP in (c̃, t): min ½c̃ᵀ(H̃ + ρI)c̃ + q̃ᵀc̃ + μ1ᵀt, −t <= c̃ <= t."""
@@ -177,10 +187,15 @@ def _solve_problem(H: np.ndarray, q: np.ndarray, ss: float, rho: float, route: s
         x, it = _elastic_net(Hn, qn, rel * mu_max, rho, solver, warm)
         warm, iters = x, iters + it
         keep = np.abs(x) > KEEP_THRESHOLD * np.abs(x).max(initial=0.0)
-        c = np.zeros(m)
-        c[keep] = _ridge(Hn[np.ix_(keep, keep)], qn[keep], rho)[0]
+        c = _refit(Hn, qn, rho, keep)
+        # Lasso supports of correlated members overshoot; members the debiased
+        # fit leaves at (numerically) zero are dropped and the rest refitted.
+        small = keep & (np.abs(c) <= KEEP_THRESHOLD * np.abs(c).max(initial=0.0))
+        if small.any():
+            keep &= ~small
+            c = _refit(Hn, qn, rho, keep)
         r = _residual(Hn, qn, ss, c)
-        if r <= (1.0 + sparsity_tol) * r_full + 1e-12:
+        if r <= (1.0 + sparsity_tol) * r_full + RESIDUAL_FLOOR:
             return _Solved(c / d, int(keep.sum()), r, r_full, rel, iters, cond)
     return _Solved(c_full / d, m, r_full, r_full, 0.0, iters, cond)
 

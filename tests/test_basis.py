@@ -1,0 +1,152 @@
+"""Polynomial bases: exponents, values, Lie derivatives, Gram, fold-back, evaluator."""
+
+from __future__ import annotations
+
+from itertools import product
+from math import comb
+
+import numpy as np
+import pytest
+from numpy.polynomial import legendre
+
+import koopreach.koopman.basis as basis_mod
+from koopreach.koopman.basis import (
+    Basis,
+    LegendreBasis,
+    MonomialBasis,
+    total_degree_exponents,
+)
+
+FAMILIES = [LegendreBasis, MonomialBasis]
+
+
+def brute_force_exponents(n: int, d: int) -> np.ndarray:
+    rows = [a for a in product(range(d + 1), repeat=n) if sum(a) <= d]
+    rows.sort(key=lambda a: (sum(a), tuple(-v for v in a)))
+    return np.array(rows, dtype=int).reshape(-1, n)
+
+
+@pytest.mark.parametrize("n, d", [(1, 4), (2, 5), (3, 3), (4, 5), (6, 3), (5, 0)])
+def test_exponents_match_brute_force_order(n, d):
+    np.testing.assert_array_equal(total_degree_exponents(n, d), brute_force_exponents(n, d))
+
+
+def test_exponents_at_large_n_are_complete_and_distinct():
+    # (d+1)^n = 4^20 ≈ 1e12 candidates: only an O(M) enumeration gets here.
+    E = total_degree_exponents(20, 3)
+    assert E.shape == (comb(23, 3), 20)
+    assert np.unique(E, axis=0).shape[0] == E.shape[0]
+    assert E.sum(axis=1).max() == 3 and np.all(np.diff(E.sum(axis=1)) >= 0)
+    np.testing.assert_array_equal(E[1:21], np.eye(20, dtype=int))
+
+
+@pytest.mark.parametrize("n, d", [(0, 2), (2, -1), (2.5, 2)])
+def test_exponents_reject_bad_arguments(n, d):
+    with pytest.raises(ValueError, match="n must|degree must"):
+        total_degree_exponents(n, d)
+
+
+def _box(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    lo = rng.uniform(-2.0, 0.0, n)
+    hi = lo + rng.uniform(0.5, 3.0, n)
+    X = lo + rng.random((50, n)) * (hi - lo)
+    return lo, hi, X
+
+
+def test_legendre_values_are_products_of_numpy_legendre():
+    lo, hi, X = _box(3)
+    B = LegendreBasis(lo, hi, 4)
+    S = B.scale(X)
+    V = B(X)
+    for k, alpha in enumerate(B.exponents):
+        expect = np.prod([legendre.legval(S[:, j], np.eye(5)[a]) for j, a in enumerate(alpha)],
+                         axis=0)
+        np.testing.assert_allclose(V[:, k], expect, rtol=1e-12, atol=1e-12)
+
+
+def test_monomial_values_are_powers_of_scaled_states():
+    lo, hi, X = _box(3)
+    B = MonomialBasis(lo, hi, 3)
+    expect = np.prod(B.scale(X)[:, None, :] ** B.exponents[None], axis=2)
+    np.testing.assert_allclose(B(X), expect, rtol=1e-12)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_lie_derivative_matches_jacobian_and_finite_differences(family, monkeypatch):
+    lo, hi, X = _box(4, seed=1)
+    FX = np.random.default_rng(2).normal(size=X.shape)
+    B = family(lo, hi, 4)
+    monkeypatch.setattr(basis_mod, "CHUNK_ENTRIES", 7 * B.size)  # several row chunks
+    V, G = B.derivative_along(X, FX)
+    np.testing.assert_allclose(V, B(X), rtol=1e-13)
+    J = B.jacobian(X)
+    np.testing.assert_allclose(G, np.einsum("kmj,kj->km", J, FX), rtol=1e-10, atol=1e-12)
+    h = 1e-6
+    fd = (B(X + h * FX) - B(X - h * FX)) / (2 * h)
+    np.testing.assert_allclose(G, fd, rtol=1e-6, atol=1e-6)
+
+
+def test_gram_matches_explicit_tables(monkeypatch):
+    lo, hi, X = _box(3, seed=3)
+    rng = np.random.default_rng(4)
+    FX, Y = rng.normal(size=X.shape), rng.normal(size=(X.shape[0], 2))
+    B = LegendreBasis(lo, hi, 3)
+    monkeypatch.setattr(basis_mod, "CHUNK_ENTRIES", 9 * B.size)
+    nl = B.nonlinear
+    x0 = 0.5 * (lo + hi)
+    a0 = rng.normal(size=B.size - 4)
+    Bm = rng.normal(size=(B.size - 4, 3))
+    ZZ, ZY = B.gram(X, FX, Y, members=nl, affine=(x0, a0, Bm))
+    V, G = B.derivative_along(X, FX)
+    U = V[:, nl] - a0 - (X - x0) @ Bm.T
+    GU = G[:, nl] - FX @ Bm.T
+    Z = np.hstack([U, GU])
+    np.testing.assert_allclose(ZZ, Z.T @ Z, rtol=1e-11, atol=1e-10)
+    np.testing.assert_allclose(ZY, Z.T @ Y, rtol=1e-11, atol=1e-10)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_polynomial_evaluator_matches_basis_times_coef(family):
+    lo, hi, X = _box(5, seed=5)
+    B = family(lo, hi, 3)
+    coef = np.random.default_rng(6).normal(size=(B.size, 3))
+    coef[10:30] = 0.0  # pruned members (a sparse fit) must not change the answer
+    val, jac = B.polynomial(coef)(X, jacobian=True, chunk=17)
+    np.testing.assert_allclose(val, B(X) @ coef, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(jac, np.einsum("kmj,mi->kij", B.jacobian(X), coef),
+                               rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_fold_affine_reproduces_the_affine_part(family):
+    lo, hi, X = _box(3, seed=7)
+    B = family(lo, hi, 3)
+    rng = np.random.default_rng(8)
+    coef = rng.normal(size=(B.size - 4, 2))
+    lin, const, x0 = rng.normal(size=(3, 2)), rng.normal(size=2), rng.normal(size=3)
+    full = B.fold_affine(coef, lin, const, x0)
+    expect = B(X)[:, B.nonlinear] @ coef + (X - x0) @ lin + const
+    np.testing.assert_allclose(B(X) @ full, expect, rtol=1e-11, atol=1e-11)
+
+
+def test_factories_keep_the_family():
+    lo, hi, X = _box(3)
+    for family in FAMILIES:
+        B = family.on_data(X, 3)
+        assert isinstance(B, family) and isinstance(B, Basis)
+        assert B.size == family.count(3, 3) == comb(6, 3)
+        np.testing.assert_allclose(np.abs(B.scale(X)).max(axis=0), 1 / 1.1, rtol=1e-9)
+        C = B.with_box(lo - 1, hi + 1, degree=4)
+        assert type(C) is family and C.degree == 4 and C.size == comb(7, 3)
+
+
+def test_basis_is_abstract_and_validates():
+    with pytest.raises(TypeError):
+        Basis(np.zeros(2), np.ones(2), 2)
+    with pytest.raises(ValueError, match="upper must exceed lower"):
+        LegendreBasis(np.ones(2), np.ones(2), 2)
+    with pytest.raises(ValueError, match="degree"):
+        LegendreBasis(np.zeros(2), np.ones(2), 0)
+    with pytest.raises(ValueError, match="equal-length"):
+        LegendreBasis(np.zeros(2), np.ones(3), 2)

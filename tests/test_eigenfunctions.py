@@ -1,0 +1,157 @@
+"""Spectrum and eigenfunction fit against exact answers (linear and conjugate-linear systems)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from koopreach.koopman.basis import LegendreBasis, MonomialBasis
+from koopreach.koopman.eigenfunctions import fit_eigenfunctions
+from koopreach.koopman.spectrum import real_rows, spectrum
+
+ROUTES = ["ridge", "l1"]
+
+# A real matrix with eigenvalues −1 ± 2i, −3, −0.7 (no resonance λ_i = Σ k_j λ_j
+# with 2 <= |k| <= 3), in non-trivial eigen-coordinates.
+_T = np.array([[1.0, 0.3, -0.2, 0.1], [0.2, 1.0, 0.4, -0.3], [-0.1, 0.5, 1.0, 0.2],
+               [0.3, -0.2, 0.1, 1.0]])
+A4 = _T @ np.array([[-1.0, 2.0, 0, 0], [-2.0, -1.0, 0, 0], [0, 0, -3.0, 0],
+                    [0, 0, 0, -0.7]]) @ np.linalg.inv(_T)
+
+
+def _g(X: np.ndarray) -> np.ndarray:
+    """Polynomial change of coordinates y = g(x), with a polynomial inverse."""
+    x1, x2, x3, x4 = X.T
+    return np.column_stack([x1, x2, x3 + x1 ** 2, x4 + x1 * x2])
+
+
+def _f_conjugate(X: np.ndarray) -> np.ndarray:
+    """f = Dg⁻¹ A g: the flow is conjugate to y' = A4 y, so φ = wᵀ g(x) exactly."""
+    x1, x2 = X[:, 0], X[:, 1]
+    Y = _g(X) @ A4.T
+    out = Y.copy()
+    out[:, 2] = Y[:, 2] - 2 * x1 * Y[:, 0]
+    out[:, 3] = Y[:, 3] - x2 * Y[:, 0] - x1 * Y[:, 1]
+    return out
+
+
+def _data(n: int, seed: int = 0, L: int = 1500) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-0.6, 0.9, (L, n))  # a box off-centre from x* = 0
+
+
+# -- spectrum -------------------------------------------------------------------------------
+
+def test_spectrum_orders_pairs_and_gives_left_eigenvectors():
+    lam, W, kinds = spectrum(A4)
+    np.testing.assert_allclose(sorted(lam.real), [-3.0, -1.0, -1.0, -0.7], atol=1e-12)
+    assert kinds.tolist() == [0, 1, 2, 0]  # sorted by real part: −3, pair, −0.7
+    assert lam[1] == np.conj(lam[2]) and lam[1].imag > 0
+    np.testing.assert_allclose(W.T @ A4, np.diag(lam) @ W.T, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(W, axis=0), 1.0, rtol=1e-12)
+    # real_rows: linear part of the real coordinates (Re φ, Im φ of the pair).
+    T = real_rows(W, kinds)
+    np.testing.assert_allclose(T[:, 1] + 1j * T[:, 2], W[:, 1], atol=1e-15)
+
+
+@pytest.mark.parametrize("A, match", [
+    (np.array([[0.0, 1.0], [-1.0, 0.0]]), "not hyperbolic"),
+    (np.array([[-1.0, 1.0], [0.0, -1.0]]), "not diagonalizable"),
+])
+def test_spectrum_rejects(A, match):
+    with pytest.raises(ValueError, match=match):
+        spectrum(A)
+
+
+# -- exact answers --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("route", ROUTES)
+def test_linear_system_gives_the_linear_eigenfunctions(route):
+    X = _data(4)
+    basis = LegendreBasis.on_data(X, 3)
+    ef, report = fit_eigenfunctions(A4, np.zeros(4), X, X @ A4.T, basis, route=route)
+    lam, W, kinds = spectrum(A4)
+    Xt = _data(4, seed=1, L=300)
+    np.testing.assert_allclose(ef(Xt), Xt @ real_rows(W, kinds), atol=1e-12)
+    assert np.abs(ef.coef[basis.nonlinear]).max() <= 1e-12
+    assert report.terms == (0, 0, 0) if route == "l1" else True
+
+
+@pytest.mark.parametrize("route", ROUTES)
+@pytest.mark.parametrize("family", [LegendreBasis, MonomialBasis])
+def test_conjugate_linear_system_gives_the_exact_eigenfunctions(route, family):
+    X = _data(4)
+    FX = _f_conjugate(X)
+    basis = family.on_data(X, 3)
+    ef, report = fit_eigenfunctions(A4, np.zeros(4), X, FX, basis, route=route)
+    lam, W, kinds = spectrum(A4)
+    Xt = _data(4, seed=2, L=400)
+    exact = _g(Xt) @ real_rows(W, kinds)
+    np.testing.assert_allclose(ef(Xt), exact, atol=1e-9 * np.abs(exact).max())
+    np.testing.assert_allclose(ef.residual(Xt, _f_conjugate(Xt)), 0.0, atol=1e-8)
+    if route == "l1" and family is LegendreBasis:
+        # The nonlinear part of wᵀ g is w₃ x1² + w₄ x1 x2: after removing the
+        # affine part, the members P2(s1) and P1(s1)P1(s2) only — the ℓ1 QP
+        # keeps exactly those (a pair counts Re and Im coefficients).
+        assert report.terms == (2, 4, 2), report.terms
+        assert all(it > 0 for it in report.iterations)
+        nonzero = np.flatnonzero(np.any(ef.coef[basis.nonlinear] != 0.0, axis=1))
+        kept = basis.exponents[basis.nonlinear][nonzero]
+        assert sorted(map(tuple, kept)) == [(1, 1, 0, 0), (2, 0, 0, 0)]
+
+
+def test_second_order_system_with_known_eigenfunction():
+    # x1' = μ x1, x2' = λ (x2 − x1²): φ1 = x1, φ2 = x2 − λ/(λ − 2μ) x1².
+    mu, lam = -1.0, -2.5
+    X = np.random.default_rng(3).uniform([-1.0, -0.5], [1.5, 1.0], (800, 2))
+    FX = np.column_stack([mu * X[:, 0], lam * (X[:, 1] - X[:, 0] ** 2)])
+    A = np.diag([mu, lam])
+    for route in ROUTES:
+        ef, _ = fit_eigenfunctions(A, np.zeros(2), X, FX, LegendreBasis.on_data(X, 4),
+                                   route=route)
+        P = ef(X)
+        b = lam / (lam - 2 * mu)
+        # spectrum orders −2.5 first; unit left eigenvectors up to sign.
+        np.testing.assert_allclose(np.abs(P[:, 0]), np.abs(X[:, 1] - b * X[:, 0] ** 2),
+                                   atol=1e-10)
+        np.testing.assert_allclose(np.abs(P[:, 1]), np.abs(X[:, 0]), atol=1e-10)
+
+
+# -- the two routes on a non-polynomial eigenfunction ---------------------------------------
+
+def _duffing(X: np.ndarray) -> np.ndarray:
+    return np.column_stack([X[:, 1], -X[:, 0] - 2.0 * X[:, 0] ** 3 - 0.3 * X[:, 1]])
+
+
+def test_l1_route_is_sparse_and_agrees_with_ridge():
+    X = np.random.default_rng(4).uniform([-0.4, -0.6], [0.7, 0.5], (3000, 2))
+    A = np.array([[0.0, 1.0], [-1.0, -0.3]])
+    basis = LegendreBasis.on_data(X, 11)
+    ridge, rr = fit_eigenfunctions(A, np.zeros(2), X, _duffing(X), basis, route="ridge")
+    l1, rl = fit_eigenfunctions(A, np.zeros(2), X, _duffing(X), basis, route="l1",
+                                sparsity_tol=0.5)
+    # ℓ1 active: members dropped (exact zeros), at most 50 % more residual.
+    # (Few are dropped: the Legendre coefficients of a non-polynomial
+    # eigenfunction are dense; total degree is already a good truncation.)
+    assert rl.terms[0] < rl.candidates[0] == 2 * (basis.size - 3)
+    assert rl.l1_weight[0] > 0 and rl.iterations[0] > 0
+    assert rl.residual[0] <= 1.5 * rr.residual[0] + 1e-12
+    assert rr.terms[0] == rr.candidates[0]
+    Xt = np.random.default_rng(5).uniform([-0.4, -0.6], [0.7, 0.5], (500, 2))
+    scale = np.abs(ridge(Xt)).max()
+    np.testing.assert_allclose(l1(Xt), ridge(Xt), atol=1e-3 * scale)
+    for ef in (ridge, l1):
+        assert np.max(ef.residual(Xt, _duffing(Xt))) < 1e-3
+
+
+def test_fit_rejects_bad_arguments():
+    X = _data(4, L=200)
+    basis = LegendreBasis.on_data(X, 3)
+    with pytest.raises(ValueError, match="route"):
+        fit_eigenfunctions(A4, np.zeros(4), X, X @ A4.T, basis, route="lasso")
+    with pytest.raises(ValueError, match="solver"):
+        fit_eigenfunctions(A4, np.zeros(4), X, X @ A4.T, basis, route="l1", solver="nope")
+    with pytest.raises(TypeError, match="basis"):
+        fit_eigenfunctions(A4, np.zeros(4), X, X @ A4.T, 3)
+    with pytest.raises(ValueError, match="degree"):
+        fit_eigenfunctions(A4, np.zeros(4), X, X @ A4.T, LegendreBasis.on_data(X, 1))
