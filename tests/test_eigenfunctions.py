@@ -137,11 +137,12 @@ def test_l1_route_is_sparse_and_agrees_with_ridge():
     assert rl.l1_weight[0] > 0 and rl.iterations[0] > 0
     assert rl.residual[0] <= 1.5 * rr.residual[0] + 1e-12
     assert rr.terms[0] == rr.candidates[0]
+    # Held-out PDE residual: both fits are eigenfunctions to < 1e-3.  (Not
+    # pointwise equal: away from x* the data leave near-solutions, products
+    # with near-invariants, which the two regularizers resolve differently.)
     Xt = np.random.default_rng(5).uniform([-0.4, -0.6], [0.7, 0.5], (500, 2))
-    scale = np.abs(ridge(Xt)).max()
-    np.testing.assert_allclose(l1(Xt), ridge(Xt), atol=1e-3 * scale)
-    for ef in (ridge, l1):
-        assert np.max(ef.residual(Xt, _duffing(Xt))) < 1e-3
+    held = [np.max(ef.residual(Xt, _duffing(Xt))) for ef in (ridge, l1)]
+    assert max(held) < 1e-3 and held[1] <= 1.5 * held[0], held
 
 
 def test_fit_rejects_bad_arguments():
