@@ -27,14 +27,15 @@ Two routes solve each problem (columns scaled to unit norm, ``c̃ = D c``):
 
 * ``route="ridge"`` (default): ``(R̃ᵀR̃ + ρI) c̃ = R̃ᵀs`` by Cholesky, every
   member kept.
-* ``route="l1"``, through a qpsolvers backend (``solver``, default OSQP): the elastic net
-  ``min ½‖R̃c̃ − s‖² + ½ρ‖c̃‖² + μ Σ_k t_k`` subject to ``−t <= c̃ <= t`` — a QP
-  in (c̃, t) whose 2M inequality constraints are what make it sparse —
-  solved along the path ``μ = μ_max·10^{-1}, 10^{-2}, …`` (``μ_max = ‖R̃ᵀs‖_∞``,
-  where c̃ = 0), each solve warm-started from the last.  At each μ the kept
-  members (the inactive constraints) are refitted by ridge (debiasing; members
-  the refit leaves at zero are dropped and refitted once more), and the path stops at the first, sparsest, support whose residual is within
-  ``1 + sparsity_tol`` of the ridge fit on every member.
+* ``route="l1"``, through a qpsolvers backend (``solver``, default OSQP):
+  the elastic net ``min ½‖R̃c̃ − s‖² + ½ρ‖c̃‖² + μ Σ_k t_k`` subject to
+  ``−t <= c̃ <= t`` — a QP in (c̃, t) whose 2M inequality constraints are what
+  make it sparse — solved along the path ``μ = μ_max·10^{-1}, 10^{-2}, …``
+  (``μ_max = ‖R̃ᵀs‖_∞``, where c̃ = 0), each solve warm-started from the last.
+  At each μ the kept members (the inactive constraints) are refitted by ridge
+  (debiasing; members the refit leaves at zero are dropped and refitted once
+  more), and the path stops at the first, sparsest, support whose residual is
+  within ``1 + sparsity_tol`` of the ridge fit on every member.
 """
 
 from __future__ import annotations
