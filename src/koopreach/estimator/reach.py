@@ -354,7 +354,10 @@ class KoopmanReach:
     def _degrees(self, n: int) -> list[int]:
         if self.degree is not None:
             return [self.degree]
-        return {1: [9, 13], 2: [7, 11]}.get(n, [5, 7] if n <= 4 else [3, 5])
+        # Past four states the degree stays at 3 and the refinement bisects the
+        # horizon instead: degree 5 would multiply the basis by (n+5)(n+4)/20
+        # (7.8× at n = 8), two segments of degree 3 only double the cost.
+        return {1: [9, 13], 2: [7, 11]}.get(n, [5, 7] if n <= 4 else [3])
 
     def fit(self, initial_set: Set, t: float | Sequence[float], direction: str = "forward",
             params: Mapping[str, float] | None = None) -> KoopmanReach:

@@ -25,6 +25,7 @@ from functools import lru_cache
 from math import comb
 
 import numpy as np
+import scipy.linalg
 
 __all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "total_degree_exponents"]
 
@@ -236,7 +237,7 @@ class Basis(ABC):
         """
         members = members or slice(None)
         M = len(range(*members.indices(self.size)))
-        ZZ = np.zeros((2 * M, 2 * M))
+        ZZ = np.zeros((2 * M, 2 * M), order="F")
         ZY = np.zeros((2 * M, Y.shape[1]))
         rows = max(1, CHUNK_ENTRIES // self.size)
         for a in range(0, X.shape[0], rows):
@@ -247,10 +248,10 @@ class Basis(ABC):
                 x0, a0, B = affine
                 V = V - a0 - (X[sl] - x0) @ B.T
                 G = G - FX[sl] @ B.T
-            Z = np.hstack([V, G])
-            ZZ += Z.T @ Z
+            Z = np.asfortranarray(np.hstack([V, G]))
+            ZZ = scipy.linalg.blas.dsyrk(1.0, Z, beta=1.0, c=ZZ, trans=1, overwrite_c=1)
             ZY += Z.T @ Y[sl]
-        return ZZ, ZY
+        return np.triu(ZZ) + np.triu(ZZ, 1).T, ZY  # dsyrk fills the upper triangle
 
     def jacobian(self, X: np.ndarray) -> np.ndarray:
         """∂Ψ/∂x (N, M, n) in state units (for small batches: n² products)."""
