@@ -178,9 +178,13 @@ class Basis(ABC):
         return self.univariate(self.scale(X).T, self.degree)
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
-        """Basis values Ψ(X), shape (N, M)."""
+        """Basis values Ψ(X), shape (N, M) (one factor table alive at a time)."""
         P, _ = self._tables(X)
-        return _product([P[a, j].T for j, a in enumerate(self.exponents.T)])
+        E = self.exponents
+        V = P[E[:, 0], 0].T.copy()
+        for j in range(1, E.shape[1]):
+            V *= P[E[:, j], j].T
+        return V
 
     def derivative_along(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ψ(X) and the Lie derivative ``∂Ψ/∂x · f``, both (N, M), for FX = f(X) (N, n).
