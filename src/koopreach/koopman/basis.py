@@ -174,16 +174,22 @@ class Basis(ABC):
 
     # -- evaluation ----------------------------------------------------------
     def _tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Univariate values and derivatives, (d+1, n, N) each."""
-        return self.univariate(self.scale(X).T, self.degree)
+        """Univariate values and derivatives, (n, N, d+1) each (C order).
+
+        ``T[j][:, α_j]`` is then a contiguous (N, M) gather of coordinate j's
+        factors.
+        """
+        P, dP = self.univariate(self.scale(X).T, self.degree)  # (d+1, n, N)
+        return np.ascontiguousarray(P.transpose(1, 2, 0)), \
+            np.ascontiguousarray(dP.transpose(1, 2, 0))
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         """Basis values Ψ(X), shape (N, M) (one factor table alive at a time)."""
         P, _ = self._tables(X)
         E = self.exponents
-        V = P[E[:, 0], 0].T.copy()
+        V = np.take(P[0], E[:, 0], axis=1)
         for j in range(1, E.shape[1]):
-            V *= P[E[:, j], j].T
+            V *= np.take(P[j], E[:, j], axis=1)
         return V
 
     def derivative_along(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -201,14 +207,18 @@ class Basis(ABC):
         return V, G
 
     def _lie_chunk(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        P, dP = self._tables(X)  # (d+1, n, N)
+        P, dP = self._tables(X)  # (n, N, d+1)
         E = self.exponents
-        V = P[E[:, 0], 0].T.copy()
-        G = dP[E[:, 0], 0].T * (FX[:, :1] / self.halfwidth[0])
+        V = np.take(P[0], E[:, 0], axis=1)
+        G = np.take(dP[0], E[:, 0], axis=1)
+        G *= FX[:, :1] / self.halfwidth[0]
         for j in range(1, E.shape[1]):
-            Fj = P[E[:, j], j].T
+            Fj = np.take(P[j], E[:, j], axis=1)
+            dFj = np.take(dP[j], E[:, j], axis=1)
+            dFj *= FX[:, j:j + 1] / self.halfwidth[j]
+            dFj *= V
             G *= Fj
-            G += V * dP[E[:, j], j].T * (FX[:, j:j + 1] / self.halfwidth[j])
+            G += dFj
             V *= Fj
         return V, G
 
@@ -261,10 +271,11 @@ class Basis(ABC):
         """∂Ψ/∂x (N, M, n) in state units (for small batches: n² products)."""
         P, dP = self._tables(X)
         E = self.exponents
-        F = [P[a, j].T for j, a in enumerate(E.T)]
+        F = [np.take(P[j], a, axis=1) for j, a in enumerate(E.T)]
         out = np.empty((X.shape[0], self.size, self.ndim))
         for j in range(self.ndim):
-            out[:, :, j] = _product([dP[E[:, j], j].T] + F[:j] + F[j + 1:]) / self.halfwidth[j]
+            dFj = np.take(dP[j], E[:, j], axis=1)
+            out[:, :, j] = _product([dFj] + F[:j] + F[j + 1:]) / self.halfwidth[j]
         return out
 
     # -- coefficients --------------------------------------------------------
@@ -406,7 +417,7 @@ class Polynomial:
         D = np.empty((N, k, n)) if jacobian else None
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            P, dP = self.basis._tables(X[sl])  # (d+1, n, N)
+            P, dP = self.basis._tables(X[sl])  # (n, N, d+1)
             halves = [_half(P, dP, u, j0, jacobian)
                       for u, j0 in zip(self._u, (0, self._split), strict=True)]
             (A1, dA1), (A2, dA2) = halves
@@ -426,13 +437,13 @@ class Polynomial:
 def _half(P: np.ndarray, dP: np.ndarray, u: np.ndarray, j0: int, derivative: bool
           ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Products over one half of the coordinates and their partials (scaled units)."""
-    F = [P[u[:, j], j0 + j].T for j in range(u.shape[1])]
+    F = [np.take(P[j0 + j], u[:, j], axis=1) for j in range(u.shape[1])]
     if not F:
-        return np.ones((P.shape[2], 1)), []
+        return np.ones((P.shape[1], 1)), []
     A = _product(F)
     if not derivative:
         return A, []
     dA = []
     for j in range(len(F)):
-        dA.append(_product([dP[u[:, j], j0 + j].T] + F[:j] + F[j + 1:]))
+        dA.append(_product([np.take(dP[j0 + j], u[:, j], axis=1)] + F[:j] + F[j + 1:]))
     return A, dA
