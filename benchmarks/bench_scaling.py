@@ -20,6 +20,12 @@ peak memory (max RSS) is its own.  For each case the script prints
 Then a power law ``time ≈ c·n^p`` is fitted by least squares in log-log to
 the chains' fit + query times.
 
+``--routes`` compares the two routes of the eigenfunction fit (ridge and the
+ℓ1 QP through OSQP) on the same tube data, one segment of degree 3 (half
+car, chain of 4 masses) or 5 (quarter car): members kept, training and
+held-out PDE residual, OSQP iterations, fit time, and the agreement of the
+resulting forward set on the same shell.
+
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/bench_scaling.py [--chains 1 2 4 6 8]
 [--n 8000]``.  On a shared machine set ``OPENBLAS_NUM_THREADS=1``: OpenBLAS's
 threads spin against other processes and make small factorizations 100×
@@ -39,6 +45,9 @@ import control as ct
 import numpy as np
 
 import koopreach as kr
+from koopreach.koopman.basis import LegendreBasis
+from koopreach.koopman.conjugacy import Conjugacy, Segment
+from koopreach.koopman.eigenfunctions import fit_eigenfunctions
 from koopreach.koopman.flow import flow, rk4
 from koopreach.systems.dynamics import vector_field
 
@@ -64,19 +73,68 @@ def chain(k: int) -> ct.NonlinearIOSystem:
                     params=dict(CHAIN), name=f"chain{k}")
 
 
-def _case(name: str, N: int, t: float) -> dict:
-    sys_ = kr.half_car() if name == "half_car" else chain(int(name[5:]))
-    n = sys_.nstates
-    field = vector_field(sys_)
+def _system(name: str) -> ct.NonlinearIOSystem:
+    if name == "half_car":
+        return kr.half_car()
+    if name == "quarter_car":
+        return kr.quarter_car()
+    return chain(int(name[5:]))
+
+
+def _shell(field, n: int, N: int, t: float
+           ) -> tuple[kr.Ball, np.ndarray, np.ndarray]:
+    """The ball, N shell states flowed to t (DOP853 rtol 1e-10), and the truth."""
     center = np.zeros(n)
     center[0], center[n // 2] = 0.5, 0.5
-    S = kr.Ball(center, 0.3)
     rng = np.random.default_rng(1)
     d = rng.normal(size=(N, n))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     X0 = center + d * 0.3 * rng.uniform(0.95, 1.05, (N, 1))
     inside = np.linalg.norm(X0 - center, axis=1) <= 0.3
-    Y = flow(field, X0.T, [0.0, t])[:, :, -1].T
+    return kr.Ball(center, 0.3), flow(field, X0.T, [0.0, t])[:, :, -1].T, inside
+
+
+def _routes(name: str, N: int, t: float) -> None:
+    """Ridge against the ℓ1 QP on the same data (one segment)."""
+    sys_ = _system(name)
+    n = sys_.nstates
+    field = vector_field(sys_)
+    S, Y, inside = _shell(field, n, N, t)
+    degree = 5 if n == 4 else 3
+    M = LegendreBasis.count(n, degree)
+    rng = np.random.default_rng(0)
+    X0 = np.vstack([S.sample_boundary(700, seed=rng) * 1.0, S.sample(300, seed=rng)])
+    X0[:700] = S.center + (X0[:700] - S.center) * rng.uniform(0.88, 1.12, (700, 1))
+    traj = flow(field, X0.T, np.linspace(0.0, t, 33)).transpose(2, 1, 0).reshape(-1, n)
+    X = traj[rng.choice(traj.shape[0], min(traj.shape[0], 25 * M), replace=False)]
+    hold = rng.random(X.shape[0]) < 0.15
+    FX = field(X.T).T
+    A = field.jacobian(np.zeros(n))
+    basis = LegendreBasis.on_data(X, degree)
+    print(f"{name}: degree {degree}, M = {M}, {int((~hold).sum())} data points")
+    for route in ("ridge", "l1"):
+        t0 = time.perf_counter()
+        ef, rep = fit_eigenfunctions(A, np.zeros(n), X[~hold], FX[~hold], basis, route=route)
+        fit = time.perf_counter() - t0
+        conj = Conjugacy(1, (Segment.fit(0.0, t, ef, X),))
+        t0 = time.perf_counter()
+        X0b, _, _ = conj.pullback(Y, t)
+        query = time.perf_counter() - t0
+        agree = float(np.mean((S.level(X0b) <= 0) == inside))
+        held = float(np.max(ef.residual(X[hold], FX[hold])))
+        print(f"  {route:5s}: fit {fit:6.2f} s  query {query:5.2f} s  kept "
+              f"{sum(rep.terms)}/{sum(rep.candidates)}  train residual "
+              f"{max(rep.residual):.2e} (ridge {max(rep.ridge_residual):.2e})  held-out "
+              f"{held:.2e}  OSQP iterations {rep.iterations}  mu/mu_max {rep.l1_weight}  "
+              f"agreement {100 * agree:.3f} %")
+
+
+def _case(name: str, N: int, t: float) -> dict:
+    sys_ = _system(name)
+    n = sys_.nstates
+    field = vector_field(sys_)
+    S, Y, inside = _shell(field, n, N, t)
+    center = S.center
 
     reach = kr.KoopmanReach(sys_)
     t0 = time.perf_counter()
@@ -122,8 +180,14 @@ def main() -> None:
                         help="numbers of masses k (n = 2k)")
     parser.add_argument("--n", type=int, default=8000, help="shell states")
     parser.add_argument("--t", type=float, default=0.5, help="time (s)")
+    parser.add_argument("--routes", action="store_true",
+                        help="compare the ridge and l1 routes of the fit instead")
     parser.add_argument("--case", help=argparse.SUPPRESS)  # child process: one case
     args = parser.parse_args()
+    if args.routes:
+        for name in ("quarter_car", "half_car", "chain4"):
+            _routes(name, args.n, args.t)
+        return
     if args.case:
         print(json.dumps(_case(args.case, args.n, args.t)))
         return
