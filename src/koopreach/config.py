@@ -36,10 +36,13 @@ Fit (`koopreach.KoopmanReach`)
     ``fit.degrees`` ({1: (9, 13), 2: (7, 11), 3: (5, 7), 4: (5, 7)})
         Degree ladder of the refinement by state dimension; larger systems
         use ``fit.degrees_large``.
-    ``fit.degrees_large`` ((3,))
-        Degree ladder for more than four states: degree 3, refined by
-        bisecting the horizon (degree 5 would multiply the basis by
-        (n+5)(n+4)/20, 7.8× at n = 8; two segments only double the cost).
+    ``fit.degrees_large`` ((3, 5))
+        Degree ladder for more than four states.
+    ``fit.bisect_first_growth`` (4.0)
+        The refinement bisects the horizon at a degree before trying the next
+        one when the next degree's basis is more than this many times larger
+        (degree 3 → 5 multiplies it by (n+5)(n+4)/20, 7.8× at n = 8; two
+        segments only double the cost); otherwise it raises the degree first.
     ``fit.bisection_gain`` (0.8)
         Bisection of the horizon stops when three bisections did not bring
         the boundary error below this fraction of its value before them.
@@ -88,7 +91,8 @@ _DEFAULTS: dict[str, Any] = {
     "fit.points_per_term": 25,
     "fit.holdout": 0.15,
     "fit.degrees": {1: (9, 13), 2: (7, 11), 3: (5, 7), 4: (5, 7)},
-    "fit.degrees_large": (3,),
+    "fit.degrees_large": (3, 5),
+    "fit.bisect_first_growth": 4.0,
     "fit.bisection_gain": 0.8,
     "fit.warn_factor": 4.0,
     "fit.flow_rtol": 1e-10,

@@ -201,19 +201,37 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
 
 def _refine(tube: _Tube, S: Any, ladder: tuple[int, ...], options: FitOptions,
             rng: np.random.Generator) -> tuple[Conjugacy, dict[str, Any]]:
-    """Raise the degree on one segment, then bisect the worst segments, until ``tol``.
+    """Climb the degree ladder on one segment, bisecting the worst segments, until ``tol``.
 
-    A fixed region admits one segment only.  Bisection stops when three
-    bisections did not gain ``1 − fit.bisection_gain``: more will not help.
+    At each degree one segment is fitted first.  The horizon is bisected at
+    that degree before the next is tried when the next degree's basis is
+    more than ``fit.bisect_first_growth`` times larger (two segments cost
+    about twice one; degree 3 → 5 at n = 8 costs 7.8× the terms), and always
+    at the last degree.  A fixed region admits one segment only.
     """
     R = set_size(S)
+    n = tube.model.xeq.size
     best = None
-    deg = ladder[0]
-    for deg in ladder:
+    for i, deg in enumerate(ladder):
         segs = [_fit_segment(tube, 0, tube.times.size - 1, deg, options, rng)]
-        best = _better(best, _assess(tube, segs, S, R, deg))
+        here = _assess(tube, segs, S, R, deg)
+        if here[1]["boundary_error"] > options.tol and (
+                i + 1 == len(ladder) or basis_size(n, ladder[i + 1])
+                > defaults["fit.bisect_first_growth"] * basis_size(n, deg)):
+            here = _bisect(tube, S, R, segs, deg, here, options, rng)
+        best = _better(best, here)
         if best[1]["boundary_error"] <= options.tol:
             break
+    return best
+
+
+def _bisect(tube: _Tube, S: Any, R: float, segs: list[_Piece], deg: int, best: tuple,
+            options: FitOptions, rng: np.random.Generator) -> tuple[Conjugacy, dict[str, Any]]:
+    """Bisect the segment with the largest own error until ``tol``, at degree `deg`.
+
+    Stops when three bisections did not gain ``1 − fit.bisection_gain``: more
+    will not help.
+    """
     history = [best[1]["boundary_error"]]
     gain = defaults["fit.bisection_gain"]
     while (best[1]["boundary_error"] > options.tol and tube.fit_data is None
