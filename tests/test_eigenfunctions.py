@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import control as ct
 import numpy as np
 import pytest
+import scipy.linalg
 
+import koopreach as kr
 from koopreach.koopman.basis import LegendreBasis, MonomialBasis
 from koopreach.koopman.eigenfunctions import fit_eigenfunctions
 from koopreach.koopman.spectrum import real_rows, spectrum
@@ -156,3 +159,20 @@ def test_fit_rejects_bad_arguments():
         fit_eigenfunctions(A4, np.zeros(4), X, X @ A4.T, 3)
     with pytest.raises(ValueError, match="degree"):
         fit_eigenfunctions(A4, np.zeros(4), X, X @ A4.T, LegendreBasis.on_data(X, 1))
+
+
+def test_estimator_takes_the_l1_route_from_config(monkeypatch):
+    # kr.config.defaults["fit.route"] = "l1": the estimator's fit is the
+    # sparse QP; on a linear system every nonlinear member is dropped
+    # (exact zeros, where ridge leaves round-off), and the set is the exact one.
+    monkeypatch.setitem(kr.config.defaults, "fit.route", "l1")
+    sys = ct.ss(A4, np.zeros((4, 1)), np.eye(4), 0)
+    S = kr.Ball([0.5, 0.2, -0.3, 0.1], 0.3)
+    reach = kr.KoopmanReach(sys)
+    R = reach.forward(S, 0.5)
+    for C in reach.coef_:
+        assert np.all(C[5:] == 0.0)
+    E = scipy.linalg.expm(-A4 * 0.5)
+    X = S.center + np.random.default_rng(6).normal(scale=0.3, size=(500, 4)) @ \
+        scipy.linalg.expm(A4 * 0.5).T
+    np.testing.assert_allclose(R.level(X), S.level(X @ E.T), atol=1e-7)

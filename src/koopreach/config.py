@@ -43,6 +43,10 @@ Fit (`koopreach.KoopmanReach`)
         one when the next degree's basis is more than this many times larger
         (degree 3 → 5 multiplies it by (n+5)(n+4)/20, 7.8× at n = 8; two
         segments only double the cost); otherwise it raises the degree first.
+    ``fit.route`` ("ridge")
+        Solve of the eigenfunction fit: ``"ridge"`` (Cholesky on every basis
+        member) or ``"l1"`` (the sparse ℓ1 QP through the ``solver`` backend
+        of `koopreach.KoopmanReach`; see docs/method.md §2).
     ``fit.bisection_gain`` (0.8)
         Bisection of the horizon stops when three bisections did not bring
         the boundary error below this fraction of its value before them.
@@ -93,6 +97,7 @@ _DEFAULTS: dict[str, Any] = {
     "fit.degrees": {1: (9, 13), 2: (7, 11), 3: (5, 7), 4: (5, 7)},
     "fit.degrees_large": (3, 5),
     "fit.bisect_first_growth": 4.0,
+    "fit.route": "ridge",
     "fit.bisection_gain": 0.8,
     "fit.warn_factor": 4.0,
     "fit.flow_rtol": 1e-10,

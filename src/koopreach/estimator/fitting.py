@@ -263,7 +263,8 @@ def _fit_segment(tube: _Tube, a: int, b: int, degree: int, options: FitOptions,
     FX = tube.model.field(X.T).T
     hold = rng.random(X.shape[0]) < defaults["fit.holdout"]
     ef, report = fit_eigenfunctions(tube.model.A, tube.model.xeq, X[~hold], FX[~hold],
-                                    LegendreBasis.on_data(X, degree), solver=options.solver)
+                                    LegendreBasis.on_data(X, degree),
+                                    route=defaults["fit.route"], solver=options.solver)
     cond = report.condition
     seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)
     # The segment's own error: validation states at its end mapped back over

@@ -104,6 +104,8 @@ class FitReport:
 
 @dataclass(frozen=True)
 class _Solved:
+    """One eigenvalue problem's coefficients (unscaled) and its `FitReport` entries."""
+
     c: np.ndarray
     terms: int
     residual: float
