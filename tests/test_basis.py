@@ -107,12 +107,18 @@ def test_gram_matches_explicit_tables(monkeypatch):
 
 
 @pytest.mark.parametrize("family", FAMILIES)
-def test_polynomial_evaluator_matches_basis_times_coef(family):
+@pytest.mark.parametrize("route", ["split", "direct"])
+def test_polynomial_evaluator_matches_basis_times_coef(family, route, monkeypatch):
+    monkeypatch.setattr(basis_mod, "SPLIT_COST_RATIO", np.inf if route == "split" else 0.0)
+    monkeypatch.setattr(basis_mod, "CHUNK_ENTRIES", 256)  # several row chunks
     lo, hi, X = _box(5, seed=5)
     B = family(lo, hi, 3)
     coef = np.random.default_rng(6).normal(size=(B.size, 3))
     coef[10:30] = 0.0  # pruned members (a sparse fit) must not change the answer
-    val, jac = B.polynomial(coef)(X, jacobian=True, chunk=17)
+    poly = B.polynomial(coef)
+    assert (poly._tensor is None) == (route == "direct")
+    val, jac = poly(X, jacobian=True, chunk=17)
+    np.testing.assert_allclose(poly(X, chunk=17)[0], val, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(val, B(X) @ coef, rtol=1e-11, atol=1e-11)
     np.testing.assert_allclose(jac, np.einsum("kmj,mi->kij", B.jacobian(X), coef),
                                rtol=1e-10, atol=1e-10)

@@ -33,6 +33,10 @@ __all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "total_degre
 #: `Basis.gram`, as a number of (row, member) entries: bounds the temporaries
 #: to a few arrays of this many floats (8 MB each).
 CHUNK_ENTRIES = 1 << 20
+#: `Polynomial` evaluates by its split contraction while that costs at most
+#: this many times the multiply-adds of the direct route (its matrix products
+#: run near peak speed, the direct route's elementwise passes do not).
+SPLIT_COST_RATIO = 4.0
 
 
 @lru_cache(maxsize=64)
@@ -377,8 +381,13 @@ class Polynomial:
     univariate factors over each half.  So ``p_k(x) = Σ_u a_u(x) Σ_v b_v(x) C_k[v, u]``:
     a small matrix product and a row-wise dot product, instead of forming
     the N×M table of basis values — about an order of magnitude faster for
-    the large batches of the set queries.  Members whose coefficients are all
-    zero (pruned by a sparse fit) are left out of the halves.
+    the large batches of the set queries at a few states.  The halves' tensor
+    has ``k·U₁·U₂`` entries against ``M·k`` coefficients, which grows with n
+    (23× more multiply-adds than the direct route at n = 20, degree 3); past
+    ``SPLIT_COST_RATIO`` times the direct route's ``M·(n + k)`` per state the
+    polynomial is evaluated directly, ``Ψ(x) @ coef`` over row chunks, with
+    the partial derivatives by prefix and suffix products.  Members whose
+    coefficients are all zero (pruned by a sparse fit) are left out.
 
     Parameters
     ----------
@@ -392,7 +401,8 @@ class Polynomial:
     coef: np.ndarray
     _split: int = field(init=False, repr=False)
     _u: tuple = field(init=False, repr=False)
-    _tensor: np.ndarray = field(init=False, repr=False)
+    _tensor: np.ndarray | None = field(init=False, repr=False)
+    _kept: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         keep = np.any(self.coef != 0.0, axis=1)
@@ -401,12 +411,16 @@ class Polynomial:
         h = (E.shape[1] + 1) // 2
         u1, p = np.unique(E[:, :h], axis=0, return_inverse=True)
         u2, q = np.unique(E[:, h:], axis=0, return_inverse=True)
-        k = self.coef.shape[1]
-        C = np.zeros((u2.shape[0], k, u1.shape[0]))
-        C[q.reshape(-1), :, p.reshape(-1)] = self.coef[keep]
+        n, k = E.shape[1], self.coef.shape[1]
+        tensor = None
+        if k * u1.shape[0] * u2.shape[0] <= SPLIT_COST_RATIO * E.shape[0] * (n + k):
+            C = np.zeros((u2.shape[0], k, u1.shape[0]))
+            C[q.reshape(-1), :, p.reshape(-1)] = self.coef[keep]
+            tensor = C.reshape(u2.shape[0], -1)
         object.__setattr__(self, "_split", h)
         object.__setattr__(self, "_u", (u1, u2))
-        object.__setattr__(self, "_tensor", C.reshape(u2.shape[0], -1))
+        object.__setattr__(self, "_tensor", tensor)
+        object.__setattr__(self, "_kept", (E, self.coef[keep]))
 
     def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 16384
                  ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -415,6 +429,17 @@ class Polynomial:
         k = self.coef.shape[1]
         out = np.empty((N, k))
         D = np.empty((N, k, n)) if jacobian else None
+        if self._tensor is None:
+            E, C = self._kept
+            rows = max(64, (4 * CHUNK_ENTRIES) // (E.shape[0] * (n if jacobian else 1)))
+            for a in range(0, N, rows):
+                sl = slice(a, a + rows)
+                out[sl], Dk = self._direct(X[sl], E, C, jacobian)
+                if jacobian:
+                    D[sl] = Dk
+            if jacobian:
+                D /= self.basis.halfwidth
+            return out, D
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
             P, dP = self.basis._tables(X[sl])  # (n, N, d+1)
@@ -432,6 +457,33 @@ class Polynomial:
         if jacobian:
             D /= self.basis.halfwidth
         return out, D
+
+    def _direct(self, X: np.ndarray, E: np.ndarray, C: np.ndarray, jacobian: bool
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``Ψ(X) @ C`` and (scaled-unit) partials over the kept members E."""
+        P, dP = self.basis._tables(X)  # (n, N, d+1)
+        n = E.shape[1]
+        if not jacobian:
+            V = np.take(P[0], E[:, 0], axis=1)
+            for j in range(1, n):
+                V *= np.take(P[j], E[:, j], axis=1)
+            return V @ C, None
+        F = [np.take(P[j], E[:, j], axis=1) for j in range(n)]
+        prefix: list[np.ndarray | None] = [None]
+        for j in range(n - 1):
+            prefix.append(F[j] if prefix[-1] is None else prefix[-1] * F[j])
+        values = (F[-1] if prefix[-1] is None else prefix[-1] * F[-1]) @ C
+        D = np.empty((X.shape[0], C.shape[1], n))
+        suffix = None
+        for j in reversed(range(n)):
+            part = np.take(dP[j], E[:, j], axis=1)
+            if prefix[j] is not None:
+                part *= prefix[j]
+            if suffix is not None:
+                part *= suffix
+            D[:, :, j] = part @ C
+            suffix = F[j] if suffix is None else suffix * F[j]
+        return values, D
 
 
 def _half(P: np.ndarray, dP: np.ndarray, u: np.ndarray, j0: int, derivative: bool
