@@ -58,14 +58,13 @@ Discrepancies in the paper (checked numerically; see ``docs/quarter_car.md``):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from types import MappingProxyType
 
 import control as ct
 import numpy as np
 
-__all__ = ["DEFAULT_PARAMS", "STATE_NAMES", "quarter_car"]
+__all__ = ["DEFAULT_PARAMS", "STATE_DESCRIPTIONS", "STATE_NAMES", "STATE_UNITS", "quarter_car"]
 
 #: Paper Table 2: Ms (kg), C (N·s/m), Ks1 (N/m), Ks2 (N/m³), Mus (kg), Kt (N/m).
 DEFAULT_PARAMS: Mapping[str, float] = MappingProxyType(
@@ -73,6 +72,14 @@ DEFAULT_PARAMS: Mapping[str, float] = MappingProxyType(
 
 #: States of paper Table 1: x1 (m), x2 (m/s), x3 (m), x4 (m/s).
 STATE_NAMES: tuple[str, ...] = ("chassis_pos", "chassis_vel", "wheel_pos", "wheel_vel")
+#: Units of the states, in the order of `STATE_NAMES`.  `quarter_car` attaches
+#: them to its system as the attribute ``state_units``, which koopreach reads
+#: (with ``state_labels``) to label plots; see `koopreach.plot.state_axis_labels`.
+STATE_UNITS: tuple[str, ...] = ("m", "m/s", "m", "m/s")
+#: What the states are (paper Table 1), in the order of `STATE_NAMES`: axis
+#: labels for figures in the paper's notation (units are added from `STATE_UNITS`).
+STATE_DESCRIPTIONS: tuple[str, ...] = ("$x_1$ chassis displacement", "$x_2$ chassis velocity",
+                                       "$x_3$ wheel displacement", "$x_4$ wheel velocity")
 
 _MASSES = ("Ms", "Mus")
 
@@ -101,23 +108,25 @@ def _check_params(params: Mapping[str, float] | None) -> dict[str, float]:
 def _check_values(params: Mapping[str, float]) -> dict[str, float]:
     """The quarter-car entries of `params` as floats: finite, masses > 0, others >= 0.
 
-    Other entries (parameters of other subsystems of an interconnection,
-    which python-control passes to every subsystem) are ignored.
+    A value may also be an array (one value per state of a batch, which the
+    update function broadcasts).  Other entries (parameters of other
+    subsystems of an interconnection, which python-control passes to every
+    subsystem) are ignored.
     """
     merged = {}
     for name in DEFAULT_PARAMS:
         value = params[name]
         try:
-            value = float(value)
+            arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
             raise ValueError(f"parameter {name} must be a real number, got {value!r}") from None
-        if not math.isfinite(value):
+        if not np.all(np.isfinite(arr)):
             raise ValueError(f"parameter {name} must be finite, got {value}")
-        if name in _MASSES and value <= 0.0:
+        if name in _MASSES and not np.all(arr > 0.0):
             raise ValueError(f"mass {name} must be positive, got {value}")
-        if value < 0.0:
+        if not np.all(arr >= 0.0):
             raise ValueError(f"parameter {name} must be non-negative, got {value}")
-        merged[name] = value
+        merged[name] = float(arr) if arr.ndim == 0 else arr
     return merged
 
 
@@ -181,7 +190,12 @@ def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
     control.NonlinearIOSystem
         States and outputs ``chassis_pos`` (m), ``chassis_vel`` (m/s),
         ``wheel_pos`` (m), ``wheel_vel`` (m/s), in the order of paper Table 1;
-        inputs ``r`` road height (m) and, if `active`, ``F`` (N).
+        inputs ``r`` road height (m) and, if `active`, ``F`` (N).  Its
+        attribute ``state_units`` is `STATE_UNITS`, the states' units in the
+        order of ``state_labels`` (python-control has no units; koopreach's
+        plots read this attribute, and a system of your own may carry one
+        too).  Systems built from it, e.g. by ``control.interconnect``, do not
+        inherit it.
 
     Raises
     ------
@@ -191,5 +205,7 @@ def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
     """
     merged = _check_params(params)
     inputs = ["r", "F"] if active else ["r"]
-    return ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
-                    states=list(STATE_NAMES), params=merged, name=name)
+    sys = ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
+                   states=list(STATE_NAMES), params=merged, name=name)
+    sys.state_units = STATE_UNITS
+    return sys
