@@ -7,10 +7,19 @@ estimator, analyses, plots, and the paper job with its command line.
 
 from . import config
 from ._warnings import AccuracyWarning
-from .analysis.safety import Bound, BoundCheck, DesignPoint, check_bounds, design_sweep, support
+from .analysis.safety import (
+    Bound,
+    BoundCheck,
+    DesignPoint,
+    GuaranteedBound,
+    check_bounds,
+    design_sweep,
+    support,
+)
 from .analysis.sensitivity import SensitivityTable, sensitivity
 from .analysis.tube import simulate_tube
 from .estimator.diagnostics import FitDiagnostics
+from .estimator.guarantee import CalibratedSet, calibrate
 from .estimator.parameters import Interval
 from .estimator.persistence import load
 from .estimator.reach import KoopmanReach
@@ -21,14 +30,16 @@ from .plot import reachable_set_plot
 from .sets.base import ProjectedSet, Set
 from .sets.convex import Ball, Box, Ellipsoid
 from .sets.level import LevelSet
+from .sets.shift import LevelShift
 from .sets.union import UnionSet
 from .systems.half_car import half_car
 from .systems.quarter_car import quarter_car
 
-__all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet",
+__all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet", "LevelShift",
            "quarter_car", "half_car", "simulate_tube", "KoopmanReach", "ReachableSet",
            "FitDiagnostics",
            "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
-           "design_sweep", "DesignPoint", "config", "load", "IntegrationError"]
+           "design_sweep", "DesignPoint", "config", "load", "IntegrationError",
+           "calibrate", "CalibratedSet", "GuaranteedBound"]
 __version__ = "0.1.0"

@@ -19,14 +19,23 @@ fitted flow map, the maximum of ``cᵀ s(x0)`` is searched over the base set
 reachable set's boundary) from many boundary samples, then refined locally
 by SLSQP; for other sets (`koopreach.LevelSet`) ``cᵀx`` is maximized by
 SLSQP subject to ``g(x) <= 0`` from the best boundary samples.  A
-`koopreach.UnionSet` takes the largest support of its members.
+`koopreach.UnionSet` takes the largest support of its members.  The output
+may also be any callable ``g(X)`` of the state (shape (N, n) to (N,)),
+searched likewise from interior samples too.
+
+These are numeric values for the fitted set.  With ``guarantee=(ε, δ)`` on a
+`koopreach.CalibratedSet`, `support` and `check_bounds` return a
+`GuaranteedBound` instead: the fitted set's value plus a margin from true
+simulations, which a fresh true reachable state (drawn as the set was
+calibrated) exceeds with probability at most ε, with confidence 1 − δ; see
+`koopreach.estimator.guarantee` and docs/guarantees.md.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,55 +44,165 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._typing import FloatArray, check_sign, check_times
+from ..estimator.guarantee import CalibratedSet, check_guarantee, sample_size
+from ..estimator.guarantee import statement as guarantee_statement
 from ..estimator.parameters import Interval, split_params
 from ..estimator.reach import KoopmanReach
 from ..estimator.union import reach_union
 from ..executors import run_tasks
 from ..sets.base import Set
-from ..sets.support import direction
+from ..sets.support import Output, as_output
 
-__all__ = ["Bound", "BoundCheck", "DesignPoint", "check_bounds", "design_sweep", "support"]
+__all__ = ["Bound", "BoundCheck", "DesignPoint", "GuaranteedBound", "check_bounds",
+           "design_sweep", "support"]
 
-def support(S: Set, c: ArrayLike, return_state: bool = False
-            ) -> float | tuple[float, FloatArray]:
-    """Largest value of the linear output ``cᵀx`` over a set.
+def support(S: Set, c: ArrayLike | Callable[[FloatArray], ArrayLike],
+            return_state: bool = False, guarantee: tuple[float, float] | None = None
+            ) -> float | tuple[float, FloatArray] | GuaranteedBound:
+    """Largest value of an output, linear ``cᵀx`` or any ``g(x)``, over a set.
 
-    Exact for `Ball` (``cᵀx_c + r|c|``), `Box` (the best corner) and
-    `Ellipsoid` (``cᵀx_c + sqrt(cᵀM⁻¹c)``).  For a `ReachableSet` the flow
-    map is maximized over the base set's boundary: the best of 4000 boundary
+    Exact for a linear output on `Ball` (``cᵀx_c + r|c|``), `Box` (the best
+    corner) and `Ellipsoid` (``cᵀx_c + sqrt(cᵀM⁻¹c)``).  For a
+    `ReachableSet` the flow map is maximized over the base set (over its
+    boundary for a linear output, where the maximum is attained; over
+    boundary and interior samples for a callable one): the best of 4000
     samples, then SLSQP (central-difference derivatives of the flow map)
     from the best six samples at least a quarter of the set's size apart;
-    other sets are searched likewise with ``cᵀx`` under ``g(x) <= 0``.  The
-    numeric value is a lower bound of the exact support of the (fitted) set,
-    and a local search cannot exclude a better, narrower maximum elsewhere.
-    A `UnionSet` gives the largest support of its members.
+    other sets are searched likewise under ``g(x) <= 0``.  The numeric value
+    is a lower bound of the exact support of the (fitted) set, and a local
+    search cannot exclude a better, narrower maximum elsewhere.  A
+    `UnionSet` gives the largest support of its members; a
+    `koopreach.CalibratedSet` ``{L <= margin}`` of a reachable set is the
+    image of ``{g <= margin}`` of the base set and is searched so.
+
+    With ``guarantee=(ε, δ)`` (S a `koopreach.CalibratedSet`, which carries
+    the true system) the result is a `GuaranteedBound`: the support ``h`` of
+    the fitted set ``S.inner`` plus a margin from m = `sample_size` (ε, δ)
+    true reachable states drawn as S was calibrated (its own draws, then
+    fresh ones), ``margin = max(0, (k+1)-th largest of out(y_i) − h)``.  With
+    confidence ``1 − δ`` a fresh state drawn the same way has an output
+    above the bound with probability at most ε — whatever the fit and the
+    local search missed, since h does not depend on the draws.
 
     Parameters
     ----------
     S : Set
         The set.
-    c : array_like, shape (ndim,)
-        The output's coefficients (the output's units per state unit).
+    c : array_like, shape (ndim,), or callable
+        The output's coefficients (the output's units per state unit), or a
+        function ``g(X)`` mapping states X (N, ndim) to outputs (N,).
     return_state : bool
-        Also return a state attaining the maximum (default False).
+        Also return a state attaining the maximum (default False; ignored
+        with a guarantee, whose result holds the witness).
+    guarantee : (epsilon, delta), optional
+        Return a `GuaranteedBound` (see above).
 
     Returns
     -------
     float
-        ``max cᵀx`` over S, in the output's units.
+        The largest output over S, in the output's units.
     ndarray, shape (ndim,)
         The maximizing state, if `return_state`.
+    GuaranteedBound
+        With a guarantee, instead.
 
     Raises
     ------
     TypeError
-        If S is not a `koopreach.Set`.
+        If S is not a `koopreach.Set`, or a guarantee is asked of a set that
+        is not a `koopreach.CalibratedSet`.
     ValueError
-        If c is not a finite vector of the set's dimension.
+        If c is not a finite vector of the set's dimension, g does not map
+        (N, ndim) to (N,), or the guarantee is not a pair in (0, 1).
     """
     if not isinstance(S, Set):
         raise TypeError(f"S must be a koopreach.Set, got {type(S).__name__}")
-    return S.support(direction(c, S.ndim), return_state)
+    out = as_output(c, S)
+    if guarantee is not None:
+        return _guaranteed(S, out, guarantee)
+    return S.support(out, return_state)
+
+
+@dataclass(frozen=True)
+class GuaranteedBound:
+    """An upper bound on an output over the true reachable states, with its guarantee.
+
+    Made by ``support(S, c, guarantee=(ε, δ))`` and
+    ``check_bounds(S, bounds, guarantee=(ε, δ))``.
+
+    Attributes
+    ----------
+    value : float
+        The bound on the output (its units): ``support + margin``.
+    support : float
+        The output's largest value over the fitted (uncalibrated) set.
+    margin : float
+        ``value - support >= 0``, from the true simulations.
+    epsilon, delta : float
+        The guarantee; see `statement`.
+    n_samples : int
+        Number of true simulations m.
+    statement : str
+        The guarantee in one sentence.
+    witness : ndarray, shape (n,)
+        The simulated true state with the largest output (the closest to
+        the bound).
+    witness_initial : ndarray, shape (n,)
+        Its base-set state (initial for forward sets, target for backward).
+    witness_params : dict
+        Its parameter values.
+    bound : Bound or None
+        The bound checked (`check_bounds`), or None (`support`).
+    """
+
+    value: float
+    support: float
+    margin: float
+    epsilon: float
+    delta: float
+    n_samples: int
+    statement: str
+    witness: FloatArray = field(repr=False)
+    witness_initial: FloatArray = field(repr=False)
+    witness_params: dict[str, float] = field(default_factory=dict)
+    bound: Bound | None = None
+
+    @property
+    def slack(self) -> float:
+        """``bound.upper - value``: negative when the bound may be violated."""
+        if self.bound is None:
+            raise ValueError("slack needs a Bound: use check_bounds")
+        return self.bound.upper - self.value
+
+    @property
+    def satisfied(self) -> bool:
+        """Whether the bound holds with the stated guarantee (``slack >= 0``)."""
+        return self.slack >= 0
+
+
+def _guaranteed(S: Set, out: Output, guarantee: Any,
+                bound: Bound | None = None) -> GuaranteedBound:
+    """The guaranteed bound of `support` (see there) for a calibrated set."""
+    eps, delta = check_guarantee(guarantee)
+    if not isinstance(S, CalibratedSet):
+        raise TypeError("guarantee= needs a koopreach.CalibratedSet (from forward/backward("
+                        f"..., guarantee=...) or koopreach.calibrate), got {type(S).__name__}")
+    value, _ = S.inner.maximize(out)
+    k = S.discard
+    m = sample_size(eps, delta, k)
+    draws = S.truly_reachable(m)
+    Y = draws.states[0]
+    Z = out(Y)
+    Z = np.where(np.isfinite(Z), Z, np.inf)
+    top = float(np.partition(Z, m - 1 - k)[m - 1 - k])
+    margin = max(0.0, top - value)
+    i = int(np.argmax(Z))
+    upper = value + margin
+    text = guarantee_statement(S.truth, S.t, epsilon=eps, delta=delta, n_samples=m,
+                               discard=k, sample=S.sample,
+                               subject=f"has {out.label} <= {upper:.6g}")
+    return GuaranteedBound(upper, value, margin, eps, delta, m, text, Y[i],
+                           draws.initial[i], S.truth.params_at(draws.theta[i]), bound)
 
 
 @dataclass(frozen=True)
@@ -189,7 +308,9 @@ def _as_bounds(bounds: Sequence[Bound | tuple], ndim: int) -> list[Bound]:
     return out
 
 
-def check_bounds(S: Set, bounds: Sequence[Bound | tuple]) -> list[BoundCheck]:
+def check_bounds(S: Set, bounds: Sequence[Bound | tuple],
+                 guarantee: tuple[float, float] | None = None
+                 ) -> list[BoundCheck] | list[GuaranteedBound]:
     """Margins of linear output bounds ``cᵀx <= upper`` over a set.
 
     For fixed parameters pass a `ReachableSet`; for `Interval` parameters
@@ -201,27 +322,37 @@ def check_bounds(S: Set, bounds: Sequence[Bound | tuple]) -> list[BoundCheck]:
     Parameters
     ----------
     S : Set
-        The set, e.g. a reachable set at one time.
+        The set, e.g. a reachable set at one time (a
+        `koopreach.CalibratedSet` with a guarantee).
     bounds : sequence of Bound or (c, upper)
         The bounds; a single `Bound` is accepted too.
+    guarantee : (epsilon, delta), optional
+        Check each bound with the guarantee of `support` (see there).
 
     Returns
     -------
-    list of BoundCheck
+    list of BoundCheck, or of GuaranteedBound with a guarantee
         One per bound, in order: support, margin (negative = violated),
-        witness state and its parameter values.
+        witness state and its parameter values; with a guarantee the
+        guaranteed bound, its margin and statement, `slack` (negative =
+        possibly violated) and the simulated witness.
 
     Raises
     ------
     TypeError
-        If S is not a `koopreach.Set`.
+        If S is not a `koopreach.Set` (a `koopreach.CalibratedSet` with a
+        guarantee).
     ValueError
-        If a bound is malformed or does not match the set's dimension.
+        If a bound is malformed or does not match the set's dimension, or
+        the guarantee is not a pair in (0, 1).
     """
     if not isinstance(S, Set):
         raise TypeError(f"S must be a koopreach.Set, got {type(S).__name__}")
+    checked = _as_bounds(bounds, S.ndim)
+    if guarantee is not None:
+        return [_guaranteed(S, Output(np.array(b.c)), guarantee, b) for b in checked]
     checks = []
-    for b in _as_bounds(bounds, S.ndim):
+    for b in checked:
         value, state, params = S.support_witness(np.array(b.c))
         checks.append(BoundCheck(b, value, b.upper - value, state, params))
     return checks

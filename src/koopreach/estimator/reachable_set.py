@@ -22,7 +22,8 @@ from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
 from ..sets.base import Set
-from ..sets.support import best_starts, direction, size
+from ..sets.shift import LevelShift
+from ..sets.support import Output, best_starts, size
 from .fitting import Fit
 from .records import fit_from_record, fit_record
 
@@ -217,43 +218,52 @@ class ReachableSet(Set):
         X, ok = self.pushforward(X0)
         return X[ok & np.all(np.isfinite(X), axis=1)]
 
-    def support(self, c: ArrayLike, return_state: bool = False
-                ) -> float | tuple[float, FloatArray]:
-        """``max cᵀx`` over the set, searched over the base set through the flow map.
+    def maximize(self, out: Output) -> tuple[float, FloatArray]:
+        """The largest output over the set, searched over the base set through the flow map.
 
-        The maximum of ``cᵀ s(x0)`` is attained on the base set's boundary,
-        which the flow maps onto this set's boundary: the best of
-        ``support.n_candidates`` boundary samples is refined by SLSQP
-        (central-difference derivatives of the flow map) from the best
-        ``support.n_starts`` samples kept apart.  A lower bound of the fitted
-        set's support; a local search cannot exclude a narrower maximum.
+        The output of ``s(x0)`` is maximized over x0 in the base set (over its
+        boundary for a linear output, where the maximum is attained, since the
+        flow maps the base set's boundary onto this set's; over boundary and
+        interior samples for a callable one): the best of
+        ``support.n_candidates`` samples, refined by SLSQP (central-difference
+        derivatives of the flow map) from the best ``support.n_starts``
+        samples kept apart.  A lower bound of the fitted set's support; a
+        local search cannot exclude a narrower maximum elsewhere.
         """
-        c = direction(c, self.ndim)
-        base = self.base_set
+        return self._image_maximum(out, self.base_set)
+
+    def maximize_shifted(self, out: Output, margin: float) -> tuple[float, FloatArray]:
+        """Over ``{level <= margin}``: the image of the base set's ``{g <= margin}``."""
+        return self._image_maximum(out, LevelShift(self.base_set, margin))
+
+    def _image_maximum(self, out: Output, base: Set) -> tuple[float, FloatArray]:
         X0 = base.sample_boundary(defaults["support.n_candidates"], seed=0)
+        if not out.linear:
+            X0 = np.vstack([X0, base.sample(defaults["support.n_candidates"], seed=1)])
         X, ok = self.pushforward(X0)
         X0, X = X0[ok], X[ok]
         if len(X) == 0:
             raise RuntimeError(f"the flow map of {self!r} failed on every boundary sample")
-        best = int(np.argmax(X @ c))
-        value, state = float(X[best] @ c), X[best]
+        values = out(X)
+        best = int(np.argmax(values))
+        value, state = float(values[best]), X[best]
         step = defaults["support.fd_step"] * size(base)
         n = base.ndim
 
         def objective(x0: FloatArray) -> tuple[float, FloatArray]:
-            """``-cᵀ s(x0)`` and its central-difference gradient, in one pushforward."""
+            """``-out(s(x0))`` and its central-difference gradient, in one pushforward."""
             P = np.vstack([x0, x0 + step * np.eye(n), x0 - step * np.eye(n)])
-            Y = self.pushforward(P)[0] @ c
+            Y = out(self.pushforward(P)[0])
             return -Y[0], -(Y[1:n + 1] - Y[n + 1:]) / (2 * step)
 
-        for x0 in best_starts(X0, X @ c, size(base)):
+        for x0 in best_starts(X0, values, size(base)):
             res = minimize(objective, x0, jac=True, method="SLSQP",
                            options={"ftol": 1e-12, "maxiter": 100},
                            **base.optimizer_constraints())
             Y, ok1 = self.pushforward(res.x)
-            if ok1[0] and base.level(res.x)[0] <= 1e-9 and float(Y[0] @ c) > value:
-                value, state = float(Y[0] @ c), Y[0]
-        return (value, state) if return_state else value
+            if ok1[0] and base.level(res.x)[0] <= 1e-9 and float(out(Y)[0]) > value:
+                value, state = float(out(Y)[0]), Y[0]
+        return value, state
 
     def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
         """The fitted flow map and base set for `Set.save`; see `Set.to_record`."""

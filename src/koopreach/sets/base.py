@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from .._typing import FloatArray, SeedLike, check_count
 from .projection import HiddenMinimization
 from .sampling import rejection
-from .support import direction, maximize_linear
+from .support import Output, as_output, maximize_output
 
 __all__ = ["Set", "ProjectedSet"]
 
@@ -75,6 +75,8 @@ class Set(abc.ABC):
     """
 
     ndim: int
+    #: Whether `sample_boundary` is uniform in surface area (exact samplers).
+    uniform_boundary: bool = False
 
     @abc.abstractmethod
     def level(self, X: ArrayLike) -> FloatArray:
@@ -239,20 +241,21 @@ class Set(abc.ABC):
         """
         return ProjectedSet(self, self.dims_of(dims))
 
-    def support(self, c: ArrayLike, return_state: bool = False
-                ) -> float | tuple[float, FloatArray]:
-        """Largest value of the linear output ``cᵀx`` over the set.
+    def support(self, c: ArrayLike | Callable[[FloatArray], ArrayLike],
+                return_state: bool = False) -> float | tuple[float, FloatArray]:
+        """Largest value of an output over the set: linear ``cᵀx`` or any ``g(x)``.
 
-        The default maximizes ``cᵀx`` subject to ``g(x) <= 0`` by SLSQP from
-        the best boundary samples (`koopreach.sets.support`): a lower bound
-        of the exact support, which a local search cannot prove global.  Set
-        types with a closed form (`Ball`, `Box`, `Ellipsoid`) override it,
-        and reachable sets search over their base set.
+        The default maximizes the output subject to ``g(x) <= 0`` by SLSQP
+        from the best samples (`koopreach.sets.support`): a lower bound of
+        the exact support, which a local search cannot prove global.  Set
+        types with a closed form (`Ball`, `Box`, `Ellipsoid`, linear outputs)
+        override `maximize`, and reachable sets search over their base set.
 
         Parameters
         ----------
-        c : array_like, shape (ndim,)
-            The output's coefficients (output units per state unit).
+        c : array_like, shape (ndim,), or callable
+            The output's coefficients (output units per state unit), or a
+            function mapping states (N, ndim) to outputs (N,).
         return_state : bool
             Also return a maximizing state (default False).
 
@@ -260,10 +263,23 @@ class Set(abc.ABC):
         -------
         float, or (float, ndarray of shape (ndim,)) if `return_state`
         """
-        value, state = maximize_linear(self, direction(c, self.ndim))
+        value, state = self.maximize(as_output(c, self))
         return (value, state) if return_state else value
 
-    def support_witness(self, c: ArrayLike) -> tuple[float, FloatArray, dict[str, float]]:
+    def maximize(self, out: Output) -> tuple[float, FloatArray]:
+        """The largest value of `out` over the set and a state attaining it (see `support`)."""
+        return maximize_output(self, out)
+
+    def maximize_shifted(self, out: Output, margin: float) -> tuple[float, FloatArray] | None:
+        """`maximize` over ``{level <= margin}`` where the set knows a better route, else None.
+
+        Reachable sets search their base set's ``{g <= margin}``; the default
+        has no better route than the generic search over the shifted set.
+        """
+        return None
+
+    def support_witness(self, c: ArrayLike | Callable[[FloatArray], ArrayLike]
+                        ) -> tuple[float, FloatArray, dict[str, float]]:
         """The support in direction c, a state attaining it, and its parameter values.
 
         The parameter values are those the attaining state was reached with
@@ -281,7 +297,7 @@ class Set(abc.ABC):
         state : ndarray, shape (ndim,)
         params : dict
         """
-        value, state = self.support(c, return_state=True)
+        value, state = self.maximize(as_output(c, self))
         return value, state, dict(getattr(self, "params", None) or {})
 
     def optimizer_constraints(self) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from scipy.linalg import solve_triangular
 from .._typing import FloatArray, SeedLike, as_vector, check_count, readonly
 from .base import Set
 from .sampling import rejection, unit_ball, unit_vectors
-from .support import direction
+from .support import Output
 
 __all__ = ["Ball", "Box", "Ellipsoid"]
 
@@ -67,6 +67,8 @@ class Ball(_ArrayFields, Set):
         The radius ``r``, positive and finite.
     """
 
+    uniform_boundary = True  # exact samplers, uniform in surface area
+
     center: FloatArray
     radius: float
 
@@ -112,14 +114,14 @@ class Ball(_ArrayFields, Set):
         """Rebuild from `to_record`'s output; see `Set.from_record`."""
         return cls(arrays[f"{prefix}.center"], float(arrays[f"{prefix}.radius"]))
 
-    def support(self, c: ArrayLike, return_state: bool = False
-                ) -> float | tuple[float, FloatArray]:
-        """Exact support ``cᵀx_c + r|c|``, attained at ``x_c + r c/|c|``; see `Set.support`."""
-        c = direction(c, self.ndim)
+    def maximize(self, out: Output) -> tuple[float, FloatArray]:
+        """Exact for ``cᵀx``: ``cᵀx_c + r|c|`` at ``x_c + r c/|c|``; see `Set.maximize`."""
+        if not out.linear:
+            return super().maximize(out)
+        c = out.c
         norm = float(np.linalg.norm(c))
         u = c / norm if norm > 0 else np.zeros_like(c)
-        value, state = float(c @ self.center) + self.radius * norm, self.center + self.radius * u
-        return (value, state) if return_state else value
+        return float(c @ self.center) + self.radius * norm, self.center + self.radius * u
 
     def quadratic_form(self) -> tuple[FloatArray, FloatArray] | None:
         """``(c, I/r²)``; None for a subclass that redefines the level."""
@@ -197,6 +199,8 @@ class Box(_ArrayFields, Set):
         The upper corner, finite and ``> lower`` in every coordinate.
     """
 
+    uniform_boundary = True  # exact samplers, uniform in surface area
+
     lower: FloatArray
     upper: FloatArray
 
@@ -256,12 +260,13 @@ class Box(_ArrayFields, Set):
         """Rebuild from `to_record`'s output; see `Set.from_record`."""
         return cls(arrays[f"{prefix}.lower"], arrays[f"{prefix}.upper"])
 
-    def support(self, c: ArrayLike, return_state: bool = False
-                ) -> float | tuple[float, FloatArray]:
-        """Exact support at the best corner; see `Set.support`."""
-        c = direction(c, self.ndim)
+    def maximize(self, out: Output) -> tuple[float, FloatArray]:
+        """Exact for ``cᵀx``: the best corner; see `Set.maximize`."""
+        if not out.linear:
+            return super().maximize(out)
+        c = out.c
         x = np.where(c > 0, self.upper, np.where(c < 0, self.lower, (self.lower + self.upper) / 2))
-        return (float(c @ x), x) if return_state else float(c @ x)
+        return float(c @ x), x
 
     def optimizer_constraints(self) -> dict[str, Any]:
         """The box as SLSQP bounds; see `Set.optimizer_constraints`."""
@@ -344,6 +349,8 @@ class Ellipsoid(_ArrayFields, Set):
         of 1e-10 (it is stored symmetrized) and positive definite.
     """
 
+    uniform_boundary = True  # exact samplers, uniform in surface area
+
     center: FloatArray
     matrix: FloatArray
     _chol: FloatArray = dataclasses.field(init=False, repr=False, compare=False)
@@ -404,15 +411,14 @@ class Ellipsoid(_ArrayFields, Set):
         """Rebuild from `to_record`'s output; see `Set.from_record`."""
         return cls(arrays[f"{prefix}.center"], arrays[f"{prefix}.matrix"])
 
-    def support(self, c: ArrayLike, return_state: bool = False
-                ) -> float | tuple[float, FloatArray]:
-        """Exact support ``cᵀx_c + sqrt(cᵀM⁻¹c)``; see `Set.support`."""
-        c = direction(c, self.ndim)
+    def maximize(self, out: Output) -> tuple[float, FloatArray]:
+        """Exact for ``cᵀx``: ``cᵀx_c + sqrt(cᵀM⁻¹c)``; see `Set.maximize`."""
+        if not out.linear:
+            return super().maximize(out)
+        c = out.c
         w = np.linalg.solve(self.matrix, c)  # M⁻¹c
         q = math.sqrt(max(float(c @ w), 0.0))
-        x = self.center + (w / q if q > 0 else 0.0)
-        value = float(c @ self.center) + q
-        return (value, x) if return_state else value
+        return float(c @ self.center) + q, self.center + (w / q if q > 0 else 0.0)
 
     def quadratic_form(self) -> tuple[FloatArray, FloatArray] | None:
         """``(c, M)``; None for a subclass that redefines the level."""

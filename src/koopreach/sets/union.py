@@ -8,7 +8,7 @@ of one dimension can be united directly.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -16,7 +16,8 @@ from numpy.typing import ArrayLike
 
 from .._typing import FloatArray, SeedLike, check_count
 from .base import Set
-from .support import direction
+from .shift import LevelShift
+from .support import Output, as_output
 
 __all__ = ["UnionSet"]
 
@@ -174,18 +175,25 @@ class UnionSet(Set):
         X = np.concatenate(kept)
         return X[rng.choice(len(X), n, replace=False)]
 
-    def support(self, c: ArrayLike, return_state: bool = False
-                ) -> float | tuple[float, FloatArray]:
-        """The largest support of the members; see `Set.support`."""
-        value, state, _ = self.support_witness(c)
-        return (value, state) if return_state else value
+    def maximize(self, out: Output) -> tuple[float, FloatArray]:
+        """The largest member value of `out`; see `Set.maximize`."""
+        value, state, _ = self._best_member(out)
+        return value, state
 
-    def support_witness(self, c: ArrayLike) -> tuple[float, FloatArray, dict[str, float]]:
+    def maximize_shifted(self, out: Output, margin: float) -> tuple[float, FloatArray] | None:
+        """Over ``{min_i g_i <= margin}``, the union of the members' shifted sets."""
+        found = [LevelShift(m, margin).maximize(out) for m in self.members]
+        return max(found, key=lambda vs: vs[0])
+
+    def support_witness(self, c: ArrayLike | Callable[[FloatArray], ArrayLike]
+                        ) -> tuple[float, FloatArray, dict[str, float]]:
         """The largest member support, its state, and that member's parameter values."""
-        c = direction(c, self.ndim)
-        found = self._supports.get(tuple(c.tolist())) or [
-            m.support(c, return_state=True) for m in self.members]
+        value, state, i = self._best_member(as_output(c, self))
+        params = {**self.values[i], **(getattr(self.members[i], "params", None) or {})}
+        return value, state, params
+
+    def _best_member(self, out: Output) -> tuple[float, FloatArray, int]:
+        known = self._supports.get(tuple(out.c.tolist())) if out.linear else None
+        found = known or [m.maximize(out) for m in self.members]
         i = int(np.argmax([v for v, _ in found]))
-        member = self.members[i]
-        params = {**self.values[i], **(getattr(member, "params", None) or {})}
-        return float(found[i][0]), found[i][1], params
+        return float(found[i][0]), found[i][1], i
