@@ -9,7 +9,7 @@ import control as ct
 import numpy as np
 
 from .._typing import FloatArray
-from ..koopman.eigenfunctions import spectrum
+from ..koopman.spectrum import spectrum
 from ..systems.dynamics import VectorField, vector_field
 
 __all__ = ["Model", "make_model"]

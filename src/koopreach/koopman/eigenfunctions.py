@@ -51,7 +51,7 @@ import scipy.sparse
 from ..koopman.basis import Basis, Polynomial
 from ..koopman.spectrum import real_rows, spectrum
 
-__all__ = ["Eigenfunctions", "FitReport", "fit_eigenfunctions", "spectrum"]
+__all__ = ["Eigenfunctions", "FitReport", "fit_eigenfunctions"]
 
 #: Regularization path of the ℓ1 weight, relative to μ_max (decades).
 L1_PATH = tuple(10.0 ** -k for k in range(1, 10))
