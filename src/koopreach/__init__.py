@@ -39,11 +39,13 @@ from .sets.convex import Ball, Box, Ellipsoid
 from .sets.level import LevelSet
 from .sets.shift import LevelShift
 from .sets.union import UnionSet
+from .systems.half_car import half_car
 from .systems.quarter_car import quarter_car
 from .systems.road import BumpRoad, RoadOutput, road_car, road_outputs
 
 __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet", "LevelShift",
-           "quarter_car", "simulate_tube", "KoopmanReach", "ReachableSet", "FitDiagnostics",
+           "quarter_car", "half_car", "simulate_tube", "KoopmanReach", "ReachableSet",
+           "FitDiagnostics",
            "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
            "design_sweep", "DesignPoint", "config", "load", "IntegrationError",

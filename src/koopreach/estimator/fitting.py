@@ -18,6 +18,7 @@ import numpy as np
 
 from .._typing import FloatArray
 from ..config import defaults
+from ..koopman.basis import LegendreBasis
 from ..koopman.conjugacy import Conjugacy, Segment
 from ..koopman.eigenfunctions import fit_eigenfunctions
 from ..koopman.flow import IntegrationError, flow
@@ -117,7 +118,7 @@ def degrees(n: int, degree: int | None) -> tuple[int, ...]:
 
 def basis_size(n: int, degree: int) -> int:
     """Number of terms of the total-degree basis, C(n + d, d)."""
-    return math.comb(n + degree, n)
+    return LegendreBasis.count(n, degree)
 
 
 def initial_states(S: Any, n_traj: int, rng: np.random.Generator) -> FloatArray:
@@ -206,19 +207,37 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
 
 def _refine(tube: _Tube, S: Any, ladder: tuple[int, ...], options: FitOptions,
             rng: np.random.Generator) -> tuple[Conjugacy, dict[str, Any]]:
-    """Raise the degree on one segment, then bisect the worst segments, until ``tol``.
+    """Climb the degree ladder on one segment, bisecting the worst segments, until ``tol``.
 
-    A fixed region admits one segment only.  Bisection stops when three
-    bisections did not gain ``1 − fit.bisection_gain``: more will not help.
+    At each degree one segment is fitted first.  The horizon is bisected at
+    that degree before the next is tried when the next degree's basis is
+    more than ``fit.bisect_first_growth`` times larger (two segments cost
+    about twice one; degree 3 → 5 at n = 8 costs 7.8× the terms), and always
+    at the last degree.  A fixed region admits one segment only.
     """
     R = set_size(S)
+    n = tube.model.xeq.size
     best = None
-    deg = ladder[0]
-    for deg in ladder:
+    for i, deg in enumerate(ladder):
         segs = [_fit_segment(tube, 0, tube.times.size - 1, deg, options, rng)]
-        best = _better(best, _assess(tube, segs, S, R, deg))
+        here = _assess(tube, segs, S, R, deg)
+        if here[1]["boundary_error"] > options.tol and (
+                i + 1 == len(ladder) or basis_size(n, ladder[i + 1])
+                > defaults["fit.bisect_first_growth"] * basis_size(n, deg)):
+            here = _bisect(tube, S, R, segs, deg, here, options, rng)
+        best = _better(best, here)
         if best[1]["boundary_error"] <= options.tol:
             break
+    return best
+
+
+def _bisect(tube: _Tube, S: Any, R: float, segs: list[_Piece], deg: int, best: tuple,
+            options: FitOptions, rng: np.random.Generator) -> tuple[Conjugacy, dict[str, Any]]:
+    """Bisect the segment with the largest own error until ``tol``, at degree `deg`.
+
+    Stops when three bisections did not gain ``1 − fit.bisection_gain``: more
+    will not help.
+    """
     history = [best[1]["boundary_error"]]
     gain = defaults["fit.bisection_gain"]
     while (best[1]["boundary_error"] > options.tol and tube.fit_data is None
@@ -249,10 +268,10 @@ def _fit_segment(tube: _Tube, a: int, b: int, degree: int, options: FitOptions,
             X = X[rng.choice(X.shape[0], most, replace=False)]
     FX = tube.model.field(X.T).T
     hold = rng.random(X.shape[0]) < defaults["fit.holdout"]
-    lo, hi = X.min(axis=0), X.max(axis=0)
-    pad = 0.05 * (hi - lo) + 1e-12
-    ef, cond = fit_eigenfunctions(tube.model.A, tube.model.xeq, X[~hold], FX[~hold],
-                                  degree, lo - pad, hi + pad, solver=options.solver)
+    ef, report = fit_eigenfunctions(tube.model.A, tube.model.xeq, X[~hold], FX[~hold],
+                                    LegendreBasis.on_data(X, degree),
+                                    route=defaults["fit.route"], solver=options.solver)
+    cond = report.condition
     seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)
     # The segment's own error: validation states at its end mapped back over
     # its length, against their true states at its start, in units of the
