@@ -7,6 +7,7 @@ nav:
   - Getting started: index.md
   - Paper reproduction: paper.md
   - Quarter-car model: quarter_car.md
+  - Half-car model: half_car.md
   - Method: method.md
   - Guarantees: guarantees.md
   - Sensitivity: sensitivity.md

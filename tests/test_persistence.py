@@ -60,3 +60,16 @@ def test_sets_defined_by_code_refuse_to_save(tmp_path):
     np.savez(tmp_path / "plain.npz", a=np.zeros(2))
     with pytest.raises(ValueError, match="not a koopreach set file"):
         kr.load(tmp_path / "plain.npz")
+
+
+def test_another_basis_family_round_trips(tmp_path):
+    from koopreach.koopman.basis import MonomialBasis
+
+    reach = kr.KoopmanReach(kr.quarter_car(), basis=MonomialBasis)
+    R = reach.forward(PAPER_BALL, 0.1)
+    assert all(type(s.ef.basis) is MonomialBasis for s in R.fit.conjugacy.segments)
+    R.save(tmp_path / "m.npz")
+    X = PAPER_BALL.sample(300, seed=5) * [1.0, 2.0, 1.0, 5.0]
+    np.testing.assert_array_equal(kr.load(tmp_path / "m.npz").level(X), R.level(X))
+    with pytest.raises(TypeError, match="basis must be"):
+        kr.KoopmanReach(kr.quarter_car(), basis="legendre")

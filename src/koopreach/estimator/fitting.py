@@ -18,7 +18,7 @@ import numpy as np
 
 from .._typing import FloatArray
 from ..config import defaults
-from ..koopman.basis import LegendreBasis
+from ..koopman.basis import Basis
 from ..koopman.conjugacy import Conjugacy, Segment
 from ..koopman.eigenfunctions import fit_eigenfunctions
 from ..koopman.flow import IntegrationError, flow
@@ -45,6 +45,7 @@ class FitOptions:
     object and the ``fit.*`` settings of `koopreach.config.defaults`.
     """
 
+    basis: type[Basis]
     degree: int | None
     region: Any
     method: str
@@ -116,9 +117,9 @@ def degrees(n: int, degree: int | None) -> tuple[int, ...]:
     return tuple(defaults["fit.degrees"].get(n, defaults["fit.degrees_large"]))
 
 
-def basis_size(n: int, degree: int) -> int:
-    """Number of terms of the total-degree basis, C(n + d, d)."""
-    return LegendreBasis.count(n, degree)
+def basis_size(basis: type[Basis], n: int, degree: int) -> int:
+    """Number of terms of the basis family for n states at `degree`."""
+    return basis.count(n, degree)
 
 
 def initial_states(S: Any, n_traj: int, rng: np.random.Generator) -> FloatArray:
@@ -173,8 +174,8 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     rng = np.random.default_rng(options.seed)
     ladder = degrees(n, options.degree)
     low, high, per_term = defaults["fit.trajectories"]
-    n_traj = options.n_trajectories or int(min(max(low, per_term * basis_size(n, max(ladder))),
-                                               high))
+    largest = basis_size(options.basis, n, max(ladder))
+    n_traj = options.n_trajectories or int(min(max(low, per_term * largest), high))
     X0 = initial_states(S, n_traj, rng)
     Xv = S.sample_boundary(defaults["fit.n_validation"], seed=rng)
     times = time_grid(model, horizon)
@@ -192,7 +193,7 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     slices = np.stack([data.min(axis=1), data.max(axis=1)], axis=1)
     region = options.region
     fit_data = None if region is None else region.sample(
-        defaults["fit.points_per_term"] * basis_size(n, max(ladder)), seed=rng)
+        defaults["fit.points_per_term"] * largest, seed=rng)
     tube = _Tube(model, data, valid, times, sign, fit_data)
     conj, info = _refine(tube, S, ladder, options, rng)
     allX = data.reshape(-1, n) if fit_data is None else fit_data
@@ -222,8 +223,8 @@ def _refine(tube: _Tube, S: Any, ladder: tuple[int, ...], options: FitOptions,
         segs = [_fit_segment(tube, 0, tube.times.size - 1, deg, options, rng)]
         here = _assess(tube, segs, S, R, deg)
         if here[1]["boundary_error"] > options.tol and (
-                i + 1 == len(ladder) or basis_size(n, ladder[i + 1])
-                > defaults["fit.bisect_first_growth"] * basis_size(n, deg)):
+                i + 1 == len(ladder) or basis_size(options.basis, n, ladder[i + 1])
+                > defaults["fit.bisect_first_growth"] * basis_size(options.basis, n, deg)):
             here = _bisect(tube, S, R, segs, deg, here, options, rng)
         best = _better(best, here)
         if best[1]["boundary_error"] <= options.tol:
@@ -263,13 +264,13 @@ def _fit_segment(tube: _Tube, a: int, b: int, degree: int, options: FitOptions,
         X = tube.fit_data
     else:
         X = tube.data[max(a - 1, 0):b + 2].reshape(-1, n)
-        most = defaults["fit.points_per_term"] * basis_size(n, degree)
+        most = defaults["fit.points_per_term"] * basis_size(options.basis, n, degree)
         if X.shape[0] > most:
             X = X[rng.choice(X.shape[0], most, replace=False)]
     FX = tube.model.field(X.T).T
     hold = rng.random(X.shape[0]) < defaults["fit.holdout"]
     ef, report = fit_eigenfunctions(tube.model.A, tube.model.xeq, X[~hold], FX[~hold],
-                                    LegendreBasis.on_data(X, degree),
+                                    options.basis.on_data(X, degree),
                                     route=defaults["fit.route"], solver=options.solver)
     cond = report.condition
     seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike
 from .._typing import FloatArray, check_sign, check_times
 from .._warnings import AccuracyWarning
 from ..config import fit_settings
+from ..koopman.basis import Basis, LegendreBasis
 from ..sets.base import Set
 from .fitting import Fit, FitOptions, fit_tube, untrusted_message
 from .guarantee import apply_guarantee, check_guarantee
@@ -56,6 +57,10 @@ class KoopmanReach:
     degree : int, optional
         Total degree of the eigenfunctions' polynomial basis.  Default: chosen
         by the refinement (``fit.degrees`` of `koopreach.config.defaults`).
+    basis : type, optional
+        The polynomial basis family of the eigenfunctions, a subclass of
+        `koopreach.koopman.basis.Basis` (default `LegendreBasis`, orthogonal
+        on the data's box; `MonomialBasis` is the other member).
     region : Set, optional
         Fit on uniform samples of this set (e.g. the paper's ``Box(-1, 1)``)
         instead of on the query's tube; one segment only.
@@ -106,7 +111,8 @@ class KoopmanReach:
 
     def __init__(self, sys: ct.NonlinearIOSystem, xeq: ArrayLike | None = None,
                  ueq: ArrayLike | None = None, params: Mapping[str, float] | None = None, *,
-                 degree: int | None = None, region: Set | None = None, method: str = "flow",
+                 degree: int | None = None, basis: type[Basis] = LegendreBasis,
+                 region: Set | None = None, method: str = "flow",
                  order: int = 4, solver: str = "osqp", tol: float = 2.5e-4,
                  max_segments: int = 16, n_trajectories: int | None = None, seed: int = 0):
         if not isinstance(sys, ct.NonlinearIOSystem):
@@ -119,6 +125,9 @@ class KoopmanReach:
             raise ValueError(
                 f"solver {solver!r} is not an installed qpsolvers backend; "
                 f"available: {qpsolvers.available_solvers}")
+        if not (isinstance(basis, type) and issubclass(basis, Basis)):
+            raise TypeError(f"basis must be a koopreach.koopman.basis.Basis subclass, got "
+                            f"{basis!r}")
         if degree is not None and (not isinstance(degree, int) or degree < 2):
             raise ValueError(f"degree must be an integer >= 2, got {degree!r}")
         if not isinstance(order, int) or order < 1:
@@ -142,6 +151,7 @@ class KoopmanReach:
         self.ueq = ueq
         self.params = dict(params or {})
         self.degree = degree
+        self.basis = basis
         self.region = region
         self.method = method
         self.order = order
@@ -156,8 +166,8 @@ class KoopmanReach:
     def get_params(self) -> dict[str, Any]:
         """The constructor arguments, by name (as scikit-learn's estimators)."""
         return {"sys": self.sys, "xeq": self.xeq, "ueq": self.ueq, "params": self.params,
-                "degree": self.degree, "region": self.region, "method": self.method,
-                "order": self.order, "solver": self.solver, "tol": self.tol,
+                "degree": self.degree, "basis": self.basis, "region": self.region,
+                "method": self.method, "order": self.order, "solver": self.solver, "tol": self.tol,
                 "max_segments": self.max_segments, "n_trajectories": self.n_trajectories,
                 "seed": self.seed}
 
@@ -206,8 +216,9 @@ class KoopmanReach:
 
     # -- fitting ---------------------------------------------------------------
     def _options(self) -> FitOptions:
-        return FitOptions(self.degree, self.region, self.method, self.order, self.solver,
-                          float(self.tol), self.max_segments, self.n_trajectories, self.seed)
+        return FitOptions(self.basis, self.degree, self.region, self.method, self.order,
+                          self.solver, float(self.tol), self.max_segments, self.n_trajectories,
+                          self.seed)
 
     def fit(self, initial_set: Set, t: float | Sequence[float], direction: str = "forward",
             params: Mapping[str, float] | None = None) -> KoopmanReach:

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from ..koopman.basis import LegendreBasis
+from ..koopman.basis import Basis, LegendreBasis, MonomialBasis
 from ..koopman.conjugacy import Conjugacy, Segment
 from ..koopman.eigenfunctions import Eigenfunctions
 from ..koopman.modes import ModeExpansion
@@ -16,15 +16,21 @@ from .fitting import Fit
 __all__ = ["fit_from_record", "fit_record"]
 
 
-def _basis_record(basis: LegendreBasis, prefix: str, arrays: dict[str, np.ndarray]) -> dict:
+#: The basis families a file may name, by their ``kind``.
+BASES = {cls.__name__: cls for cls in (LegendreBasis, MonomialBasis)}
+
+
+def _basis_record(basis: Basis, prefix: str, arrays: dict[str, np.ndarray]) -> dict:
     arrays[f"{prefix}.lower"], arrays[f"{prefix}.upper"] = basis.lower, basis.upper
     return {"kind": type(basis).__name__, "degree": int(basis.degree)}
 
 
-def _basis(meta: dict, prefix: str, arrays: Any) -> LegendreBasis:
-    if meta["kind"] != "LegendreBasis":
-        raise ValueError(f"unknown basis kind {meta['kind']!r} in the file")
-    return LegendreBasis(arrays[f"{prefix}.lower"], arrays[f"{prefix}.upper"], meta["degree"])
+def _basis(meta: dict, prefix: str, arrays: Any) -> Basis:
+    if meta["kind"] not in BASES:
+        raise ValueError(f"unknown basis kind {meta['kind']!r} in the file; known: "
+                         f"{sorted(BASES)}")
+    return BASES[meta["kind"]](arrays[f"{prefix}.lower"], arrays[f"{prefix}.upper"],
+                               meta["degree"])
 
 
 def _ef_record(ef: Eigenfunctions, prefix: str, arrays: dict[str, np.ndarray]) -> dict:
