@@ -1,1 +1,1 @@
-"""."""
+"""Systems (layer 1): batched vector fields of python-control systems, and vehicle models."""
