@@ -1,1 +1,1 @@
-"""Koopman core (layer 2): polynomial bases, spectrum, eigenfunction fit, conjugacy, modes, flows."""
+"""Koopman core (layer 2): bases, spectrum, eigenfunction fit, conjugacy, modes, flows."""
