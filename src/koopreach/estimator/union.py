@@ -213,16 +213,9 @@ def _build(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[str, A
     history: list[float] = []
     converged = True
     while True:
-        if directions is None:
-            old = [u for u in members if u not in new]
-            gain = _boundary_excess([members[u][1] for u in new], [members[u][0] for u in old])
-            excess = dict(zip(new, gain, strict=True))
-            scores = [max(excess[u] for u in new if _in_cell(u, cell)) for cell in pending]
-        else:
-            scores = _support_scores(pending, {u: m[1] for u, m in members.items()}, directions)
-        scores = [score / size for score in scores]
-        history.append(max(scores))
-        pending = [half for cell, score in zip(pending, scores, strict=True) if score > tol
+        scores = _cell_scores(pending, new, members, directions)
+        history.append(max(scores) / size)
+        pending = [half for cell, score in zip(pending, scores, strict=True) if score > tol * size
                    for half in _halves(cell)]
         if not pending:
             break
@@ -233,17 +226,38 @@ def _build(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[str, A
             warnings.warn(
                 f"the union over {names} did not converge within {max_members} parameter "
                 f"values: the last refinement moved its boundary by {history[-1]:.2e} of the "
-                f"set's size (tol {tol:.1e}); it may be missing states near its boundary",
+                f"set's size (tol {tol:.1e}); it may be missing states near its boundary.  "
+                "Try a narrower interval, max_members=, directions= (support refinement) "
+                "or guarantee= for an outer set (see docs/limitations.md)",
                 AccuracyWarning, stacklevel=4)
             break
         evaluate(new)
-    points = list(members)
-    diagnostics = {"n_members": len(points), "rounds": len(history), "converged": converged,
+    diagnostics = {"n_members": len(members), "rounds": len(history), "converged": converged,
                    "excess": history[-1], "history": history, "tol": tol,
                    "criterion": "boundary" if directions is None else "support"}
-    values = [value(u) for u in points]
+    return _per_time(members, [value(u) for u in members], ts.size, params, diagnostics,
+                     directions)
+
+
+def _cell_scores(pending: list[Cell], new: list[tuple[float, ...]],
+                 members: Mapping[tuple[float, ...], tuple[list[Any], list]],
+                 directions: FloatArray | None) -> list[float]:
+    """How far each pending cell may still move the union (state units)."""
+    if directions is not None:
+        return _support_scores(pending, {u: m[1] for u, m in members.items()}, directions)
+    old = [u for u in members if u not in new]
+    gain = _boundary_excess([members[u][1] for u in new], [members[u][0] for u in old])
+    excess = dict(zip(new, gain, strict=True))
+    return [max(excess[u] for u in new if _in_cell(u, cell)) for cell in pending]
+
+
+def _per_time(members: Mapping[tuple[float, ...], tuple[list[Any], list]],
+              values: list[dict[str, float]], n_times: int, params: Mapping[str, Any],
+              diagnostics: dict[str, Any], directions: FloatArray | None) -> list[UnionSet]:
+    """One `UnionSet` per time from the members' sets (and supports, if refined on them)."""
+    points = list(members)
     unions = []
-    for i in range(ts.size):
+    for i in range(n_times):
         supports = None if directions is None else {
             tuple(c.tolist()): [members[u][1][i][d] for u in points]
             for d, c in enumerate(directions)}
@@ -267,7 +281,7 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
 
     See the module docstring for the construction and what it claims.
     ``reach.forward(S0, t, params={"Ks1": Interval(4000, 7000)})`` is the
-    same with the default options, serially and without a progress bar.
+    same with the default options, serially (with a progress bar per round).
 
     Parameters
     ----------
@@ -369,4 +383,4 @@ def build_union(reach: Any, S: Any, ts: FloatArray, sign: int,
         One per time.
     """
     return _build(reach, S, ts, sign, params, defaults["union.tol"],
-                  defaults["union.max_members"], defaults["union.n_boundary"], None, None, False)
+                  defaults["union.max_members"], defaults["union.n_boundary"], None, None, True)
