@@ -16,7 +16,7 @@
 
 Ground truth: states in a ±5 % shell around the ball (radius 0.3 about
 (0.5, 0.5, 0, 0), the initial or target set) are flowed by
-`koopreach.flow.flow` (DOP853, rtol 1e-10); the image of a shell state is in
+`koopreach.koopman.flow.flow` (DOP853, rtol 1e-10); the image of a shell state is in
 the forward (backward) set at time t exactly when the shell state is in the
 ball.  ``shell_agreement`` is the fraction of images the Koopman set
 classifies so, ``tube_inside`` the fraction of tube states at time t inside
@@ -803,7 +803,7 @@ def _markdown(report: dict[str, Any]) -> str:
              ("Koopman: projected curves of the sets", "koopman_curves"),
              ("**Koopman route**", "koopman_route"),
              ("**time-domain route**: the tubes (`simulate_tube` forward, "
-              "`koopreach.flow.flow` backward)", "time_domain_route"),
+              "`koopreach.koopman.flow.flow` backward)", "time_domain_route"),
              ("ground truth of the checks (shell flows)", "truth"),
              ("drawing and saving the figures", "render"))
     lines += ["## Time", "",

@@ -446,7 +446,7 @@ def design_sweep(sys: ct.NonlinearIOSystem, initial_set: Set, t: float | Sequenc
         Keyword arguments of `KoopmanReach` (e.g. ``{"degree": 5}``).
     executor : concurrent.futures.Executor, optional
         Runs the designs in parallel; None (default): serially.  The results
-        are the same either way (up to rounding, see `koopreach.params`).
+        are the same either way (up to rounding, see `koopreach.executors`).
     progress : bool
         Show a progress bar over the designs (default True).
 

@@ -142,7 +142,7 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
     See the module docstring for the procedure and its accuracy.  One work
     unit per distinct parameter value (the base value once, two per
     parameter), so `executor` runs them in parallel; the results do not
-    depend on it (up to rounding, see `koopreach.params`).
+    depend on it (up to rounding, see `koopreach.executors`).
 
     Parameters
     ----------
