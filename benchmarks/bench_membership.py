@@ -1,0 +1,163 @@
+"""Membership of shell states in the paper's forward set against simulating them.
+
+The paper scenario (quarter car, Table 2; ball S of centre (0.5, 0.5, 0, 0)
+and radius 0.3; forward set at t = 0.5 s).  N initial states are drawn in a
+±5 % radial shell around the ball's boundary and flowed to t by DOP853 at
+rtol 1e-10 (atol 1e-12): those images are the query states, and the truth is
+"its pre-image lies in the ball".  Each method answers "is this state in the
+forward set?" for all N query states:
+
+* Koopman, **fit + query**: a fresh `KoopmanReach(sys).forward(S, t)` (the
+  fit) and ``contains`` on the N states (the query);
+* **DOP853** (the headline baseline): ONE `scipy.integrate.solve_ivp` call
+  on the flattened batch of all N states, backward over t, at the loosest
+  rtol of 1e-3, 1e-4, …, 1e-10 (atol = 1e-3·rtol, scipy's default ratio)
+  whose agreement with the truth reaches Koopman's;
+* **RK4** (second baseline): fixed-step classical Runge–Kutta on the batch,
+  the number of steps doubled from 5 until it reaches Koopman's agreement.
+
+Every time is the best of ``--repeat`` runs, and the ratios
+``baseline time / Koopman time`` come from this one process.  The last block
+times ``contains`` on ``--big`` states drawn uniformly in the set's
+``bounds()`` (time, and peak memory by `tracemalloc` in a separate run; the
+agreement on the first 20 000 of them against the same DOP853 truth) and, on
+the same states, ``method="modes"``.
+
+Run: ``python benchmarks/bench_membership.py [--sizes 20000 200000] [--big 1000000]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import tracemalloc
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+import koopreach as kr
+from koopreach.koopman.flow import flow, rk4
+from koopreach.systems.dynamics import vector_field
+
+CENTER = np.array([0.5, 0.5, 0.0, 0.0])
+RADIUS = 0.3
+RTOLS = [10.0 ** -k for k in range(3, 11)]
+
+
+def best_of(repeat: int, run: Callable[[], Any]) -> tuple[float, Any]:
+    """Smallest wall time (s) of `repeat` calls of `run`, and its last result."""
+    best, out = np.inf, None
+    for _ in range(repeat):
+        start = time.perf_counter()
+        out = run()
+        best = min(best, time.perf_counter() - start)
+    return best, out
+
+
+def in_ball(X: np.ndarray) -> np.ndarray:
+    """Membership (N,) of states X (N, 4) in the initial ball."""
+    return np.linalg.norm(X - CENTER, axis=1) <= RADIUS
+
+
+def shell(n: int, rng: np.random.Generator) -> np.ndarray:
+    """n states uniformly in direction, radius uniform in ±5 % of the ball's."""
+    d = rng.normal(size=(n, 4))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return CENTER + d * RADIUS * rng.uniform(0.95, 1.05, (n, 1))
+
+
+def peak_mb(run: Callable[[], Any]) -> float:
+    """Peak memory (MB) that numpy and Python allocate during `run`."""
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    base = tracemalloc.get_traced_memory()[0]
+    run()
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return (peak - base) / 1e6
+
+
+def membership(sys: Any, S: kr.Set, t: float, n: int, repeat: int,
+               rng: np.random.Generator) -> None:
+    """Print the fit + query and query-alone ratios for n shell states."""
+    field = vector_field(sys)
+    X0 = shell(n, rng)
+    truth = in_ball(X0)
+    Y = flow(field, X0.T, [0.0, t])[:, :, -1].T
+
+    def fit() -> kr.Set:
+        return kr.KoopmanReach(sys).forward(S, t)
+
+    t_fit, R = best_of(repeat, fit)
+    t_query, inside = best_of(repeat, lambda: R.contains(Y))
+    target = float(np.mean(inside == truth))
+    print(f"\n{n} shell states: Koopman agreement {100 * target:.4f} %  "
+          f"(fit {t_fit:.3f} s, query {t_query:.3f} s)")
+
+    for rtol in RTOLS:
+        t_dop, Xb = best_of(repeat, lambda r=rtol: flow(field, Y.T, [0.0, -t],
+                                                        rtol=r, atol=1e-3 * r)[:, :, -1].T)
+        agree = float(np.mean(in_ball(Xb) == truth))
+        print(f"  DOP853 rtol {rtol:.0e}: {t_dop:7.3f} s  agreement {100 * agree:.4f} %")
+        if agree >= target:
+            break
+    steps = 5
+    while True:
+        with np.errstate(all="ignore"):  # too few steps are unstable: that is the point
+            t_rk, Xb = best_of(repeat, lambda s=steps: rk4(field, Y.T, -t, s).T)
+        agree_rk = float(np.mean(in_ball(Xb) == truth))
+        if agree_rk >= target or steps >= 20480:
+            break
+        steps *= 2
+    print(f"  RK4 {steps} steps: {t_rk:7.3f} s  agreement {100 * agree_rk:.4f} %")
+    matched = "" if agree >= target else "  (NOT matched)"
+    print(f"  ratio DOP853 (rtol {rtol:.0e}) / Koopman fit + query: "
+          f"{t_dop / (t_fit + t_query):6.2f}x{matched}")
+    print(f"  ratio DOP853 (rtol {rtol:.0e}) / Koopman query alone: "
+          f"{t_dop / t_query:6.2f}x{matched}")
+    print(f"  ratio RK4 ({steps} steps)   / Koopman fit + query: "
+          f"{t_rk / (t_fit + t_query):6.2f}x")
+    print(f"  ratio RK4 ({steps} steps)   / Koopman query alone: {t_rk / t_query:6.2f}x")
+
+
+def big_contains(sys: Any, S: kr.Set, t: float, n: int, rng: np.random.Generator) -> None:
+    """Time and peak memory of ``contains`` on n states uniform in the set's bounds."""
+    field = vector_field(sys)
+    for method in ("flow", "modes"):
+        R = kr.KoopmanReach(sys, method=method).forward(S, t)
+        lo, hi = R.bounds()
+        X = rng.uniform(lo, hi, (n, 4))
+        sub = X[:20000]
+        with np.errstate(over="ignore", invalid="ignore"):  # far states blow up: outside
+            truth = in_ball(flow(field, sub.T, [0.0, -t])[:, :, -1].T)
+        seconds, inside = best_of(1, lambda R=R, X=X: R.contains(X))
+        agree = float(np.mean(inside[:20000] == truth))
+        mem = peak_mb(lambda R=R, X=X: R.contains(X))
+        print(f"\ncontains on {n} states uniform in bounds(), method={method!r}: "
+              f"{seconds:.2f} s, peak {mem:.0f} MB, agreement {100 * agree:.3f} % "
+              f"(first 20000; {100 * truth.mean():.2f} % truly inside, "
+              f"{100 * inside[:20000].mean():.2f} % answered inside)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="*", default=[20000, 200000],
+                        help="numbers of shell states")
+    parser.add_argument("--big", type=int, default=1000000,
+                        help="states of the contains timing (0: skip)")
+    parser.add_argument("--t", type=float, default=0.5, help="time (s)")
+    parser.add_argument("--repeat", type=int, default=3, help="best of this many runs")
+    args = parser.parse_args()
+    sys = kr.quarter_car()
+    S = kr.Ball(CENTER, RADIUS)
+    rng = np.random.default_rng(1)
+    print(f"paper scenario: quarter car, forward set of {S} at t = {args.t} s")
+    for n in args.sizes:
+        membership(sys, S, args.t, n, args.repeat, rng)
+    if args.big:
+        big_contains(sys, S, args.t, args.big, rng)
+
+
+if __name__ == "__main__":
+    main()
