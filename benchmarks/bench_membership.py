@@ -16,7 +16,8 @@ forward set?" for all N query states:
 * **RK4** (second baseline): fixed-step classical Runge–Kutta on the batch,
   the number of steps doubled from 5 until it reaches Koopman's agreement.
 
-Every time is the best of ``--repeat`` runs, and the ratios
+The rtol and step searches run once per candidate; the matched ones, the
+fit and the query are timed as the best of ``--repeat`` runs, and the ratios
 ``baseline time / Koopman time`` come from this one process.  The last block
 times ``contains`` on ``--big`` states drawn uniformly in the set's
 ``bounds()`` (time, and peak memory by `tracemalloc` in a separate run; the
@@ -56,8 +57,9 @@ def best_of(repeat: int, run: Callable[[], Any]) -> tuple[float, Any]:
 
 
 def in_ball(X: np.ndarray) -> np.ndarray:
-    """Membership (N,) of states X (N, 4) in the initial ball."""
-    return np.linalg.norm(X - CENTER, axis=1) <= RADIUS
+    """Membership (N,) of states X (N, 4) in the initial ball (False where not finite)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.linalg.norm(X - CENTER, axis=1) <= RADIUS
 
 
 def shell(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -78,6 +80,18 @@ def peak_mb(run: Callable[[], Any]) -> float:
     return (peak - base) / 1e6
 
 
+def pull_dop853(field: Callable, Y: np.ndarray, t: float, rtol: float) -> np.ndarray:
+    """States (N, 4) at time 0 of Y (N, 4) at t: one batched DOP853 solve, atol 1e-3·rtol."""
+    with np.errstate(over="ignore", invalid="ignore"):  # loose tolerances may blow up
+        return flow(field, Y.T, [0.0, -t], rtol=rtol, atol=1e-3 * rtol)[:, :, -1].T
+
+
+def pull_rk4(field: Callable, Y: np.ndarray, t: float, steps: int) -> np.ndarray:
+    """States (N, 4) at time 0 of Y (N, 4) at t by `steps` fixed RK4 steps."""
+    with np.errstate(over="ignore", invalid="ignore"):  # too few steps are unstable
+        return rk4(field, Y.T, -t, steps).T
+
+
 def membership(sys: Any, S: kr.Set, t: float, n: int, repeat: int,
                rng: np.random.Generator) -> None:
     """Print the fit + query and query-alone ratios for n shell states."""
@@ -95,21 +109,21 @@ def membership(sys: Any, S: kr.Set, t: float, n: int, repeat: int,
     print(f"\n{n} shell states: Koopman agreement {100 * target:.4f} %  "
           f"(fit {t_fit:.3f} s, query {t_query:.3f} s)")
 
-    for rtol in RTOLS:
-        t_dop, Xb = best_of(repeat, lambda r=rtol: flow(field, Y.T, [0.0, -t],
-                                                        rtol=r, atol=1e-3 * r)[:, :, -1].T)
+    for rtol in RTOLS:  # the search runs once each; the match is then timed best-of
+        t_dop, Xb = best_of(1, lambda r=rtol: pull_dop853(field, Y, t, r))
         agree = float(np.mean(in_ball(Xb) == truth))
         print(f"  DOP853 rtol {rtol:.0e}: {t_dop:7.3f} s  agreement {100 * agree:.4f} %")
         if agree >= target:
             break
+    t_dop = min(t_dop, best_of(repeat - 1, lambda: pull_dop853(field, Y, t, rtol))[0])
     steps = 5
     while True:
-        with np.errstate(all="ignore"):  # too few steps are unstable: that is the point
-            t_rk, Xb = best_of(repeat, lambda s=steps: rk4(field, Y.T, -t, s).T)
+        t_rk, Xb = best_of(1, lambda s=steps: pull_rk4(field, Y, t, s))
         agree_rk = float(np.mean(in_ball(Xb) == truth))
         if agree_rk >= target or steps >= 20480:
             break
         steps *= 2
+    t_rk = min(t_rk, best_of(repeat - 1, lambda: pull_rk4(field, Y, t, steps))[0])
     print(f"  RK4 {steps} steps: {t_rk:7.3f} s  agreement {100 * agree_rk:.4f} %")
     matched = "" if agree >= target else "  (NOT matched)"
     print(f"  ratio DOP853 (rtol {rtol:.0e}) / Koopman fit + query: "
@@ -129,8 +143,7 @@ def big_contains(sys: Any, S: kr.Set, t: float, n: int, rng: np.random.Generator
         lo, hi = R.bounds()
         X = rng.uniform(lo, hi, (n, 4))
         sub = X[:20000]
-        with np.errstate(over="ignore", invalid="ignore"):  # far states blow up: outside
-            truth = in_ball(flow(field, sub.T, [0.0, -t])[:, :, -1].T)
+        truth = in_ball(pull_dop853(field, sub, t, 1e-10))
         seconds, inside = best_of(1, lambda R=R, X=X: R.contains(X))
         agree = float(np.mean(inside[:20000] == truth))
         mem = peak_mb(lambda R=R, X=X: R.contains(X))
