@@ -17,6 +17,7 @@ construction.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,8 @@ __all__ = ["Conjugacy", "Segment"]
 #: (the basis box is ±1 on the data plus 5 %) stay within this bound: a
 #: polynomial fit extrapolates a little beyond its data, not far.
 REGION_LIMIT = 1.25
+#: Rows mapped at once by `Conjugacy.pullback` and `Conjugacy.pushforward`.
+CHUNK_ROWS = 1 << 15
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,16 +119,56 @@ class Conjugacy:
         """Largest elapsed time covered (s)."""
         return self.segments[-1].stop
 
-    def pullback(self, X: np.ndarray, t: float, jacobian: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def pullback(self, X: np.ndarray, t: float, jacobian: bool = False, *,
+                 chunk: int = CHUNK_ROWS) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Map states at elapsed time `t` back to the base set's time.
 
         For a forward tube this is ``s_{−t}``; for a backward tube ``s_{+t}``.
         Returns ``(X0, ok, J)`` as `Segment.flow`, composed over segments.
+        Rows are mapped `chunk` at a time (the temporaries stay a few
+        ``(chunk, n, n)`` arrays); each row's answer is independent of the
+        others and of `chunk`.
         """
+        self._check_time(t)
+        return self._chunked(X, chunk, jacobian, lambda Xc: self._pullback(Xc, t, jacobian))
+
+    def pushforward(self, X0: np.ndarray, t: float, *, chunk: int = CHUNK_ROWS
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Map base-set states to elapsed time `t` (the inverse of `pullback`).
+
+        ``s_t`` for a forward tube, ``s_{−t}`` for a backward one.  Returns
+        ``(X, ok)``; rows are mapped `chunk` at a time.
+        """
+        self._check_time(t)
+        Y, ok, _ = self._chunked(X0, chunk, False, lambda Xc: self._pushforward(Xc, t))
+        return Y, ok
+
+    def _check_time(self, t: float) -> None:
         if t > self.horizon * (1 + 1e-12):
             raise ValueError(f"t={t} exceeds the fitted horizon {self.horizon}")
-        Y = np.array(X, float)
+
+    @staticmethod
+    def _chunked(X: np.ndarray, chunk: int, jacobian: bool,
+                 run: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray | None]]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Apply `run` to row chunks of X (N, n), filling preallocated outputs."""
+        if not isinstance(chunk, (int, np.integer)) or chunk < 1:
+            raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+        X = np.asarray(X, float)
+        N, n = X.shape
+        Y = np.empty((N, n))
+        ok = np.empty(N, bool)
+        J = np.empty((N, n, n)) if jacobian else None
+        for a in range(0, N, chunk):
+            sl = slice(a, a + chunk)
+            Y[sl], ok[sl], Jc = run(X[sl])
+            if jacobian:
+                J[sl] = Jc
+        return Y, ok, J
+
+    def _pullback(self, X: np.ndarray, t: float, jacobian: bool
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        Y = X
         ok = np.ones(Y.shape[0], bool)
         J = np.broadcast_to(np.eye(Y.shape[1]), (Y.shape[0],) + (Y.shape[1],) * 2) \
             if jacobian else None
@@ -139,19 +182,12 @@ class Conjugacy:
                 J = Jk @ J
         return Y, ok, J
 
-    def pushforward(self, X0: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Map base-set states to elapsed time `t` (the inverse of `pullback`).
-
-        ``s_t`` for a forward tube, ``s_{−t}`` for a backward one.  Returns
-        ``(X, ok)``.
-        """
-        if t > self.horizon * (1 + 1e-12):
-            raise ValueError(f"t={t} exceeds the fitted horizon {self.horizon}")
-        Y = np.array(X0, float)
+    def _pushforward(self, X0: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, None]:
+        Y = X0
         ok = np.ones(Y.shape[0], bool)
         for seg in self.segments:
             if seg.start >= t:
                 break
             Y, ok_k, _ = seg.flow(Y, self.sign * (min(t, seg.stop) - seg.start))
             ok &= ok_k
-        return Y, ok
+        return Y, ok, None

@@ -207,9 +207,34 @@ class Eigenfunctions:
         From a good `guess`, a few chord steps ``y ← y − (Φ(y) − p) J̄⁻ᵀ`` with
         a fixed matrix (``chord`` = J̄⁻¹, e.g. the inverse of the mean Jacobian
         on the data) converge at the cost of evaluating Φ only; rows they do
-        not settle get full Newton steps.  Returns ``(Y, converged)``: Y (N, n)
-        and a boolean mask of the rows whose residual ``max_i |φ_i(y) − p_i|``
-        fell below ``tol`` times the scale of P.
+        not settle get full Newton steps.
+
+        Every row is solved on its own: its tolerance is relative to its own
+        scale ``max(max_i |p_i|, φ̄)``, with φ̄ the largest change of a
+        coordinate of Φ's linear part across the basis box (a property of the
+        eigenfunctions, not of the batch), and every step decision is taken
+        per row, so a row's answer does not depend on the other rows of P (up
+        to the last-bit rounding of BLAS products on batches of other sizes).
+
+        Parameters
+        ----------
+        P : ndarray (N, n)
+            Targets, real coordinates of Φ.
+        guess : ndarray (N, n)
+            Initial states (state units).
+        chord : ndarray (n, n), optional
+            J̄⁻¹ for the chord steps (none when omitted).
+        tol : float
+            Relative residual ``max_i |φ_i(y) − p_i| / scale`` of a settled row.
+        max_iter : int
+            Largest number of Newton steps.
+
+        Returns
+        -------
+        Y : ndarray (N, n)
+            The solutions (state units).
+        converged : ndarray (N,) bool
+            Rows whose relative residual is at most ``10·tol`` and whose Y is finite.
         """
         with np.errstate(all="ignore"):  # diverging rows overflow; they are flagged
             return self._inverse(P, guess, chord, tol, max_iter)
@@ -217,22 +242,27 @@ class Eigenfunctions:
     def _inverse(self, P: np.ndarray, guess: np.ndarray, chord: np.ndarray | None,
                  tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
         Y = np.array(guess, float)
-        scale = np.abs(P).max(initial=0.0) + 1e-300
+        n = P.shape[1]
+        # φ̄: rows 1..n of the coefficients are the linear members s_j, so
+        # Σ_j |C[1+j, i]| is coordinate i's linear change over the unit box.
+        floor = float(np.abs(self.coef[1:1 + n]).sum(axis=0).max()) + 1e-300
+        scale = np.maximum(np.abs(P).max(axis=1, initial=0.0), floor)
         R = self(Y) - P
         r = np.abs(R).max(axis=1) / scale
-        idx = np.flatnonzero(r > tol)
+        idx = np.flatnonzero(~(r <= tol))  # NaN residuals are unsettled too
         for _ in range(4 if chord is not None else 0):
             if idx.size == 0:
                 break
             Yt = Y[idx] - R[idx] @ chord.T
             Rt = self(Yt) - P[idx]
-            rt = np.abs(Rt).max(axis=1) / scale
+            rt = np.abs(Rt).max(axis=1) / scale[idx]
             good = rt < 0.5 * r[idx]  # keep only clearly contracting steps
             g = idx[good]
             Y[g], R[g], r[g] = Yt[good], Rt[good], rt[good]
-            idx = idx[~good | (rt > tol)]  # still unsettled, in order
-            if not good.any():
-                break
+            # A row whose step did not contract keeps its state and would
+            # repeat the same step: it goes on to Newton.
+            idx = idx[good & (rt > tol)]
+        idx = np.flatnonzero(~(r <= tol))
         if idx.size:
             Pk, Dk = self.values_and_jacobian(Y[idx])
         for _ in range(max_iter):
@@ -245,7 +275,7 @@ class Eigenfunctions:
             for _ in range(6):  # halve the step where the residual would grow
                 Yt = Y[idx[todo]] - damp[todo, None] * step[todo]
                 Pt, Dt = self.values_and_jacobian(Yt)
-                rt = np.abs(Pt - P[idx[todo]]).max(axis=1) / scale
+                rt = np.abs(Pt - P[idx[todo]]).max(axis=1) / scale[idx[todo]]
                 good = rt < r[idx[todo]]
                 g = todo[good]
                 Yn[g], Pn[g], Dn[g], rn[g] = Yt[good], Pt[good], Dt[good], rt[good]
@@ -254,19 +284,29 @@ class Eigenfunctions:
                     break
                 damp[todo] *= 0.5
             Y[idx], r[idx] = Yn, rn
-            if todo.size == idx.size:
-                break  # no row improves: stalled
-            keep = rn > tol
+            # A row that did not improve would repeat the same step: it has
+            # stalled and leaves the iteration (decided per row).
+            moved = np.ones(idx.size, bool)
+            moved[todo] = False
+            keep = moved & (rn > tol)
             idx, Pk, Dk = idx[keep], Pn[keep], Dn[keep]
         return Y, (r <= tol * 10) & np.all(np.isfinite(Y), axis=1)
 
 
 def _solve(D: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Batched D⁻¹ r, with a pseudo-inverse where a Jacobian is singular."""
+    """Batched D⁻¹ r, with a pseudo-inverse for the singular Jacobians only.
+
+    LAPACK refuses a whole batch for one singular matrix; the batch is then
+    halved until the singular matrices are alone, so every row gets the same
+    answer whatever else is in the batch.
+    """
     try:
         return np.linalg.solve(D, r[..., None])[..., 0]
     except np.linalg.LinAlgError:
-        return (np.linalg.pinv(D) @ r[..., None])[..., 0]
+        if D.shape[0] == 1:
+            return (np.linalg.pinv(D) @ r[..., None])[..., 0]
+        h = D.shape[0] // 2
+        return np.concatenate([_solve(D[:h], r[:h]), _solve(D[h:], r[h:])])
 
 
 def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.ndarray,

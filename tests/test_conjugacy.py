@@ -1,0 +1,111 @@
+"""The conjugacy's flow map: row independence, chunking and trust, against accurate flows."""
+
+from __future__ import annotations
+
+import control as ct
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from truth import accurate_flow, shell
+
+import koopreach as kr
+from koopreach.koopman.conjugacy import Conjugacy, Segment
+from koopreach.koopman.eigenfunctions import fit_eigenfunctions
+from koopreach.systems.dynamics import vector_field
+
+PAPER_BALL = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+T = 0.5
+
+
+def _duffing(t, x, u, p):
+    return np.array([x[1], -x[0] - p["k3"] * x[0] ** 3 - 0.3 * x[1]])
+
+
+@pytest.fixture(scope="module")
+def paper() -> tuple[Conjugacy, np.ndarray, np.ndarray]:
+    """A one-segment conjugacy of the quarter car fitted by hand on its forward tube.
+
+    Returns the conjugacy, 3000 shell states mapped to t = 0.5 s by DOP853
+    (rtol 1e-10), and their pre-images (the truth).
+    """
+    F = vector_field(kr.quarter_car())
+    X0 = shell(PAPER_BALL.center, 0.34, 300, seed=3, width=0.12)[0]
+    times = np.linspace(0.0, T, 17)
+    data = accurate_flow(F, X0, times).reshape(-1, 4)
+    lo, hi = data.min(axis=0), data.max(axis=0)
+    pad = 0.05 * (hi - lo)
+    ef, _ = fit_eigenfunctions(F.jacobian(np.zeros(4)), np.zeros(4), data, F(data.T).T, 5,
+                               lo - pad, hi + pad)
+    conj = Conjugacy(1, (Segment.fit(0.0, T, ef, data),))
+    pre, _ = shell(PAPER_BALL.center, 0.3, 3000, seed=4)
+    return conj, accurate_flow(F, pre, [T])[0], pre
+
+
+def test_pullback_matches_the_accurate_flow(paper):
+    """The fixture is a good flow map: pre-images within 1e-5 of the truth."""
+    conj, Y, pre = paper
+    X0, ok, _ = conj.pullback(Y, T)
+    assert ok.all()
+    np.testing.assert_allclose(X0, pre, rtol=0, atol=1e-5)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.data())
+def test_rows_do_not_depend_on_the_rest_of_the_batch(paper, data):
+    """Issue 9.1: mixing in far rows, shuffling and chunking change no row's answer.
+
+    Bitwise for the states and flags, except for the last-bit rounding of BLAS
+    matrix products on batches of other shapes: tolerance 1e-12 (state units,
+    the states are O(1)); the bug moved rows by up to 1e-2.
+    """
+    conj, Y, _ = paper
+    rows = data.draw(st.lists(st.integers(0, Y.shape[0] - 1), min_size=1, max_size=300,
+                              unique=True))
+    far = data.draw(st.lists(st.lists(st.floats(-1e4, 1e4), min_size=4, max_size=4),
+                             max_size=5))
+    far = np.array(far, float).reshape(-1, 4)
+    chunk = data.draw(st.integers(1, 400))
+    batch = np.vstack([Y[rows], far])
+    order = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1))).permutation(
+        batch.shape[0])
+    X0, ok, _ = conj.pullback(batch[order], T, chunk=chunk)
+    back = np.empty_like(order)
+    back[order] = np.arange(order.size)
+    X0, ok = X0[back][:len(rows)], ok[back][:len(rows)]
+    ref, ref_ok, _ = conj.pullback(Y, T)
+    np.testing.assert_array_equal(ok, ref_ok[rows])
+    np.testing.assert_allclose(X0, ref[rows], rtol=0, atol=1e-12)
+
+
+def test_chunked_pullback_is_identical_and_bounded(paper):
+    """Chunks of any size give the same states, Jacobians and flags."""
+    conj, Y, _ = paper
+    X0, ok, J = conj.pullback(Y, T, jacobian=True)
+    for chunk in (1, 7, 1000):
+        X1, ok1, J1 = conj.pullback(Y, T, jacobian=True, chunk=chunk)
+        np.testing.assert_array_equal(ok1, ok)
+        np.testing.assert_allclose(X1, X0, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(J1, J, rtol=1e-10, atol=0)
+    with pytest.raises(ValueError, match="chunk"):
+        conj.pullback(Y, T, chunk=0)
+
+
+def test_duffing_far_row_changes_no_answer():
+    """Issue 9.1, the reported case: Duffing (k3 = 1) forward set at 2 s.
+
+    5000 shell states of the ball (1, 0.5), r = 0.3, against DOP853 rtol 1e-10:
+    appending the row (10, 10) made 1199 of them wrong (0 alone) on the old
+    batch-wide tolerance.  Now the answers and levels are identical, and the
+    far row itself is outside.
+    """
+    sys = ct.nlsys(_duffing, states=2, inputs=0, params={"k3": 1.0}, name="duffing")
+    S = kr.Ball([1.0, 0.5], 0.3)
+    R = kr.KoopmanReach(sys).forward(S, 2.0)
+    X0, inside = shell(S.center, 0.3, 5000)
+    Y = accurate_flow(vector_field(sys), X0, [2.0])[0]
+    alone = R.level(Y)
+    mixed = R.level(np.vstack([Y, [[10.0, 10.0]]]))
+    np.testing.assert_array_equal(mixed[:-1], alone)
+    assert mixed[-1] > 0
+    assert np.sum((alone <= 0) != inside) <= 5  # 99.9 % of the shell
