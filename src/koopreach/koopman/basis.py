@@ -178,27 +178,34 @@ class Polynomial:
         object.__setattr__(self, "_u", (u1, u2))
         object.__setattr__(self, "_tensor", C.reshape(u2.shape[0], -1))
 
-    def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 16384
+    def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 2048
                  ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Values (N, k) at states X (N, n) and, if asked, the Jacobian (N, k, n)."""
+        """Values (N, k) at states X (N, n) and, if asked, the Jacobian (N, k, n).
+
+        Rows are evaluated `chunk` at a time with the rows along the last
+        axis of every temporary (contiguous products; chunks that stay in
+        cache).  Every operation is per row, so a row's value does not depend
+        on the other rows (up to BLAS rounding of the one matrix product).
+        """
         N, n = X.shape
         k = self.coef.shape[1]
+        u1 = self._u[0].shape[0]
         out = np.empty((N, k))
         D = np.empty((N, k, n)) if jacobian else None
+        T = self._tensor.T  # (k·U1, U2)
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            P, dP = _legendre(self.basis.scale(X[sl]).T, self.basis.degree)  # (d+1, n, N)
-            halves = [_half(P, dP, u, j0, jacobian)
-                      for u, j0 in zip(self._u, (0, self._split), strict=True)]
-            (A1, dA1), (A2, dA2) = halves
-            B = (A2 @ self._tensor).reshape(A2.shape[0], k, -1)  # (N, k, U1)
-            out[sl] = np.matmul(B, A1[:, :, None])[..., 0]
+            P, dP = _legendre(self.basis.scale(X[sl]).T, self.basis.degree)  # (d+1, n, c)
+            (A1, dA1), (A2, dA2) = [_half(P, dP, u, j0, jacobian)
+                                    for u, j0 in zip(self._u, (0, self._split), strict=True)]
+            B = (T @ A2).reshape(k, u1, -1)  # (k, U1, c)
+            out[sl] = np.einsum("kuc,uc->ck", B, A1)
             if jacobian:
                 for j, dA in enumerate(dA1):
-                    D[sl, :, j] = np.matmul(B, dA[:, :, None])[..., 0]
+                    D[sl, :, j] = np.einsum("kuc,uc->ck", B, dA)
                 for j, dA in enumerate(dA2):
-                    dB = (dA @ self._tensor).reshape(dA.shape[0], k, -1)
-                    D[sl, :, self._split + j] = np.matmul(dB, A1[:, :, None])[..., 0]
+                    dB = (T @ dA).reshape(k, u1, -1)
+                    D[sl, :, self._split + j] = np.einsum("kuc,uc->ck", dB, A1)
         if jacobian:
             D /= self.basis.halfwidth
         return out, D
@@ -206,14 +213,17 @@ class Polynomial:
 
 def _half(P: np.ndarray, dP: np.ndarray, u: np.ndarray, j0: int, derivative: bool
           ) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Products over one half of the coordinates and their partials (scaled units)."""
-    F = [P[u[:, j], j0 + j].T for j in range(u.shape[1])]
+    """Products over one half of the coordinates and their partials (scaled units).
+
+    Rows along the last axis: (U, c) for the U multi-indices of the half.
+    """
+    F = [P[u[:, j], j0 + j] for j in range(u.shape[1])]
     if not F:
-        return np.ones((P.shape[2], 1)), []
+        return np.ones((1, P.shape[2])), []
     A = _product(F)
     if not derivative:
         return A, []
     dA = []
     for j in range(len(F)):
-        dA.append(_product([dP[u[:, j], j0 + j].T] + F[:j] + F[j + 1:]))
+        dA.append(_product([dP[u[:, j], j0 + j]] + F[:j] + F[j + 1:]))
     return A, dA

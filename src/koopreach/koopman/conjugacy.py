@@ -17,15 +17,15 @@ construction.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from ..koopman.basis import LegendreBasis, Polynomial
 from ..koopman.eigenfunctions import Eigenfunctions
 
-__all__ = ["Conjugacy", "Segment"]
+__all__ = ["Conjugacy", "Pullback", "Segment"]
 
 #: A point is inside a segment's fitted region when its scaled coordinates
 #: (the basis box is ±1 on the data plus 5 %) stay within this bound: a
@@ -51,6 +51,11 @@ class Segment:
         method, which then only polishes it (most rows need no step at all).
     chord : ndarray (n, n)
         Inverse of the mean Jacobian of Φ on the data, for chord steps.
+    start_box : LegendreBasis or None
+        The box of Φ on the states of the data trajectories at time `start`
+        (padded 5 %), as a degree-1 basis for its scaled coordinates: where
+        every pre-image at `start` must have its Φ (see `map`).  None: the
+        box of Φ on all the segment's data (the inverse's basis box).
     """
 
     start: float
@@ -58,10 +63,33 @@ class Segment:
     ef: Eigenfunctions
     inverse: Polynomial
     chord: np.ndarray
+    start_box: LegendreBasis | None = None
 
     @classmethod
-    def fit(cls, start: float, stop: float, ef: Eigenfunctions, X: np.ndarray) -> Segment:
-        """Add the least-squares inverse guess of `ef` on data X (L, n)."""
+    def fit(cls, start: float, stop: float, ef: Eigenfunctions, X: np.ndarray, *,
+            start_states: np.ndarray | None = None) -> Segment:
+        """Add the least-squares inverse guess of `ef` on data X (L, n).
+
+        Parameters
+        ----------
+        start, stop : float
+            Elapsed times (s) the segment covers.
+        ef : Eigenfunctions
+            The segment's eigenfunctions.
+        X : ndarray (L, n)
+            The segment's data states.
+        start_states : ndarray (K, n), optional
+            The data trajectories' states at time `start` (for the first
+            segment: their initial states, in and around the base set).
+            Their Φ-box lets `map` reject most far states after one
+            evaluation of Φ; without it the box of Φ on X is used.
+        """
+        start_box = None
+        if start_states is not None:
+            P0 = ef(np.asarray(start_states, float))
+            lo, hi = P0.min(axis=0), P0.max(axis=0)
+            pad = 0.05 * (hi - lo) + 1e-12
+            start_box = LegendreBasis(lo - pad, hi + pad, 1)
         P = ef(X)
         lo, hi = P.min(axis=0), P.max(axis=0)
         pad = 0.05 * (hi - lo) + 1e-12
@@ -73,29 +101,63 @@ class Segment:
         coef = np.linalg.solve(G + 1e-12 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]),
                                V.T @ X)
         chord = np.linalg.inv(ef.values_and_jacobian(X[::10])[1].mean(axis=0))
-        return cls(start, stop, ef, basis.polynomial(coef), chord)
+        return cls(start, stop, ef, basis.polynomial(coef), chord, start_box)
 
     def flow(self, X: np.ndarray, tau: float, jacobian: bool = False
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Map states X (N, n) by the flow over signed time `tau`.
 
         Returns ``(Y, ok, J)``: Y (N, n); ok, the rows that converged and
-        stayed in the fitted region; J (N, n, n) = ∂Y/∂X when asked.
+        stayed in the fitted region; J (N, n, n) = ∂Y/∂X when asked.  See
+        `map` for the rows that are not inverted.
         """
-        E = self.ef.evolution(tau)
-        if jacobian:
-            P, D = self.ef.values_and_jacobian(X)
-        else:
-            P, D = self.ef(X), None
-        Pt = P @ E.T
-        Y, conv = self.ef.inverse(Pt, self.inverse(Pt)[0], chord=self.chord)
-        inside = (np.abs(self.ef.basis.scale(X)).max(axis=1) <= REGION_LIMIT) & (
-            np.abs(self.ef.basis.scale(Y)).max(axis=1) <= REGION_LIMIT)
+        Y, ok, _, J = self.map(X, tau, jacobian)
+        return Y, ok, J
+
+    def in_region(self, X: np.ndarray) -> np.ndarray:
+        """Rows of X (N, n) inside the fitted region (scaled coordinates within REGION_LIMIT)."""
+        return np.abs(self.ef.basis.scale(X)).max(axis=1) <= REGION_LIMIT
+
+    def map(self, X: np.ndarray, tau: float, jacobian: bool = False
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """`flow` with the rows that provably leave the fitted region.
+
+        Returns ``(Y, ok, reached, J)``.  ``reached`` is False where X lies
+        outside the fitted region, or where X lies inside it but its target
+        ``p = E(τ) Φ(x)`` lies outside `start_box` (or, without one, the
+        inverse guess's basis box) beyond REGION_LIMIT in its scaled
+        coordinates.  Φ(x) is trusted there (x is in the region), and p is
+        exact, so the true image s_τ(x) has Φ outside everything the data's
+        Φ reaches: s_τ(x) is not where the data trajectories are.  Such rows
+        are not inverted: with a `start_box` their Y is NaN (no further
+        evaluation), without one it is the polynomial guess (an
+        extrapolation); ok is False.  ``ok`` implies ``reached``, and only
+        rows that are not ``ok`` can be NaN.
+        """
+        with np.errstate(all="ignore"):  # far rows overflow; they are flagged
+            E = self.ef.evolution(tau)
+            if jacobian:
+                P, D = self.ef.values_and_jacobian(X)
+            else:
+                P, D = self.ef(X), None
+            Pt = P @ E.T
+            box = self.inverse.basis if self.start_box is None else self.start_box
+            reached = self.in_region(X) & (np.abs(box.scale(Pt)).max(axis=1) <= REGION_LIMIT)
+            if self.start_box is None:
+                Y = self.inverse(Pt)[0]
+            else:
+                Y = np.full(X.shape, np.nan)
+                Y[reached] = self.inverse(Pt[reached])[0]
+        ok = np.zeros(X.shape[0], bool)
+        if reached.any():
+            Y[reached], ok[reached] = self.ef.inverse(Pt[reached], Y[reached], chord=self.chord)
+        ok &= reached & self.in_region(Y)
         J = None
         if jacobian:
-            _, DY = self.ef.values_and_jacobian(Y)
+            with np.errstate(all="ignore"):
+                _, DY = self.ef.values_and_jacobian(Y)
             J = np.linalg.solve(DY, E @ D)
-        return Y, conv & inside, J
+        return Y, ok, reached, J
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,13 +186,41 @@ class Conjugacy:
         """Map states at elapsed time `t` back to the base set's time.
 
         For a forward tube this is ``s_{−t}``; for a backward tube ``s_{+t}``.
-        Returns ``(X0, ok, J)`` as `Segment.flow`, composed over segments.
+        Returns ``(X0, ok, J)`` as `Segment.flow`, composed over segments;
+        `trace` also says which rows provably left the fitted region.
+        """
+        p = self.trace(X, t, jacobian, chunk=chunk)
+        return p.states, p.ok, p.jacobian
+
+    def trace(self, X: np.ndarray, t: float, jacobian: bool = False, *,
+              chunk: int = CHUNK_ROWS) -> Pullback:
+        """`pullback` with the rows that were not reached from the base set.
+
+        A row is not reached when, at some segment, it leaves the fitted
+        region as `Segment.map` defines it: its pre-image is outside the
+        region the data trajectories cover, which contains the base set and
+        its images up to `t` (the data start in and on a shell around the
+        base set).  So an unreached row is outside the reachable set: its
+        level is positive, whatever the extrapolated ``states`` give.
+
         Rows are mapped `chunk` at a time (the temporaries stay a few
         ``(chunk, n, n)`` arrays); each row's answer is independent of the
         others and of `chunk`.
         """
         self._check_time(t)
-        return self._chunked(X, chunk, jacobian, lambda Xc: self._pullback(Xc, t, jacobian))
+        if not isinstance(chunk, (int, np.integer)) or chunk < 1:
+            raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+        X = np.asarray(X, float)
+        N, n = X.shape
+        out = Pullback(np.empty((N, n)), np.empty(N, bool),
+                       np.empty((N, n, n)) if jacobian else None, np.empty(N, bool))
+        for a in range(0, N, chunk):
+            sl = slice(a, a + chunk)
+            Y, ok, J, reached = self._pullback(X[sl], t, jacobian)
+            out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
+            if jacobian:
+                out.jacobian[sl] = J
+        return out
 
     def pushforward(self, X0: np.ndarray, t: float, *, chunk: int = CHUNK_ROWS
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -140,49 +230,40 @@ class Conjugacy:
         ``(X, ok)``; rows are mapped `chunk` at a time.
         """
         self._check_time(t)
-        Y, ok, _ = self._chunked(X0, chunk, False, lambda Xc: self._pushforward(Xc, t))
+        if not isinstance(chunk, (int, np.integer)) or chunk < 1:
+            raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+        X0 = np.asarray(X0, float)
+        Y, ok = np.empty(X0.shape), np.empty(X0.shape[0], bool)
+        for a in range(0, X0.shape[0], chunk):
+            sl = slice(a, a + chunk)
+            Y[sl], ok[sl] = self._pushforward(X0[sl], t)
         return Y, ok
 
     def _check_time(self, t: float) -> None:
         if t > self.horizon * (1 + 1e-12):
             raise ValueError(f"t={t} exceeds the fitted horizon {self.horizon}")
 
-    @staticmethod
-    def _chunked(X: np.ndarray, chunk: int, jacobian: bool,
-                 run: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray | None]]
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Apply `run` to row chunks of X (N, n), filling preallocated outputs."""
-        if not isinstance(chunk, (int, np.integer)) or chunk < 1:
-            raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
-        X = np.asarray(X, float)
-        N, n = X.shape
-        Y = np.empty((N, n))
-        ok = np.empty(N, bool)
-        J = np.empty((N, n, n)) if jacobian else None
-        for a in range(0, N, chunk):
-            sl = slice(a, a + chunk)
-            Y[sl], ok[sl], Jc = run(X[sl])
-            if jacobian:
-                J[sl] = Jc
-        return Y, ok, J
-
     def _pullback(self, X: np.ndarray, t: float, jacobian: bool
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        Y = X
-        ok = np.ones(Y.shape[0], bool)
-        J = np.broadcast_to(np.eye(Y.shape[1]), (Y.shape[0],) + (Y.shape[1],) * 2) \
-            if jacobian else None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        N, n = X.shape
+        Y = X.copy()
+        ok = np.ones(N, bool)
+        reached = np.ones(N, bool)
+        J = np.tile(np.eye(n), (N, 1, 1)) if jacobian else None
         for seg in reversed(self.segments):
             if seg.start >= t:
                 continue
+            live = np.flatnonzero(reached)  # unreached rows are settled: outside
             dt = min(t, seg.stop) - seg.start
-            Y, ok_k, Jk = seg.flow(Y, -self.sign * dt, jacobian)
-            ok &= ok_k
+            Yk, ok_k, reached_k, Jk = seg.map(Y[live], -self.sign * dt, jacobian)
+            Y[live], reached[live] = Yk, reached_k
+            ok[live] &= ok_k
             if jacobian:
-                J = Jk @ J
-        return Y, ok, J
+                J[live] = Jk @ J[live]
+        ok &= reached
+        return Y, ok, J, reached
 
-    def _pushforward(self, X0: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, None]:
+    def _pushforward(self, X0: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         Y = X0
         ok = np.ones(Y.shape[0], bool)
         for seg in self.segments:
@@ -190,4 +271,26 @@ class Conjugacy:
                 break
             Y, ok_k, _ = seg.flow(Y, self.sign * (min(t, seg.stop) - seg.start))
             ok &= ok_k
-        return Y, ok, None
+        return Y, ok
+
+
+class Pullback(NamedTuple):
+    """States mapped back to the base set's time, by `Conjugacy.trace`.
+
+    Attributes
+    ----------
+    states : ndarray (N, n)
+        The pre-images (state units); extrapolated where not ``ok``.
+    ok : ndarray (N,) bool
+        Rows whose every Newton solve converged inside the fitted region.
+    jacobian : ndarray (N, n, n) or None
+        ∂states/∂X when asked.
+    reached : ndarray (N,) bool
+        False for rows that provably left the fitted region (see
+        `Conjugacy.trace`): they are outside the reachable set.
+    """
+
+    states: np.ndarray
+    ok: np.ndarray
+    jacobian: np.ndarray | None
+    reached: np.ndarray
