@@ -22,6 +22,11 @@ def _duffing(t, x, u, p):
     return np.array([x[1], -x[0] - p["k3"] * x[0] ** 3 - 0.3 * x[1]])
 
 
+def _finite(X: np.ndarray) -> np.ndarray:
+    """X with NaN and huge entries (blown-up or rejected rows) set to 1e6: far outside."""
+    return np.clip(np.nan_to_num(X, nan=1e6), -1e6, 1e6)
+
+
 @pytest.fixture(scope="module")
 def paper() -> tuple[Conjugacy, np.ndarray, np.ndarray]:
     """A one-segment conjugacy of the quarter car fitted by hand on its forward tube.
@@ -109,3 +114,31 @@ def test_duffing_far_row_changes_no_answer():
     np.testing.assert_array_equal(mixed[:-1], alone)
     assert mixed[-1] > 0
     assert np.sum((alone <= 0) != inside) <= 5  # 99.9 % of the shell
+
+
+def test_start_box_rejects_only_states_outside_the_set(paper):
+    """Cheap rejection: no reached row changes, no state of the set is rejected.
+
+    Uniform states in the box of the tube at t = 0.5 s, against DOP853 rtol
+    1e-10 pulled back to the ball.  With the Φ-box of the start states most
+    far states are rejected after one evaluation of Φ (their states NaN);
+    every rejected state is truly outside the ball's forward set.
+    """
+    conj, Y, _ = paper
+    rng = np.random.default_rng(5)
+    lo, hi = Y.min(axis=0), Y.max(axis=0)
+    U = rng.uniform(lo, hi, (4000, 4))
+    with np.errstate(all="ignore"):
+        truth = PAPER_BALL.contains(_finite(
+            accurate_flow(vector_field(kr.quarter_car()), U, [-T])[0]))
+    X0 = shell(PAPER_BALL.center, 0.34, 300, seed=3, width=0.12)[0]
+    tight = Conjugacy(conj.sign, (conj.segments[0].with_start_states(X0),))
+    loose, fast = conj.trace(U, T), tight.trace(U, T)
+    assert not np.any(truth & ~fast.reached)
+    assert np.mean(~fast.reached) >= 0.8
+    assert np.all(np.isnan(fast.states[~fast.reached]))
+    np.testing.assert_array_equal(fast.ok, loose.ok & fast.reached)
+    kept = fast.reached
+    np.testing.assert_array_equal(fast.states[kept], loose.states[kept])
+    inside = fast.ok & PAPER_BALL.contains(_finite(fast.states))
+    assert np.mean(inside == truth) >= 0.999

@@ -15,6 +15,7 @@ here; `koopreach.eigenfunctions` removes the affine part at the equilibrium.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from itertools import product
 
 import numpy as np
@@ -178,37 +179,72 @@ class Polynomial:
         object.__setattr__(self, "_u", (u1, u2))
         object.__setattr__(self, "_tensor", C.reshape(u2.shape[0], -1))
 
+    @cached_property
+    def _blocks(self) -> tuple[np.ndarray, list[tuple[np.ndarray, int, np.ndarray]]]:
+        """The contraction grouped by the degree e of the first half's products.
+
+        A member ``a_u · b_v`` exists only when ``|u| + |v| <= d``, so the
+        products a_u of degree e meet only the b_v of degree ``<= d − e``:
+        with the b_v sorted by degree (order ``o2``) these are a prefix of
+        length L_e.  Returns ``(o2, [(rows_e, L_e, T_e)])`` with rows_e the
+        a_u of degree e and ``T_e`` (k·|rows_e|, L_e) the coefficients, so the
+        contraction costs k·M multiply-adds per row instead of k·U₁·U₂.
+        """
+        u1, u2 = self._u
+        k = self.coef.shape[1]
+        d1, d2 = u1.sum(axis=1), u2.sum(axis=1)
+        o2 = np.argsort(d2, kind="stable")
+        C = self._tensor.reshape(u2.shape[0], k, u1.shape[0])[o2]  # (U2 sorted, k, U1)
+        blocks = []
+        for e in np.unique(d1):
+            rows = np.flatnonzero(d1 == e)
+            L = int(np.sum(d2 <= self.basis.degree - e))
+            T = np.ascontiguousarray(C[:L][:, :, rows].transpose(1, 2, 0).reshape(-1, L))
+            blocks.append((rows, L, T))
+        return o2, blocks
+
     def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 2048
                  ) -> tuple[np.ndarray, np.ndarray | None]:
         """Values (N, k) at states X (N, n) and, if asked, the Jacobian (N, k, n).
 
         Rows are evaluated `chunk` at a time with the rows along the last
         axis of every temporary (contiguous products; chunks that stay in
-        cache).  Every operation is per row, so a row's value does not depend
-        on the other rows (up to BLAS rounding of the one matrix product).
+        cache), by `_blocks` (k·M multiply-adds per row and value).  The
+        contractions are `numpy.einsum` loops, not BLAS: BLAS threads on
+        these small products are up to 100× slower on a loaded machine, and
+        every operation is per row, so a row's value does not depend on the
+        other rows of X.
         """
         N, n = X.shape
         k = self.coef.shape[1]
-        u1 = self._u[0].shape[0]
+        o2, blocks = self._blocks
         out = np.empty((N, k))
         D = np.empty((N, k, n)) if jacobian else None
-        T = self._tensor.T  # (k·U1, U2)
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
             P, dP = _legendre(self.basis.scale(X[sl]).T, self.basis.degree)  # (d+1, n, c)
             (A1, dA1), (A2, dA2) = [_half(P, dP, u, j0, jacobian)
                                     for u, j0 in zip(self._u, (0, self._split), strict=True)]
-            B = (T @ A2).reshape(k, u1, -1)  # (k, U1, c)
-            out[sl] = np.einsum("kuc,uc->ck", B, A1)
+            A2, dA2 = A2[o2], [dA[o2] for dA in dA2]
+            out[sl] = _contract(blocks, A2, A1, k)
             if jacobian:
                 for j, dA in enumerate(dA1):
-                    D[sl, :, j] = np.einsum("kuc,uc->ck", B, dA)
+                    D[sl, :, j] = _contract(blocks, A2, dA, k)
                 for j, dA in enumerate(dA2):
-                    dB = (T @ dA).reshape(k, u1, -1)
-                    D[sl, :, self._split + j] = np.einsum("kuc,uc->ck", dB, A1)
+                    D[sl, :, self._split + j] = _contract(blocks, dA, A1, k)
         if jacobian:
             D /= self.basis.halfwidth
         return out, D
+
+
+def _contract(blocks: list[tuple[np.ndarray, int, np.ndarray]], A2: np.ndarray,
+              A1: np.ndarray, k: int) -> np.ndarray:
+    """``Σ_u A1[u] Σ_v A2[v] C[v, :, u]`` (c, k) over the degree blocks of `Polynomial`."""
+    out = np.zeros((k, A1.shape[1]))
+    for rows, L, T in blocks:
+        B = np.einsum("mv,vc->mc", T, A2[:L]).reshape(k, rows.size, -1)
+        out += np.einsum("kuc,uc->kc", B, A1[rows])
+    return out.T
 
 
 def _half(P: np.ndarray, dP: np.ndarray, u: np.ndarray, j0: int, derivative: bool

@@ -17,6 +17,7 @@ construction.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -84,12 +85,6 @@ class Segment:
             Their Φ-box lets `map` reject most far states after one
             evaluation of Φ; without it the box of Φ on X is used.
         """
-        start_box = None
-        if start_states is not None:
-            P0 = ef(np.asarray(start_states, float))
-            lo, hi = P0.min(axis=0), P0.max(axis=0)
-            pad = 0.05 * (hi - lo) + 1e-12
-            start_box = LegendreBasis(lo - pad, hi + pad, 1)
         P = ef(X)
         lo, hi = P.min(axis=0), P.max(axis=0)
         pad = 0.05 * (hi - lo) + 1e-12
@@ -101,7 +96,15 @@ class Segment:
         coef = np.linalg.solve(G + 1e-12 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]),
                                V.T @ X)
         chord = np.linalg.inv(ef.values_and_jacobian(X[::10])[1].mean(axis=0))
-        return cls(start, stop, ef, basis.polynomial(coef), chord, start_box)
+        seg = cls(start, stop, ef, basis.polynomial(coef), chord)
+        return seg if start_states is None else seg.with_start_states(start_states)
+
+    def with_start_states(self, X0: np.ndarray) -> Segment:
+        """This segment with `start_box` the padded Φ-box of the start states X0 (K, n)."""
+        P0 = self.ef(np.asarray(X0, float))
+        lo, hi = P0.min(axis=0), P0.max(axis=0)
+        pad = 0.05 * (hi - lo) + 1e-12
+        return dataclasses.replace(self, start_box=LegendreBasis(lo - pad, hi + pad, 1))
 
     def flow(self, X: np.ndarray, tau: float, jacobian: bool = False
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -118,32 +121,38 @@ class Segment:
         """Rows of X (N, n) inside the fitted region (scaled coordinates within REGION_LIMIT)."""
         return np.abs(self.ef.basis.scale(X)).max(axis=1) <= REGION_LIMIT
 
-    def map(self, X: np.ndarray, tau: float, jacobian: bool = False
+    def map(self, X: np.ndarray, tau: float, jacobian: bool = False, *, to_start: bool = False
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """`flow` with the rows that provably leave the fitted region.
 
         Returns ``(Y, ok, reached, J)``.  ``reached`` is False where X lies
         outside the fitted region, or where X lies inside it but its target
-        ``p = E(τ) Φ(x)`` lies outside `start_box` (or, without one, the
-        inverse guess's basis box) beyond REGION_LIMIT in its scaled
-        coordinates.  Φ(x) is trusted there (x is in the region), and p is
-        exact, so the true image s_τ(x) has Φ outside everything the data's
+        ``p = E(τ) Φ(x)`` lies outside `start_box` (when `to_start`: the map
+        ends at the segment's start, as in a pullback) or else the inverse
+        guess's basis box, beyond REGION_LIMIT in its scaled coordinates.
+        Φ(x) is trusted there (x is in the region), and p is exact, so the
+        true image s_τ(x) has Φ outside everything the data's
         Φ reaches: s_τ(x) is not where the data trajectories are.  Such rows
-        are not inverted: with a `start_box` their Y is NaN (no further
-        evaluation), without one it is the polynomial guess (an
-        extrapolation); ok is False.  ``ok`` implies ``reached``, and only
+        are not inverted: with the `start_box` their Y is NaN (no further
+        evaluation), else it is the polynomial guess (an extrapolation); ok
+        is False.  ``ok`` implies ``reached``, and only
         rows that are not ``ok`` can be NaN.
         """
+        return self._map(X, self.ef.evolution(tau), jacobian, to_start)
+
+    def _map(self, X: np.ndarray, E: np.ndarray, jacobian: bool, to_start: bool
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """`map` with the evolution matrix E = E(τ) given."""
         with np.errstate(all="ignore"):  # far rows overflow; they are flagged
-            E = self.ef.evolution(tau)
             if jacobian:
                 P, D = self.ef.values_and_jacobian(X)
             else:
                 P, D = self.ef(X), None
             Pt = P @ E.T
-            box = self.inverse.basis if self.start_box is None else self.start_box
+            tight = to_start and self.start_box is not None
+            box = self.start_box if tight else self.inverse.basis
             reached = self.in_region(X) & (np.abs(box.scale(Pt)).max(axis=1) <= REGION_LIMIT)
-            if self.start_box is None:
+            if not tight:
                 Y = self.inverse(Pt)[0]
             else:
                 Y = np.full(X.shape, np.nan)
@@ -214,9 +223,11 @@ class Conjugacy:
         N, n = X.shape
         out = Pullback(np.empty((N, n)), np.empty(N, bool),
                        np.empty((N, n, n)) if jacobian else None, np.empty(N, bool))
+        steps = [(seg, seg.ef.evolution(-self.sign * (min(t, seg.stop) - seg.start)))
+                 for seg in reversed(self.segments) if seg.start < t]
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            Y, ok, J, reached = self._pullback(X[sl], t, jacobian)
+            Y, ok, J, reached = self._pullback(X[sl], steps, jacobian)
             out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
             if jacobian:
                 out.jacobian[sl] = J
@@ -234,28 +245,29 @@ class Conjugacy:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
         X0 = np.asarray(X0, float)
         Y, ok = np.empty(X0.shape), np.empty(X0.shape[0], bool)
+        steps = [(seg, seg.ef.evolution(self.sign * (min(t, seg.stop) - seg.start)))
+                 for seg in self.segments if seg.start < t]
         for a in range(0, X0.shape[0], chunk):
             sl = slice(a, a + chunk)
-            Y[sl], ok[sl] = self._pushforward(X0[sl], t)
+            Y[sl], ok[sl] = self._pushforward(X0[sl], steps)
         return Y, ok
 
     def _check_time(self, t: float) -> None:
         if t > self.horizon * (1 + 1e-12):
             raise ValueError(f"t={t} exceeds the fitted horizon {self.horizon}")
 
-    def _pullback(self, X: np.ndarray, t: float, jacobian: bool
+    @staticmethod
+    def _pullback(X: np.ndarray, steps: list[tuple[Segment, np.ndarray]], jacobian: bool
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        """Compose the segments' maps, latest first, over the (segment, E) `steps`."""
         N, n = X.shape
         Y = X.copy()
         ok = np.ones(N, bool)
         reached = np.ones(N, bool)
         J = np.tile(np.eye(n), (N, 1, 1)) if jacobian else None
-        for seg in reversed(self.segments):
-            if seg.start >= t:
-                continue
+        for seg, E in steps:
             live = np.flatnonzero(reached)  # unreached rows are settled: outside
-            dt = min(t, seg.stop) - seg.start
-            Yk, ok_k, reached_k, Jk = seg.map(Y[live], -self.sign * dt, jacobian)
+            Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, True)
             Y[live], reached[live] = Yk, reached_k
             ok[live] &= ok_k
             if jacobian:
@@ -263,13 +275,14 @@ class Conjugacy:
         ok &= reached
         return Y, ok, J, reached
 
-    def _pushforward(self, X0: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def _pushforward(X0: np.ndarray, steps: list[tuple[Segment, np.ndarray]]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Compose the segments' maps, earliest first, over the (segment, E) `steps`."""
         Y = X0
         ok = np.ones(Y.shape[0], bool)
-        for seg in self.segments:
-            if seg.start >= t:
-                break
-            Y, ok_k, _ = seg.flow(Y, self.sign * (min(t, seg.stop) - seg.start))
+        for seg, E in steps:
+            Y, ok_k, _, _ = seg._map(Y, E, False, False)
             ok &= ok_k
         return Y, ok
 
