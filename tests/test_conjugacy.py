@@ -7,15 +7,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from paper_fit import PAPER_BALL, T, paper_fit, start_states
 from truth import accurate_flow, shell
 
 import koopreach as kr
-from koopreach.koopman.conjugacy import Conjugacy, Segment
-from koopreach.koopman.eigenfunctions import fit_eigenfunctions
+from koopreach.koopman.conjugacy import Conjugacy
 from koopreach.systems.dynamics import vector_field
-
-PAPER_BALL = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
-T = 0.5
 
 
 def _duffing(t, x, u, p):
@@ -29,22 +26,11 @@ def _finite(X: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def paper() -> tuple[Conjugacy, np.ndarray, np.ndarray]:
-    """A one-segment conjugacy of the quarter car fitted by hand on its forward tube.
-
-    Returns the conjugacy, 3000 shell states mapped to t = 0.5 s by DOP853
-    (rtol 1e-10), and their pre-images (the truth).
-    """
-    F = vector_field(kr.quarter_car())
-    X0 = shell(PAPER_BALL.center, 0.34, 300, seed=3, width=0.12)[0]
-    times = np.linspace(0.0, T, 17)
-    data = accurate_flow(F, X0, times).reshape(-1, 4)
-    lo, hi = data.min(axis=0), data.max(axis=0)
-    pad = 0.05 * (hi - lo)
-    ef, _ = fit_eigenfunctions(F.jacobian(np.zeros(4)), np.zeros(4), data, F(data.T).T, 5,
-                               lo - pad, hi + pad)
-    conj = Conjugacy(1, (Segment.fit(0.0, T, ef, data),))
+    """The hand-fitted conjugacy (`paper_fit`), 3000 shell states mapped to t = 0.5 s
+    by DOP853 (rtol 1e-10), and their pre-images (the truth)."""
     pre, _ = shell(PAPER_BALL.center, 0.3, 3000, seed=4)
-    return conj, accurate_flow(F, pre, [T])[0], pre
+    F = vector_field(kr.quarter_car())
+    return paper_fit()[1], accurate_flow(F, pre, [T])[0], pre
 
 
 def test_pullback_matches_the_accurate_flow(paper):
@@ -131,8 +117,7 @@ def test_start_box_rejects_only_states_outside_the_set(paper):
     with np.errstate(all="ignore"):
         truth = PAPER_BALL.contains(_finite(
             accurate_flow(vector_field(kr.quarter_car()), U, [-T])[0]))
-    X0 = shell(PAPER_BALL.center, 0.34, 300, seed=3, width=0.12)[0]
-    tight = Conjugacy(conj.sign, (conj.segments[0].with_start_states(X0),))
+    tight = Conjugacy(conj.sign, (conj.segments[0].with_start_states(start_states()),))
     loose, fast = conj.trace(U, T), tight.trace(U, T)
     assert not np.any(truth & ~fast.reached)
     assert np.mean(~fast.reached) >= 0.8
