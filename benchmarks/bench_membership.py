@@ -30,6 +30,7 @@ Run: ``python benchmarks/bench_membership.py [--sizes 20000 200000] [--big 10000
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import tracemalloc
 from collections.abc import Callable
@@ -38,6 +39,7 @@ from typing import Any
 import numpy as np
 
 import koopreach as kr
+from koopreach.koopman.conjugacy import Conjugacy
 from koopreach.koopman.flow import flow, rk4
 from koopreach.systems.dynamics import vector_field
 
@@ -62,11 +64,11 @@ def in_ball(X: np.ndarray) -> np.ndarray:
         return np.linalg.norm(X - CENTER, axis=1) <= RADIUS
 
 
-def shell(n: int, rng: np.random.Generator) -> np.ndarray:
-    """n states uniformly in direction, radius uniform in ±5 % of the ball's."""
+def shell(n: int, rng: np.random.Generator, width: float = 0.05) -> np.ndarray:
+    """n states uniformly in direction, radius uniform in ±width of the ball's."""
     d = rng.normal(size=(n, 4))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return CENTER + d * RADIUS * rng.uniform(0.95, 1.05, (n, 1))
+    return CENTER + d * RADIUS * rng.uniform(1 - width, 1 + width, (n, 1))
 
 
 def peak_mb(run: Callable[[], Any]) -> float:
@@ -136,21 +138,57 @@ def membership(sys: Any, S: kr.Set, t: float, n: int, repeat: int,
 
 
 def big_contains(sys: Any, S: kr.Set, t: float, n: int, rng: np.random.Generator) -> None:
-    """Time and peak memory of ``contains`` on n states uniform in the set's bounds."""
+    """Time and peak memory of ``contains`` on n states uniform in the set's bounds.
+
+    Besides ``R.contains`` as the estimator wires it, two koopman-layer
+    routes the estimator can call (on the same fit, reached through its
+    private ``_fit``): the conjugacy's `trace` with the first segment's
+    start-state Φ-box (`Segment.with_start_states`, start states drawn as the
+    fit draws its data: 70 % in a ±12 % shell, 30 % inside) — in only where
+    ``ok`` and ``g <= 0`` — and the modes' trusted `evaluate`.
+    """
     field = vector_field(sys)
     for method in ("flow", "modes"):
         R = kr.KoopmanReach(sys, method=method).forward(S, t)
         lo, hi = R.bounds()
         X = rng.uniform(lo, hi, (n, 4))
-        sub = X[:20000]
-        truth = in_ball(pull_dop853(field, sub, t, 1e-10))
-        seconds, inside = best_of(1, lambda R=R, X=X: R.contains(X))
-        agree = float(np.mean(inside[:20000] == truth))
-        mem = peak_mb(lambda R=R, X=X: R.contains(X))
-        print(f"\ncontains on {n} states uniform in bounds(), method={method!r}: "
-              f"{seconds:.2f} s, peak {mem:.0f} MB, agreement {100 * agree:.3f} % "
-              f"(first 20000; {100 * truth.mean():.2f} % truly inside, "
-              f"{100 * inside[:20000].mean():.2f} % answered inside)")
+        truth = in_ball(pull_dop853(field, X[:20000], t, 1e-10))
+        for name, run in routes(R, S, X, t, rng).items():
+            seconds, inside = best_of(1, run)
+            agree = float(np.mean(inside[:20000] == truth))
+            mem = peak_mb(run)
+            print(f"\ncontains on {n} states uniform in bounds(), {name}: {seconds:.2f} s, "
+                  f"peak {mem:.0f} MB, agreement {100 * agree:.3f} % (first 20000: "
+                  f"{100 * truth.mean():.2f} % truly inside, "
+                  f"{100 * inside[:20000].mean():.2f} % answered inside)")
+
+
+def routes(R: Any, S: kr.Ball, X: np.ndarray, t: float, rng: np.random.Generator
+           ) -> dict[str, Callable[[], np.ndarray]]:
+    """Membership routes of `big_contains` for the fitted set R, on states X."""
+    out = {f"R.contains, method={R.method!r}": lambda: R.contains(X)}
+    if not hasattr(Conjugacy, "trace"):  # koopreach before these routes (BEFORE numbers)
+        return out
+    if R.method == "flow":
+        conj = R._fit.conjugacy
+        X0 = np.vstack([shell(700, rng, width=0.12), S.sample(300, seed=rng)])
+        tight = Conjugacy(conj.sign, (conj.segments[0].with_start_states(X0),)
+                          + conj.segments[1:])
+
+        def traced() -> np.ndarray:
+            p = tight.trace(X, t)
+            inside = p.ok.copy()
+            inside[p.ok] = S.level(p.states[p.ok]) <= 0
+            return inside
+
+        out["Conjugacy.trace + start box (estimator to wire)"] = traced
+    else:
+        def trusted() -> np.ndarray:
+            g, ok = R._fit.modes.evaluate(X, t)
+            return (g <= 0) & ok
+
+        out["ModeExpansion.evaluate + trust (estimator to wire)"] = trusted
+    return out
 
 
 def main() -> None:
@@ -165,11 +203,13 @@ def main() -> None:
     sys = kr.quarter_car()
     S = kr.Ball(CENTER, RADIUS)
     rng = np.random.default_rng(1)
-    print(f"paper scenario: quarter car, forward set of {S} at t = {args.t} s")
+    print(f"paper scenario: quarter car, forward set of {S} at t = {args.t} s; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     for n in args.sizes:
         membership(sys, S, args.t, n, args.repeat, rng)
     if args.big:
         big_contains(sys, S, args.t, args.big, rng)
+    print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -104,7 +104,8 @@ class ModeExpansion:
             for a in range(0, N, chunk):
                 sl = slice(a, a + chunk)
                 P = self.ef(X[sl])
-                g[sl] = np.real(w @ _products(_complex(self.ef, P), self.exponents))
+                g[sl] = np.real(np.einsum("k,kc->c", w, _products(_complex(self.ef, P),
+                                                                 self.exponents)))
                 trusted[sl] = (
                     (np.abs(self.ef.basis.scale(X[sl])).max(axis=1) <= REGION_LIMIT)
                     & (np.abs(self.phi_box.scale(P @ E.T)).max(axis=1) <= REGION_LIMIT))
