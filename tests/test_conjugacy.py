@@ -11,6 +11,7 @@ from paper_fit import PAPER_BALL, T, paper_fit, start_states
 from truth import accurate_flow, shell
 
 import koopreach as kr
+from koopreach.koopman.basis import LegendreBasis
 from koopreach.koopman.conjugacy import Conjugacy
 from koopreach.systems.dynamics import vector_field
 
@@ -127,3 +128,22 @@ def test_start_box_rejects_only_states_outside_the_set(paper):
     np.testing.assert_array_equal(fast.states[kept], loose.states[kept])
     inside = fast.ok & PAPER_BALL.contains(_finite(fast.states))
     assert np.mean(inside == truth) >= 0.999
+
+
+@pytest.mark.parametrize(("n", "degree"), [(1, 9), (2, 7), (3, 4), (4, 5), (5, 3)])
+def test_polynomial_blocks_match_the_dense_basis(n, degree):
+    """The blocked split contraction against ``Ψ(X) @ C`` and ``∂Ψ/∂x`` (rtol 1e-12).
+
+    Rows beyond the box too (scaled up to ±1.5), chunks of 1 and 7 rows.
+    """
+    rng = np.random.default_rng(n * 10 + degree)
+    basis = LegendreBasis(-rng.uniform(1, 2, n), rng.uniform(1, 2, n), degree)
+    C = rng.normal(size=(basis.size, 3))
+    X = rng.uniform(1.5 * basis.lower, 1.5 * basis.upper, (40, n))
+    poly = basis.polynomial(C)
+    dense = basis(X) @ C
+    jac = np.einsum("kmj,mi->kij", basis.jacobian(X), C)
+    for chunk in (1, 7, 2048):
+        values, D = poly(X, jacobian=True, chunk=chunk)
+        np.testing.assert_allclose(values, dense, rtol=1e-12, atol=1e-12 * np.abs(dense).max())
+        np.testing.assert_allclose(D, jac, rtol=1e-12, atol=1e-12 * np.abs(jac).max())
