@@ -16,8 +16,10 @@ forward set?" for all N query states:
 * **RK4** (second baseline): fixed-step classical Runge–Kutta on the batch,
   the number of steps doubled from 5 until it reaches Koopman's agreement.
 
-The rtol and step searches run once per candidate; the matched ones, the
-fit and the query are timed as the best of ``--repeat`` runs, and the ratios
+The rtol and step searches run once per candidate (each size starts from
+the previous size's match and checks that the next looser candidate fails);
+the matched ones, the fit and the query are timed as the best of
+``--repeat`` runs, in wall and in CPU time, and the ratios
 ``baseline time / Koopman time`` come from this one process.  The last block
 times ``contains`` on ``--big`` states drawn uniformly in the set's
 ``bounds()`` (time, and peak memory by `tracemalloc` in a separate run; the
@@ -48,14 +50,20 @@ RADIUS = 0.3
 RTOLS = [10.0 ** -k for k in range(3, 11)]
 
 
-def best_of(repeat: int, run: Callable[[], Any]) -> tuple[float, Any]:
-    """Smallest wall time (s) of `repeat` calls of `run`, and its last result."""
-    best, out = np.inf, None
+def best_of(repeat: int, run: Callable[[], Any]) -> tuple[float, float, Any]:
+    """Smallest wall and CPU times (s) of `repeat` calls of `run`, and its last result.
+
+    CPU time (`time.process_time`, all threads of this process) is the fairer
+    figure on a shared machine: it does not count the time other processes
+    hold the cores.
+    """
+    wall, cpu, out = np.inf, np.inf, None
     for _ in range(repeat):
-        start = time.perf_counter()
+        w, c = time.perf_counter(), time.process_time()
         out = run()
-        best = min(best, time.perf_counter() - start)
-    return best, out
+        wall = min(wall, time.perf_counter() - w)
+        cpu = min(cpu, time.process_time() - c)
+    return wall, cpu, out
 
 
 def in_ball(X: np.ndarray) -> np.ndarray:
@@ -95,8 +103,13 @@ def pull_rk4(field: Callable, Y: np.ndarray, t: float, steps: int) -> np.ndarray
 
 
 def membership(sys: Any, S: kr.Set, t: float, n: int, repeat: int,
-               rng: np.random.Generator) -> None:
-    """Print the fit + query and query-alone ratios for n shell states."""
+               rng: np.random.Generator, start: tuple[int, int]) -> tuple[int, int]:
+    """Print the fit + query and query-alone ratios for n shell states.
+
+    `start` = (index into RTOLS, RK4 steps) where the searches begin; the
+    searches step back (looser) first until a candidate fails, so the match
+    is the loosest.  Returns the matched (index, steps) to seed the next size.
+    """
     field = vector_field(sys)
     X0 = shell(n, rng)
     truth = in_ball(X0)
@@ -105,36 +118,50 @@ def membership(sys: Any, S: kr.Set, t: float, n: int, repeat: int,
     def fit() -> kr.Set:
         return kr.KoopmanReach(sys).forward(S, t)
 
-    t_fit, R = best_of(repeat, fit)
-    t_query, inside = best_of(repeat, lambda: R.contains(Y))
+    fit_w, fit_c, R = best_of(repeat, fit)
+    q_w, q_c, inside = best_of(repeat, lambda: R.contains(Y))
     target = float(np.mean(inside == truth))
     print(f"\n{n} shell states: Koopman agreement {100 * target:.4f} %  "
-          f"(fit {t_fit:.3f} s, query {t_query:.3f} s)")
+          f"(fit {fit_w:.3f} s wall / {fit_c:.3f} s CPU, query {q_w:.3f} / {q_c:.3f})")
 
-    for rtol in RTOLS:  # the search runs once each; the match is then timed best-of
-        t_dop, Xb = best_of(1, lambda r=rtol: pull_dop853(field, Y, t, r))
+    def dop(i: int) -> bool:
+        w, c, Xb = best_of(1, lambda: pull_dop853(field, Y, t, RTOLS[i]))
         agree = float(np.mean(in_ball(Xb) == truth))
-        print(f"  DOP853 rtol {rtol:.0e}: {t_dop:7.3f} s  agreement {100 * agree:.4f} %")
-        if agree >= target:
-            break
-    t_dop = min(t_dop, best_of(repeat - 1, lambda: pull_dop853(field, Y, t, rtol))[0])
-    steps = 5
-    while True:
-        t_rk, Xb = best_of(1, lambda s=steps: pull_rk4(field, Y, t, s))
-        agree_rk = float(np.mean(in_ball(Xb) == truth))
-        if agree_rk >= target or steps >= 20480:
-            break
-        steps *= 2
-    t_rk = min(t_rk, best_of(repeat - 1, lambda: pull_rk4(field, Y, t, steps))[0])
-    print(f"  RK4 {steps} steps: {t_rk:7.3f} s  agreement {100 * agree_rk:.4f} %")
-    matched = "" if agree >= target else "  (NOT matched)"
-    print(f"  ratio DOP853 (rtol {rtol:.0e}) / Koopman fit + query: "
-          f"{t_dop / (t_fit + t_query):6.2f}x{matched}")
-    print(f"  ratio DOP853 (rtol {rtol:.0e}) / Koopman query alone: "
-          f"{t_dop / t_query:6.2f}x{matched}")
-    print(f"  ratio RK4 ({steps} steps)   / Koopman fit + query: "
-          f"{t_rk / (t_fit + t_query):6.2f}x")
-    print(f"  ratio RK4 ({steps} steps)   / Koopman query alone: {t_rk / t_query:6.2f}x")
+        print(f"  DOP853 rtol {RTOLS[i]:.0e}: {w:7.3f} s wall / {c:7.3f} s CPU  "
+              f"agreement {100 * agree:.4f} %")
+        return agree >= target
+
+    def rk(steps: int) -> bool:
+        w, c, Xb = best_of(1, lambda: pull_rk4(field, Y, t, steps))
+        agree = float(np.mean(in_ball(Xb) == truth))
+        print(f"  RK4 {steps:5d} steps: {w:7.3f} s wall / {c:7.3f} s CPU  "
+              f"agreement {100 * agree:.4f} %")
+        return agree >= target
+
+    i = loosest(dop, start[0], 0, len(RTOLS) - 1, lambda k: k + 1, lambda k: k - 1)
+    steps = loosest(rk, start[1], 5, 20480, lambda k: 2 * k, lambda k: k // 2)
+    dop_w, dop_c, _ = best_of(repeat, lambda: pull_dop853(field, Y, t, RTOLS[i]))
+    rk_w, rk_c, _ = best_of(repeat, lambda: pull_rk4(field, Y, t, steps))
+    for name, w, c in ((f"DOP853 rtol {RTOLS[i]:.0e}", dop_w, dop_c),
+                       (f"RK4 {steps} steps", rk_w, rk_c)):
+        print(f"  ratio {name:17s} / Koopman fit + query: {w / (fit_w + q_w):6.2f}x wall, "
+              f"{c / (fit_c + q_c):6.2f}x CPU;  / query alone: {w / q_w:6.2f}x wall, "
+              f"{c / q_c:6.2f}x CPU  ({w:.3f} s wall, {c:.3f} s CPU)")
+    return i, steps
+
+
+def loosest(matches: Callable[[int], bool], k: int, lo: int, hi: int,
+            tighter: Callable[[int], int], looser: Callable[[int], int]) -> int:
+    """The loosest candidate that `matches`, searched from k (candidates lo..hi)."""
+    if matches(k):
+        while k != lo and matches(looser(k)):
+            k = looser(k)
+        return k
+    while k != hi:
+        k = tighter(k)
+        if matches(k):
+            return k
+    return k
 
 
 def big_contains(sys: Any, S: kr.Set, t: float, n: int, rng: np.random.Generator) -> None:
@@ -154,10 +181,11 @@ def big_contains(sys: Any, S: kr.Set, t: float, n: int, rng: np.random.Generator
         X = rng.uniform(lo, hi, (n, 4))
         truth = in_ball(pull_dop853(field, X[:20000], t, 1e-10))
         for name, run in routes(R, S, X, t, rng).items():
-            seconds, inside = best_of(1, run)
+            seconds, cpu, inside = best_of(1, run)
             agree = float(np.mean(inside[:20000] == truth))
             mem = peak_mb(run)
-            print(f"\ncontains on {n} states uniform in bounds(), {name}: {seconds:.2f} s, "
+            print(f"\ncontains on {n} states uniform in bounds(), {name}: {seconds:.2f} s "
+                  f"wall, {cpu:.2f} s CPU, "
                   f"peak {mem:.0f} MB, agreement {100 * agree:.3f} % (first 20000: "
                   f"{100 * truth.mean():.2f} % truly inside, "
                   f"{100 * inside[:20000].mean():.2f} % answered inside)")
@@ -205,8 +233,9 @@ def main() -> None:
     rng = np.random.default_rng(1)
     print(f"paper scenario: quarter car, forward set of {S} at t = {args.t} s; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    start = (0, 5)
     for n in args.sizes:
-        membership(sys, S, args.t, n, args.repeat, rng)
+        start = membership(sys, S, args.t, n, args.repeat, rng, start)
     if args.big:
         big_contains(sys, S, args.t, args.big, rng)
     print(f"\nload average at the end: {os.getloadavg()[0]:.1f}")
