@@ -131,12 +131,13 @@ class Segment:
         ends at the segment's start, as in a pullback) or else the inverse
         guess's basis box, beyond REGION_LIMIT in its scaled coordinates.
         Φ(x) is trusted there (x is in the region), and p is exact, so the
-        true image s_τ(x) has Φ outside everything the data's
-        Φ reaches: s_τ(x) is not where the data trajectories are.  Such rows
-        are not inverted: with the `start_box` their Y is NaN (no further
+        true image s_τ(x) has Φ outside everything the data's Φ reaches:
+        s_τ(x) is not where the data trajectories are (this assumes, as the
+        fit does, that the data cover the tube).  Such rows are not
+        inverted: with the `start_box` their Y is NaN (no further
         evaluation), else it is the polynomial guess (an extrapolation); ok
-        is False.  ``ok`` implies ``reached``, and only
-        rows that are not ``ok`` can be NaN.
+        is False.  ``ok`` implies ``reached``; only rows that are not ``ok``
+        can be NaN.
         """
         return self._map(X, self.ef.evolution(tau), jacobian, to_start)
 
