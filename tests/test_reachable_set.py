@@ -53,3 +53,18 @@ def test_repr_and_state_names():
     with pytest.raises(ValueError, match="unknown state name 'pos'"):
         R.projection(("pos", "wheel_pos"))
     assert R.pushforward(np.array([[0.5, 0.5, 0.0, 0.0]]))[0][0] in R
+
+
+def test_modes_route_is_right_away_from_the_set():
+    """Issue 9.2. Before: 43 % of uniform states in bounds() came back inside (true 0.6 %)."""
+    from koopreach.koopman.flow import flow
+    from koopreach.systems.dynamics import vector_field
+
+    ball = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+    R = kr.KoopmanReach(kr.quarter_car(), method="modes").forward(ball, 0.5)
+    lo, hi = R.bounds()
+    X = lo + np.random.default_rng(0).random((5000, 4)) * (hi - lo)
+    X0 = flow(vector_field(kr.quarter_car()), X.T, np.array([0.0, -0.5]))[:, :, -1].T
+    truth = ball.contains(X0)
+    # Tolerance: 0.2 % of the states (the route's own error near the boundary).
+    assert np.mean(R.contains(X) == truth) >= 0.998

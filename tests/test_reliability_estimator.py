@@ -131,22 +131,25 @@ def test_fitted_estimator_pickles():
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(R)).level(X), R.level(X))
 
 
-def test_one_aggregated_warning_per_query_and_no_runtime_warning():
-    """Before: 47 AccuracyWarnings from one query; overflow RuntimeWarnings from numpy."""
-    sys = ct.nlsys(_duffing, None, states=2, inputs=0, name="duffing")
-    reach = kr.KoopmanReach(sys)
+def test_one_aggregated_warning_per_query_and_no_runtime_warning(monkeypatch):
+    """Before: one AccuracyWarning per fit and per level call (47 in one query)."""
+    sys = ct.nlsys(_duffing, None, states=2, inputs=0, params={"k3": 1.0}, name="duffing")
+    # An unreachable tol makes every member fit of the union warn, and a
+    # member budget of 5 makes the union itself warn: six problems, one call.
+    monkeypatch.setitem(kr.config.defaults, "union.max_members", 5)
+    reach = kr.KoopmanReach(sys, tol=1e-12, max_segments=1, degree=5)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        # The backward fit samples a reachable set far out of its fitted region.
-        reach.backward(reach.forward(kr.Ball([1.0, 0.5], 0.3), 2.0), 2.0)
+        reach.forward(kr.Ball([1.0, 0.5], 0.3), 1.0, params={"k3": kr.Interval(0.5, 1.5)})
     accuracy = [w for w in caught if issubclass(w.category, kr.AccuracyWarning)]
     runtime = [w for w in caught if issubclass(w.category, RuntimeWarning)]
     assert len(accuracy) == 1 and not runtime, [str(w.message)[:80] for w in caught]
-    assert "docs/limitations.md" in str(accuracy[0].message)
+    message = str(accuracy[0].message)
+    assert "accuracy problems in this query" in message and "docs/limitations.md" in message
 
 
 def _duffing(t, x, u, p):
-    return np.stack([x[1], -x[0] - 0.5 * x[1] - x[0] ** 3])
+    return np.stack([x[1], -x[0] - 0.5 * x[1] - p["k3"] * x[0] ** 3])
 
 
 def _time_varying(t, x, u, p):

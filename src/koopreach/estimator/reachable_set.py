@@ -132,10 +132,20 @@ class ReachableSet(Set):
         return self._fit.conjugacy.pushforward(X0, self.t)
 
     def level(self, X: ArrayLike) -> FloatArray:
-        """Level function, <= 0 inside, for states X (N, n)."""
+        """Level function, <= 0 inside, for states X (N, n).
+
+        With ``method='modes'`` the level is NaN (outside) where the expansion
+        says inside but the state's pre-image leaves the region the modes were
+        fitted on.
+        """
         X = self._check_points(X)
         if self.method == "modes":
-            return self._fit.modes.level(X, self.t)
+            # A state whose pre-image leaves the modes' fitted region is not
+            # reachable (the data cover the tube): an "inside" value there is
+            # the expansion's extrapolation (43 % false "inside" far away), so
+            # it becomes NaN, outside; values saying "outside" are kept.
+            g, trusted = self._fit.modes.evaluate(X, self.t)
+            return np.where(trusted | (g > 0), g, np.nan)
         X0, ok, _ = self._fit.conjugacy.pullback(X, self.t)
         g = self.base_set.level(X0)
         self._check_trust(X, g, ok)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from math import comb
 
 import numpy as np
@@ -33,10 +33,6 @@ __all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "total_degre
 #: `Basis.gram`, as a number of (row, member) entries: bounds the temporaries
 #: to a few arrays of this many floats (8 MB each).
 CHUNK_ENTRIES = 1 << 20
-#: `Polynomial` evaluates by its split contraction while that costs at most
-#: this many times the multiply-adds of the direct route (its matrix products
-#: run near peak speed, the direct route's elementwise passes do not).
-SPLIT_COST_RATIO = 4.0
 
 
 @lru_cache(maxsize=64)
@@ -378,16 +374,12 @@ class Polynomial:
 
     The coordinates are split in two halves H₁, H₂; each basis member is
     ``ψ_α = a_{α₁}(s_{H₁}) · b_{α₂}(s_{H₂})`` with a, b the products of
-    univariate factors over each half.  So ``p_k(x) = Σ_u a_u(x) Σ_v b_v(x) C_k[v, u]``:
-    a small matrix product and a row-wise dot product, instead of forming
-    the N×M table of basis values — about an order of magnitude faster for
-    the large batches of the set queries at a few states.  The halves' tensor
-    has ``k·U₁·U₂`` entries against ``M·k`` coefficients, which grows with n
-    (23× more multiply-adds than the direct route at n = 20, degree 3); past
-    ``SPLIT_COST_RATIO`` times the direct route's ``M·(n + k)`` per state the
-    polynomial is evaluated directly, ``Ψ(x) @ coef`` over row chunks, with
-    the partial derivatives by prefix and suffix products.  Members whose
-    coefficients are all zero (pruned by a sparse fit) are left out.
+    univariate factors over each half.  So ``p_k(x) = Σ_u a_u(x) Σ_v b_v(x) C_k[v, u]``,
+    grouped by the degree of the first half's products (`_blocks`) so that
+    the contraction costs ``k·M`` multiply-adds per state, as the direct
+    route ``Ψ(x) @ coef`` does, without forming the N×M table of basis
+    values.  Members whose coefficients are all zero (pruned by a sparse
+    fit) are left out.
 
     Parameters
     ----------
@@ -401,8 +393,7 @@ class Polynomial:
     coef: np.ndarray
     _split: int = field(init=False, repr=False)
     _u: tuple = field(init=False, repr=False)
-    _tensor: np.ndarray | None = field(init=False, repr=False)
-    _kept: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False)
+    _tensor: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         keep = np.any(self.coef != 0.0, axis=1)
@@ -411,91 +402,95 @@ class Polynomial:
         h = (E.shape[1] + 1) // 2
         u1, p = np.unique(E[:, :h], axis=0, return_inverse=True)
         u2, q = np.unique(E[:, h:], axis=0, return_inverse=True)
-        n, k = E.shape[1], self.coef.shape[1]
-        tensor = None
-        if k * u1.shape[0] * u2.shape[0] <= SPLIT_COST_RATIO * E.shape[0] * (n + k):
-            C = np.zeros((u2.shape[0], k, u1.shape[0]))
-            C[q.reshape(-1), :, p.reshape(-1)] = self.coef[keep]
-            tensor = C.reshape(u2.shape[0], -1)
+        k = self.coef.shape[1]
+        C = np.zeros((u2.shape[0], k, u1.shape[0]))
+        C[q.reshape(-1), :, p.reshape(-1)] = self.coef[keep]
         object.__setattr__(self, "_split", h)
         object.__setattr__(self, "_u", (u1, u2))
-        object.__setattr__(self, "_tensor", tensor)
-        object.__setattr__(self, "_kept", (E, self.coef[keep]))
+        object.__setattr__(self, "_tensor", C.reshape(u2.shape[0], -1))
 
-    def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 16384
+    @cached_property
+    def _blocks(self) -> tuple[np.ndarray, list[tuple[np.ndarray, int, np.ndarray]]]:
+        """The contraction grouped by the degree e of the first half's products.
+
+        A member ``a_u · b_v`` exists only when ``|u| + |v| <= d``, so the
+        products a_u of degree e meet only the b_v of degree ``<= d − e``:
+        with the b_v sorted by degree (order ``o2``) these are a prefix of
+        length L_e.  Returns ``(o2, [(rows_e, L_e, T_e)])`` with rows_e the
+        a_u of degree e and ``T_e`` (k·|rows_e|, L_e) the coefficients, so the
+        contraction costs k·M multiply-adds per row instead of k·U₁·U₂.
+        """
+        u1, u2 = self._u
+        k = self.coef.shape[1]
+        d1, d2 = u1.sum(axis=1), u2.sum(axis=1)
+        o2 = np.argsort(d2, kind="stable")
+        C = self._tensor.reshape(u2.shape[0], k, u1.shape[0])[o2]  # (U2 sorted, k, U1)
+        blocks = []
+        for e in np.unique(d1):
+            rows = np.flatnonzero(d1 == e)
+            L = int(np.sum(d2 <= self.basis.degree - e))
+            T = np.ascontiguousarray(C[:L][:, :, rows].transpose(1, 2, 0).reshape(-1, L))
+            blocks.append((rows, L, T))
+        return o2, blocks
+
+    def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 2048
                  ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Values (N, k) at states X (N, n) and, if asked, the Jacobian (N, k, n)."""
+        """Values (N, k) at states X (N, n) and, if asked, the Jacobian (N, k, n).
+
+        Rows are evaluated `chunk` at a time with the rows along the last
+        axis of every temporary (contiguous products; chunks that stay in
+        cache), by `_blocks` (k·M multiply-adds per row and value).  The
+        contractions are `numpy.einsum` loops, not BLAS: BLAS threads on
+        these small products are up to 100× slower on a loaded machine, and
+        every operation is per row, so a row's value does not depend on the
+        other rows of X.
+        """
         N, n = X.shape
         k = self.coef.shape[1]
+        o2, blocks = self._blocks
         out = np.empty((N, k))
         D = np.empty((N, k, n)) if jacobian else None
-        if self._tensor is None:
-            E, C = self._kept
-            rows = max(64, (4 * CHUNK_ENTRIES) // (E.shape[0] * (n if jacobian else 1)))
-            for a in range(0, N, rows):
-                sl = slice(a, a + rows)
-                out[sl], Dk = self._direct(X[sl], E, C, jacobian)
-                if jacobian:
-                    D[sl] = Dk
-            if jacobian:
-                D /= self.basis.halfwidth
-            return out, D
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            P, dP = self.basis._tables(X[sl])  # (n, N, d+1)
-            halves = [_half(P, dP, u, j0, jacobian)
-                      for u, j0 in zip(self._u, (0, self._split), strict=True)]
-            (A1, dA1), (A2, dA2) = halves
-            B = (A2 @ self._tensor).reshape(A2.shape[0], k, -1)  # (N, k, U1)
-            out[sl] = np.matmul(B, A1[:, :, None])[..., 0]
+            P, dP = self.basis.univariate(self.basis.scale(X[sl]).T,
+                                          self.basis.degree)  # (d+1, n, c): rows last
+            (A1, dA1), (A2, dA2) = [_half(P, dP, u, j0, jacobian)
+                                    for u, j0 in zip(self._u, (0, self._split), strict=True)]
+            A2, dA2 = A2[o2], [dA[o2] for dA in dA2]
+            out[sl] = _contract(blocks, A2, A1, k)
             if jacobian:
                 for j, dA in enumerate(dA1):
-                    D[sl, :, j] = np.matmul(B, dA[:, :, None])[..., 0]
+                    D[sl, :, j] = _contract(blocks, A2, dA, k)
                 for j, dA in enumerate(dA2):
-                    dB = (dA @ self._tensor).reshape(dA.shape[0], k, -1)
-                    D[sl, :, self._split + j] = np.matmul(dB, A1[:, :, None])[..., 0]
+                    D[sl, :, self._split + j] = _contract(blocks, dA, A1, k)
         if jacobian:
             D /= self.basis.halfwidth
         return out, D
 
-    def _direct(self, X: np.ndarray, E: np.ndarray, C: np.ndarray, jacobian: bool
-                ) -> tuple[np.ndarray, np.ndarray | None]:
-        """``Ψ(X) @ C`` and (scaled-unit) partials over the kept members E."""
-        P, dP = self.basis._tables(X)  # (n, N, d+1)
-        n = E.shape[1]
-        if not jacobian:
-            V = np.take(P[0], E[:, 0], axis=1)
-            for j in range(1, n):
-                V *= np.take(P[j], E[:, j], axis=1)
-            return V @ C, None
-        F = [np.take(P[j], E[:, j], axis=1) for j in range(n)]
-        prefix: list[np.ndarray | None] = [None]
-        for j in range(n - 1):
-            prefix.append(F[j] if prefix[-1] is None else prefix[-1] * F[j])
-        values = (F[-1] if prefix[-1] is None else prefix[-1] * F[-1]) @ C
-        D = np.empty((X.shape[0], C.shape[1], n))
-        suffix = None
-        for j in reversed(range(n)):
-            part = np.take(dP[j], E[:, j], axis=1)
-            if prefix[j] is not None:
-                part *= prefix[j]
-            if suffix is not None:
-                part *= suffix
-            D[:, :, j] = part @ C
-            suffix = F[j] if suffix is None else suffix * F[j]
-        return values, D
+
+def _contract(blocks: list[tuple[np.ndarray, int, np.ndarray]], A2: np.ndarray,
+              A1: np.ndarray, k: int) -> np.ndarray:
+    """``Σ_u A1[u] Σ_v A2[v] C[v, :, u]`` (c, k) over the degree blocks of `Polynomial`."""
+    out = np.zeros((k, A1.shape[1]))
+    for rows, L, T in blocks:
+        B = np.einsum("mv,vc->mc", T, A2[:L]).reshape(k, rows.size, -1)
+        out += np.einsum("kuc,uc->kc", B, A1[rows])
+    return out.T
 
 
 def _half(P: np.ndarray, dP: np.ndarray, u: np.ndarray, j0: int, derivative: bool
           ) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Products over one half of the coordinates and their partials (scaled units)."""
-    F = [np.take(P[j0 + j], u[:, j], axis=1) for j in range(u.shape[1])]
+    """Products over one half of the coordinates and their partials (scaled units).
+
+    Rows along the last axis: (U, c) for the U multi-indices of the half.
+    """
+    F = [P[u[:, j], j0 + j] for j in range(u.shape[1])]
     if not F:
-        return np.ones((P.shape[1], 1)), []
+        return np.ones((1, P.shape[2])), []
     A = _product(F)
     if not derivative:
         return A, []
     dA = []
     for j in range(len(F)):
-        dA.append(_product([np.take(dP[j0 + j], u[:, j], axis=1)] + F[:j] + F[j + 1:]))
+        dA.append(_product([dP[u[:, j], j0 + j]] + F[:j] + F[j + 1:]))
     return A, dA
