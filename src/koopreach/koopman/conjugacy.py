@@ -133,9 +133,11 @@ class Segment:
         s_τ(x) is not where the data trajectories are (this assumes, as the
         fit does, that the data cover the tube).  Such rows are not
         inverted when there is a `start_box`: their Y is NaN (no further
-        evaluation); ok is False.  Without a `start_box` every row is inverted all the same (its
-        Y extrapolates, flagged by ok).  ``ok`` implies ``reached``; only rows
-        that are not ``ok`` can be NaN.
+        evaluation); ok is False.  Without a `start_box` every row is
+        inverted all the same (its Y extrapolates where it leaves the region,
+        flagged by ok) and ok is the state region's test alone.  With a
+        `start_box`, ``ok`` implies ``reached``; only rows that are not ``ok``
+        can be NaN.
         """
         return self._map(X, self.ef.evolution(tau), jacobian, to_start)
 
@@ -158,11 +160,13 @@ class Segment:
                 Y[reached] = self.inverse(Pt[reached])[0]
         # Without the start box every row is inverted: far rows keep the values
         # the eigenfunctions extrapolate to (exact for a linear system), flagged.
+        # The state region (not the Φ-box of a few hundred trajectories, which
+        # in many dimensions misses states the region holds) decides trust.
         solve = reached if tight else np.ones(X.shape[0], bool)
         ok = np.zeros(X.shape[0], bool)
         if solve.any():
             Y[solve], ok[solve] = self.ef.inverse(Pt[solve], Y[solve], chord=self.chord)
-        ok &= reached & self.in_region(Y)
+        ok &= (reached if tight else self.in_region(X)) & self.in_region(Y)
         J = None
         if jacobian:
             with np.errstate(all="ignore"):
@@ -207,12 +211,12 @@ class Conjugacy:
               chunk: int = CHUNK_ROWS) -> Pullback:
         """`pullback` with the rows that were not reached from the base set.
 
-        A row is not reached when, at some segment, it leaves the fitted
-        region as `Segment.map` defines it: its pre-image is outside the
-        region the data trajectories cover, which contains the base set and
-        its images up to `t` (the data start in and on a shell around the
-        base set).  So an unreached row is outside the reachable set: its
-        level is positive, whatever the extrapolated ``states`` give.
+        A row is not reached when, at a segment with a `Segment.start_box`,
+        its target leaves that box (`Segment.map`): its pre-image is outside
+        the region the data trajectories start from, which contains the base
+        set (the data start in and on a shell around it).  So an unreached
+        row is outside the reachable set, whatever the extrapolated
+        ``states`` give.  Segments without a start box reach every row.
 
         Rows are mapped `chunk` at a time (the temporaries stay a few
         ``(chunk, n, n)`` arrays); each row's answer is independent of the
@@ -268,9 +272,11 @@ class Conjugacy:
         reached = np.ones(N, bool)
         J = np.tile(np.eye(n), (N, 1, 1)) if jacobian else None
         for seg, E in steps:
-            live = np.flatnonzero(reached)  # unreached rows are settled: outside
+            live = np.flatnonzero(reached)  # rows a start box rejected are settled: outside
             Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, True)
-            Y[live], reached[live] = Yk, reached_k
+            Y[live] = Yk
+            if seg.start_box is not None:
+                reached[live] = reached_k
             ok[live] &= ok_k
             if jacobian:
                 J[live] = Jk @ J[live]
@@ -301,7 +307,7 @@ class Pullback(NamedTuple):
     jacobian : ndarray (N, n, n) or None
         ∂states/∂X when asked.
     reached : ndarray (N,) bool
-        False for rows that provably left the fitted region (see
+        False for rows a segment's start box rejected (see
         `Conjugacy.trace`): they are outside the reachable set.
     """
 
