@@ -559,7 +559,8 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
         warnings.warn(
             f"the Koopman flow map differs from DOP853 on {n_check} check events by up to "
             f"{check:.2e} of an output's largest magnitude (threshold {check_tol:.1e}); raise "
-            "degree or n_trajectories", AccuracyWarning, stacklevel=2)
+            "degree or n_trajectories, or narrow the event box (see docs/limitations.md)",
+            AccuracyWarning, stacklevel=2)
     # (4) extremes at each time
     rows = [_extremes(R, events, outs, n_grid) for R in sets]
     lower, upper, amin, amax = (np.array(a) for a in zip(*rows, strict=True))

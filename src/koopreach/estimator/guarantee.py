@@ -527,7 +527,9 @@ def _margin(S: Set, Y: FloatArray, k: int) -> float:
     if not math.isfinite(margin):
         warnings.warn(f"calibration of {S!r}: more than {k} of {L.size} true reachable states "
                       "have no finite level (the fit's inverse failed on them), so the "
-                      "calibrated set is the whole space", AccuracyWarning, stacklevel=3)
+                      "calibrated set is the whole space.  Try a shorter horizon, a smaller "
+                      "set, discard= or a higher degree= (see docs/limitations.md)",
+                      AccuracyWarning, stacklevel=3)
     return margin
 
 
