@@ -66,8 +66,12 @@ Fit (`koopreach.KoopmanReach`)
         the boundary error below this fraction of its value before them.
     ``fit.warn_factor`` (4.0)
         `AccuracyWarning` when the boundary error exceeds this times ``tol``.
-    ``fit.flow_rtol``, ``fit.flow_atol`` (1e-10, 1e-12)
-        DOP853 tolerances of the data and validation trajectories.
+    ``fit.flow_tolerances`` ((1e-10, 1e-12))
+        DOP853 (rtol, atol) of the validation trajectories, which measure the
+        fitted flow map's error.
+    ``fit.data_tolerances`` ((1e-6, 1e-9))
+        DOP853 (rtol, atol) of the data trajectories: the fit needs the field
+        only at the states they visit, not accurate trajectories.
 
 Queries (`koopreach.ReachableSet`, `koopreach.ProjectedSet`)
     ``query.trust_level`` (0.25)
@@ -117,8 +121,8 @@ _DEFAULTS: dict[str, Any] = {
     "fit.route": "ridge",
     "fit.bisection_gain": 0.8,
     "fit.warn_factor": 4.0,
-    "fit.flow_rtol": 1e-10,
-    "fit.flow_atol": 1e-12,
+    "fit.flow_tolerances": (1e-10, 1e-12),
+    "fit.data_tolerances": (1e-6, 1e-9),
     "query.trust_level": 0.25,
     "query.bounds_pad": 0.05,
     "projection.trust_level": 0.1,

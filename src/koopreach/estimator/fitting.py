@@ -179,15 +179,13 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     X0 = initial_states(S, n_traj, rng)
     Xv = S.sample_boundary(defaults["fit.n_validation"], seed=rng)
     times = time_grid(model, horizon)
-    try:
-        traj = flow(model.field, np.vstack([X0, Xv]).T, sign * times,
-                    rtol=defaults["fit.flow_rtol"], atol=defaults["fit.flow_atol"]
-                    ).transpose(2, 1, 0)  # (T, traj, n)
-    except IntegrationError as exc:
-        raise IntegrationError(f"the data trajectories of the {_DIRECTION[sign]} fit from "
-                               f"{S!r} over t <= {horizon:g} s cannot be integrated: {exc}",
-                               exc.t, exc.trajectories) from exc
-    data, valid = traj[:, :n_traj], traj[:, n_traj:]
+    # The fit needs f only at the data states, so the data trajectories need
+    # not be accurate; the validation trajectories measure the flow map's
+    # error and must be.
+    data = _trajectories(model, X0, sign * times, defaults["fit.data_tolerances"], S,
+                         horizon)
+    valid = _trajectories(model, Xv, sign * times, defaults["fit.flow_tolerances"], S,
+                          horizon)
     # Probe states only see t at a few values: check the states the fit uses.
     model.field.require_autonomous(data[::max(1, times.size // 4), ::8].reshape(-1, n).T)
     slices = np.stack([data.min(axis=1), data.max(axis=1)], axis=1)
@@ -204,6 +202,19 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     if options.method == "modes":
         modes = fit_modes(conj.segments[0].ef, S.level, X0, sign, options.order)
     return Fit(S, sign, conj, times, slices, diagnostics, modes)
+
+
+def _trajectories(model: Model, X0: FloatArray, timepts: FloatArray,
+                  tolerances: tuple[float, float], S: Any, horizon: float) -> FloatArray:
+    """States (T, N, n) of the trajectories from X0 (N, n) at `timepts` (s)."""
+    rtol, atol = tolerances
+    try:
+        return flow(model.field, X0.T, timepts, rtol=rtol, atol=atol).transpose(2, 1, 0)
+    except IntegrationError as exc:
+        direction = _DIRECTION[1 if timepts[-1] >= timepts[0] else -1]
+        raise IntegrationError(f"the data trajectories of the {direction} fit from "
+                               f"{S!r} over t <= {horizon:g} s cannot be integrated: {exc}",
+                               exc.t, exc.trajectories) from exc
 
 
 def _refine(tube: _Tube, S: Any, ladder: tuple[int, ...], options: FitOptions,
