@@ -46,6 +46,19 @@ class _ArrayFields:
                          for f in dataclasses.fields(self) if f.repr)
         return f"{type(self).__name__}({args})"
 
+    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
+        """The set's defining arrays (its constructor fields) for `Set.save`."""
+        for f in dataclasses.fields(self):
+            if f.init:
+                arrays[f"{prefix}.{f.name}"] = np.asarray(getattr(self, f.name), float)
+        return {"kind": type(self).__name__}
+
+    @classmethod
+    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any, load: Any) -> Set:
+        """Rebuild from `to_record`'s output; see `Set.from_record`."""
+        return cls(**{f.name: arrays[f"{prefix}.{f.name}"] for f in dataclasses.fields(cls)
+                      if f.init})
+
 
 @dataclass(frozen=True, eq=False, repr=False)
 class Ball(_ArrayFields, Set):
@@ -101,18 +114,6 @@ class Ball(_ArrayFields, Set):
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Return the tight box ``c ± r``; see `Set.bounds`."""
         return self.center - self.radius, self.center + self.radius
-
-    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
-        """The set's arrays for `Set.save`; see `Set.to_record`."""
-        arrays[f"{prefix}.center"] = np.asarray(self.center, float)
-        arrays[f"{prefix}.radius"] = np.asarray(self.radius, float)
-        return {"kind": "Ball"}
-
-    @classmethod
-    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
-                    load: Any) -> Ball:
-        """Rebuild from `to_record`'s output; see `Set.from_record`."""
-        return cls(arrays[f"{prefix}.center"], float(arrays[f"{prefix}.radius"]))
 
     def maximize(self, out: Output) -> tuple[float, FloatArray]:
         """Exact for ``cᵀx``: ``cᵀx_c + r|c|`` at ``x_c + r c/|c|``; see `Set.maximize`."""
@@ -247,18 +248,6 @@ class Box(_ArrayFields, Set):
         """Test ``lower <= x <= upper`` exactly; see `Set.contains`."""
         X = self._check_points(X)
         return np.all((X >= self.lower) & (X <= self.upper), axis=1)
-
-    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
-        """The set's arrays for `Set.save`; see `Set.to_record`."""
-        arrays[f"{prefix}.lower"] = np.asarray(self.lower, float)
-        arrays[f"{prefix}.upper"] = np.asarray(self.upper, float)
-        return {"kind": "Box"}
-
-    @classmethod
-    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
-                    load: Any) -> Box:
-        """Rebuild from `to_record`'s output; see `Set.from_record`."""
-        return cls(arrays[f"{prefix}.lower"], arrays[f"{prefix}.upper"])
 
     def maximize(self, out: Output) -> tuple[float, FloatArray]:
         """Exact for ``cᵀx``: the best corner; see `Set.maximize`."""
@@ -398,18 +387,6 @@ class Ellipsoid(_ArrayFields, Set):
         Linv = solve_triangular(self._chol, np.eye(self.ndim), lower=True)
         half = np.sqrt(np.sum(Linv**2, axis=0))
         return self.center - half, self.center + half
-
-    def to_record(self, prefix: str, arrays: dict[str, FloatArray]) -> dict[str, Any]:
-        """The set's arrays for `Set.save`; see `Set.to_record`."""
-        arrays[f"{prefix}.center"] = np.asarray(self.center, float)
-        arrays[f"{prefix}.matrix"] = np.asarray(self.matrix, float)
-        return {"kind": "Ellipsoid"}
-
-    @classmethod
-    def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
-                    load: Any) -> Ellipsoid:
-        """Rebuild from `to_record`'s output; see `Set.from_record`."""
-        return cls(arrays[f"{prefix}.center"], arrays[f"{prefix}.matrix"])
 
     def maximize(self, out: Output) -> tuple[float, FloatArray]:
         """Exact for ``cᵀx``: ``cᵀx_c + sqrt(cᵀM⁻¹c)``; see `Set.maximize`."""
