@@ -172,3 +172,11 @@ def test_blow_up_during_the_fit_names_the_fit():
     sys = ct.nlsys(_escape, None, states=1, inputs=0, name="escape")
     with pytest.raises(kr.IntegrationError, match="forward fit"):
         kr.KoopmanReach(sys).forward(kr.Ball([0.8], 0.2), 5.0)
+
+
+def test_changed_equilibrium_is_not_served_from_the_cache():
+    reach = kr.KoopmanReach(kr.quarter_car())
+    reach.forward(PAPER_BALL, 0.1)
+    reach.xeq = [0.1, 0.0, 0.0, 0.0]  # not an equilibrium: must be checked, not reused
+    with pytest.raises(ValueError, match="is not an equilibrium"):
+        reach.forward(PAPER_BALL, 0.1)

@@ -204,8 +204,15 @@ class KoopmanReach:
                                  f"koopreach.Interval, got {value!r}")
         return merged
 
+    def _model_key(self, merged: Mapping[str, float]) -> tuple:
+        """The parameter values, equilibrium and input a model (and its fits) depend on."""
+        def frozen(a: Any) -> tuple | None:
+            return None if a is None else tuple(np.asarray(a, float).reshape(-1).tolist())
+
+        return params_key(merged), frozen(self.xeq), frozen(self.ueq)
+
     def _model(self, merged: Mapping[str, float], start: FloatArray | None = None) -> Model:
-        key = params_key(merged)
+        key = self._model_key(merged)
         if key not in self._models:
             ueq = np.zeros(self.sys.ninputs) if self.ueq is None else np.asarray(self.ueq,
                                                                                 float)
@@ -253,7 +260,7 @@ class KoopmanReach:
         lo, hi = (np.asarray(b, float) for b in S.bounds())
         model = self._model(merged, 0.5 * (lo + hi))
         horizon = float(ts.max())
-        key = (sign, params_key(merged), self._options(), fit_settings())
+        key = (sign, self._model_key(merged), self._options(), fit_settings())
         for k, fit in self._fits:
             if k == key and (fit.base_set is S or fit.base_set == S) and \
                     fit.conjugacy.horizon >= horizon:
