@@ -58,6 +58,8 @@ Discrepancies in the paper (checked numerically; see ``docs/quarter_car.md``):
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Mapping
 from types import MappingProxyType
 
@@ -116,17 +118,26 @@ def _check_values(params: Mapping[str, float]) -> dict[str, float]:
     merged = {}
     for name in DEFAULT_PARAMS:
         value = params[name]
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"parameter {name} must be a real number, got {value!r}") from None
-        if not np.all(np.isfinite(arr)):
+        if isinstance(value, numbers.Real) and not isinstance(value, bool):
+            # The usual case, on every call of the update function: no numpy.
+            v = float(value)
+            finite, positive, non_negative = math.isfinite(v), v > 0.0, v >= 0.0
+        else:
+            try:
+                v = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"parameter {name} must be a real number, got "
+                                 f"{value!r}") from None
+            finite = bool(np.all(np.isfinite(v)))
+            positive, non_negative = bool(np.all(v > 0.0)), bool(np.all(v >= 0.0))
+            v = float(v) if v.ndim == 0 else v
+        if not finite:
             raise ValueError(f"parameter {name} must be finite, got {value}")
-        if name in _MASSES and not np.all(arr > 0.0):
+        if name in _MASSES and not positive:
             raise ValueError(f"mass {name} must be positive, got {value}")
-        if not np.all(arr >= 0.0):
+        if not non_negative:
             raise ValueError(f"parameter {name} must be non-negative, got {value}")
-        merged[name] = float(arr) if arr.ndim == 0 else arr
+        merged[name] = v
     return merged
 
 
