@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._typing import FloatArray, check_sign, check_times
+from .._typing import FloatArray, check_count, check_sign, check_times
 from .._warnings import AccuracyWarning
 from ..config import defaults
 from ..executors import run_tasks
@@ -266,12 +266,6 @@ def _per_time(members: Mapping[tuple[float, ...], tuple[list[Any], list]],
     return unions
 
 
-def _check_count_at_least(name: str, value: Any, least: int) -> None:
-    """Raise ValueError unless `value` is an integer ``>= least``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < least:
-        raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
-
-
 def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
                 params: Mapping[str, Any], direction: str = "forward", *,
                 tol: float | None = None, directions: ArrayLike | None = None,
@@ -345,8 +339,8 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
     if isinstance(tol, bool) or not (isinstance(tol, numbers.Real) and tol > 0
                                      and math.isfinite(tol)):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
-    _check_count_at_least("max_members", max_members, 2)
-    _check_count_at_least("n_boundary", n_boundary, 16)
+    check_count(max_members, "max_members", 2)
+    check_count(n_boundary, "n_boundary", 16)
     if directions is not None:
         directions = np.array(directions, dtype=float, ndmin=2)
         if directions.ndim != 2 or directions.shape[1] != S0.ndim or directions.shape[0] == 0 \
