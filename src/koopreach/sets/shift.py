@@ -40,6 +40,7 @@ class LevelShift(Set):
         self.inner = inner
         self.margin = float(margin)
         self.ndim = inner.ndim
+        self._bounds: tuple[FloatArray, FloatArray] | None = None
 
     def __repr__(self) -> str:
         return f"LevelShift({self.inner!r}, margin={self.margin:.3g})"
@@ -55,19 +56,26 @@ class LevelShift(Set):
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Return the inner bounds, padded by twice the first-order distance to the shifted level.
 
+        Computed once (the set is immutable): it pushes boundary states of a
+        reachable inner set forward, and samplers and searches ask often.
+
         For ``margin <= 0`` the set lies inside the inner one and its bounds
         serve.  Otherwise each side is moved out by ``2 margin / min |∇g|``
         over 256 inner boundary states (the first-order distance between the
         levels 0 and margin, doubled for curvature).
         """
-        lo, hi = self.inner.bounds()
-        if self.margin <= 0:
-            return lo, hi
-        if not math.isfinite(self.margin):
-            raise ValueError(f"{self!r} is the whole space: it has no bounds")
-        grad = np.linalg.norm(self.inner.gradient(self.inner.boundary_points(256)), axis=1)
-        pad = 2.0 * self.margin / max(float(grad.min()), 1e-300)
-        return lo - pad, hi + pad
+        if self._bounds is None:
+            lo, hi = self.inner.bounds()
+            if self.margin > 0:
+                if not math.isfinite(self.margin):
+                    raise ValueError(f"{self!r} is the whole space: it has no bounds")
+                grad = np.linalg.norm(self.inner.gradient(self.inner.boundary_points(256)),
+                                      axis=1)
+                pad = 2.0 * self.margin / max(float(grad.min()), 1e-300)
+                lo, hi = lo - pad, hi + pad
+            self._bounds = (lo, hi)
+        lo, hi = self._bounds
+        return lo.copy(), hi.copy()
 
     def maximize(self, out: Output) -> tuple[float, FloatArray]:
         """The largest output over ``{S.level <= margin}``: the inner set's route if it has one.
