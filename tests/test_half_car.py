@@ -148,3 +148,9 @@ def test_reachable_sets_agree_with_accurate_flow(direction):
     agree = agreement(sets, vector_field(sys), BALL.center, 0.3, ts, direction)
     assert min(agree) >= 0.995, agree
     assert reach.boundary_error_ < reach.tol
+
+
+def test_run_time_parameters_are_validated():
+    # python-control passes params= overrides only to the update function.
+    with pytest.raises(ValueError, match="parameter M must be positive"):
+        kr.KoopmanReach(half_car()).forward(BALL, 0.1, params={"M": -10.0})

@@ -44,12 +44,13 @@ pitch inertia 1400 kg·m² (dynamic index ``I/(M a b)`` = 0.89).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from types import MappingProxyType
 
 import control as ct
 import numpy as np
+
+from .parameters import check_params, check_values
 
 __all__ = ["DEFAULT_PARAMS", "STATE_NAMES", "half_car"]
 
@@ -66,41 +67,7 @@ STATE_NAMES: tuple[str, ...] = ("heave", "pitch", "front_wheel", "rear_wheel", "
                                 "pitch_rate", "front_wheel_vel", "rear_wheel_vel")
 
 #: Parameters that must be strictly positive (masses, inertia, lever arms).
-_POSITIVE = ("M", "I", "a", "b", "mf", "mr")
-
-
-def _check_params(params: Mapping[str, float] | None) -> dict[str, float]:
-    """Return the defaults overridden by `params`, validated.
-
-    Parameters
-    ----------
-    params : dict or None
-        Overrides, by name (units as in `half_car`).
-
-    Returns
-    -------
-    dict
-        All fourteen parameters as floats.
-    """
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
-    if unknown:
-        raise ValueError(
-            f"unknown half-car parameter(s) {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    merged = {**DEFAULT_PARAMS, **params}
-    for name, value in merged.items():
-        try:
-            value = float(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"parameter {name} must be a real number, got {value!r}") from None
-        if not math.isfinite(value):
-            raise ValueError(f"parameter {name} must be finite, got {value}")
-        if name in _POSITIVE and value <= 0.0:
-            raise ValueError(f"parameter {name} must be positive, got {value}")
-        if value < 0.0:
-            raise ValueError(f"parameter {name} must be non-negative, got {value}")
-        merged[name] = value
-    return merged
+_POSITIVE = {name: "parameter" for name in ("M", "I", "a", "b", "mf", "mr")}
 
 
 def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float]) -> np.ndarray:
@@ -123,11 +90,12 @@ def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float])
     ndarray, shape (8,) or (8, N)
         Time derivatives (m/s, rad/s, m/s, m/s, m/s², rad/s², m/s², m/s²).
     """
+    # Checked on every call, as the quarter car's: run-time overrides arrive here only.
+    p = check_values(params, DEFAULT_PARAMS, _POSITIVE)
     z, th, zf, zr, vz, vth, vf, vr = np.asarray(x, float)
     u = np.asarray(u, float)
     rf, rr = u[0], u[1]
     uf, ur = (u[2], u[3]) if u.shape[0] > 2 else (0.0, 0.0)
-    p = params
     df = z + p["a"] * th - zf
     dr = z - p["b"] * th - zr
     # Net suspension forces pulling body and wheel together (actuator subtracted).
@@ -181,7 +149,7 @@ def half_car(params: Mapping[str, float] | None = None, active: bool = False,
         If a parameter name is unknown, a mass, the inertia or a lever arm is
         not positive, or any value is negative or not finite.
     """
-    merged = _check_params(params)
+    merged = check_params(params, DEFAULT_PARAMS, _POSITIVE, "half-car")
     inputs = ["rf", "rr", "Ff", "Fr"] if active else ["rf", "rr"]
     return ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
                     states=list(STATE_NAMES), params=merged, name=name)

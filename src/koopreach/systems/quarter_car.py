@@ -58,13 +58,13 @@ Discrepancies in the paper (checked numerically; see ``docs/quarter_car.md``):
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections.abc import Mapping
 from types import MappingProxyType
 
 import control as ct
 import numpy as np
+
+from .parameters import check_params, check_values
 
 __all__ = ["DEFAULT_PARAMS", "STATE_DESCRIPTIONS", "STATE_NAMES", "STATE_UNITS", "quarter_car"]
 
@@ -83,62 +83,8 @@ STATE_UNITS: tuple[str, ...] = ("m", "m/s", "m", "m/s")
 STATE_DESCRIPTIONS: tuple[str, ...] = ("$x_1$ chassis displacement", "$x_2$ chassis velocity",
                                        "$x_3$ wheel displacement", "$x_4$ wheel velocity")
 
-_MASSES = ("Ms", "Mus")
-
-
-def _check_params(params: Mapping[str, float] | None) -> dict[str, float]:
-    """Return the Table 2 defaults overridden by `params`, validated.
-
-    Parameters
-    ----------
-    params : dict or None
-        Overrides, by name (units as in `quarter_car`).
-
-    Returns
-    -------
-    dict
-        All six parameters as floats.
-    """
-    params = dict(params or {})
-    unknown = sorted(set(params) - set(DEFAULT_PARAMS))
-    if unknown:
-        raise ValueError(
-            f"unknown quarter-car parameter(s) {unknown}; known: {sorted(DEFAULT_PARAMS)}")
-    return _check_values({**DEFAULT_PARAMS, **params})
-
-
-def _check_values(params: Mapping[str, float]) -> dict[str, float]:
-    """The quarter-car entries of `params` as floats: finite, masses > 0, others >= 0.
-
-    A value may also be an array (one value per state of a batch, which the
-    update function broadcasts).  Other entries (parameters of other
-    subsystems of an interconnection, which python-control passes to every
-    subsystem) are ignored.
-    """
-    merged = {}
-    for name in DEFAULT_PARAMS:
-        value = params[name]
-        if isinstance(value, numbers.Real) and not isinstance(value, bool):
-            # The usual case, on every call of the update function: no numpy.
-            v = float(value)
-            finite, positive, non_negative = math.isfinite(v), v > 0.0, v >= 0.0
-        else:
-            try:
-                v = np.asarray(value, dtype=float)
-            except (TypeError, ValueError):
-                raise ValueError(f"parameter {name} must be a real number, got "
-                                 f"{value!r}") from None
-            finite = bool(np.all(np.isfinite(v)))
-            positive, non_negative = bool(np.all(v > 0.0)), bool(np.all(v >= 0.0))
-            v = float(v) if v.ndim == 0 else v
-        if not finite:
-            raise ValueError(f"parameter {name} must be finite, got {value}")
-        if name in _MASSES and not positive:
-            raise ValueError(f"mass {name} must be positive, got {value}")
-        if not non_negative:
-            raise ValueError(f"parameter {name} must be non-negative, got {value}")
-        merged[name] = v
-    return merged
+#: Parameters that must be strictly positive, with the noun of their message.
+_MASSES = {"Ms": "mass", "Mus": "mass"}
 
 
 def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float]) -> np.ndarray:
@@ -162,7 +108,7 @@ def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float])
     """
     # Checked on every call: python-control passes run-time parameter
     # overrides (params= of a simulation or a koopreach query) only here.
-    params = _check_values(params)
+    params = check_values(params, DEFAULT_PARAMS, _MASSES)
     x1, x2, x3, x4 = np.asarray(x, float)
     u = np.asarray(u, float)
     r = u[0]
@@ -214,7 +160,7 @@ def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
         If a parameter name is unknown, a mass is not positive, or any value
         is negative or not finite.
     """
-    merged = _check_params(params)
+    merged = check_params(params, DEFAULT_PARAMS, _MASSES, "quarter-car")
     inputs = ["r", "F"] if active else ["r"]
     sys = ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
                    states=list(STATE_NAMES), params=merged, name=name)

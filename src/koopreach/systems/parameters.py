@@ -1,0 +1,85 @@
+"""Validation of a vehicle component's physical parameters, shared by its constructor and
+its update function (python-control passes run-time parameter overrides only there)."""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Mapping
+
+import numpy as np
+
+__all__ = ["check_params", "check_values"]
+
+
+def check_values(params: Mapping[str, object], names: Mapping[str, float],
+                 positive: Mapping[str, str]) -> dict[str, object]:
+    """The entries `names` of `params` as floats: finite, those in `positive` > 0, others >= 0.
+
+    A value may also be an array (one value per state of a batch, which the
+    update functions broadcast).  Other entries (parameters of other
+    subsystems of an interconnection, which python-control passes to every
+    subsystem) are ignored.
+
+    Parameters
+    ----------
+    params : dict
+        Parameter values by name.
+    names : dict
+        The component's parameters (its defaults); only their names are used.
+    positive : dict
+        Names that must be strictly positive, each with the noun of its
+        message (``"mass"``, ``"parameter"``).
+
+    Raises
+    ------
+    ValueError
+        Naming the parameter and its value.
+    """
+    merged: dict[str, object] = {}
+    for name in names:
+        value = params[name]
+        if isinstance(value, numbers.Real) and not isinstance(value, bool):
+            # The usual case, on every call of an update function: no numpy.
+            v: object = float(value)
+            finite, is_positive, non_negative = math.isfinite(v), v > 0.0, v >= 0.0
+        else:
+            try:
+                arr = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"parameter {name} must be a real number, got "
+                                 f"{value!r}") from None
+            finite = bool(np.all(np.isfinite(arr)))
+            is_positive, non_negative = bool(np.all(arr > 0.0)), bool(np.all(arr >= 0.0))
+            v = float(arr) if arr.ndim == 0 else arr
+        if not finite:
+            raise ValueError(f"parameter {name} must be finite, got {value}")
+        if name in positive and not is_positive:
+            raise ValueError(f"{positive[name]} {name} must be positive, got {value}")
+        if not non_negative:
+            raise ValueError(f"parameter {name} must be non-negative, got {value}")
+        merged[name] = v
+    return merged
+
+
+def check_params(params: Mapping[str, object] | None, defaults: Mapping[str, float],
+                 positive: Mapping[str, str], model: str) -> dict[str, object]:
+    """The `defaults` overridden by `params`, validated (unknown names rejected).
+
+    Parameters
+    ----------
+    params : dict or None
+        Overrides, by name.
+    defaults : dict
+        The component's parameters and default values.
+    positive : dict
+        As for `check_values`.
+    model : str
+        The component's name for messages (``"quarter-car"``).
+    """
+    params = dict(params or {})
+    unknown = sorted(set(params) - set(defaults))
+    if unknown:
+        raise ValueError(
+            f"unknown {model} parameter(s) {unknown}; known: {sorted(defaults)}")
+    return check_values({**defaults, **params}, defaults, positive)
