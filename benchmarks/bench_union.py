@@ -4,8 +4,8 @@ Case of issues 10 and 11: the quarter car's forward set at 0.5 s from the
 paper's ball, united over ``Ks1 ∈ [4000, 7000]`` N/m (`KoopmanReach.forward`
 with a `koopreach.Interval`).  Rows: one fit + a membership query of 2·10⁴
 states (the unit), the adaptive union (members and time), and the same
-union's membership query.  Agreement with a dense grid of 61 values of Ks1
-flowed accurately is measured on 2000 states near the members' boundaries
+union's membership query.  Agreement with a dense grid of 241 values of Ks1
+flowed accurately is measured on 2000 states near the union's boundary
 (``--agreement``, slower).
 
     python benchmarks/bench_union.py [--agreement]
@@ -46,23 +46,28 @@ def main() -> None:
     t_query = time.perf_counter() - start
     print(f"fit + query of 2e4 states: {unit:.2f} s (the unit)")
     print(f"union over Ks1 in [4000, 7000]: {U.diagnostics['n_members']} members, "
-          f"{t_union:.1f} s = {t_union / unit:.0f}x the unit; its query {t_query:.2f} s")
+          f"{t_union:.2f} s = {t_union / unit:.1f}x the unit; its query of the same states "
+          f"{t_query:.2f} s; together {(t_union + t_query) / unit:.1f}x")
     if args.agreement:
-        B = np.vstack([m.boundary_points(100, seed=i) for i, m in enumerate(U.members)])
-        B = B[rng.choice(len(B), 2000, replace=False)]
+        B = U.sample_boundary(2000, seed=1)
         normal = U.gradient(B)
         normal /= np.linalg.norm(normal, axis=1, keepdims=True)
         scale = 0.5 * (U.bounds()[1] - U.bounds()[0])
         Xs = B + normal * scale * 0.02 * rng.uniform(-1, 1, (len(B), 1))
+        # A grid of values is itself an inner approximation of the union: 61
+        # values called 11 of these states unreachable that 241 values reach.
         truth = np.zeros(len(Xs), bool)
-        for ks1 in np.linspace(4000, 7000, 61):
+        for ks1 in np.linspace(4000, 7000, 241):
             F = vector_field(kr.quarter_car({"Ks1": ks1}))
             X0 = flow(F, Xs.T, np.array([0.0, -0.5]))[:, :, -1].T
             truth |= BALL.contains(X0)
-        pred = U.contains(Xs)
-        print(f"agreement with a 61-value dense union on 2000 near-boundary states: "
-              f"{100 * np.mean(pred == truth):.2f} % (false negatives "
-              f"{int(np.sum(truth & ~pred))}, false positives {int(np.sum(~truth & pred))})")
+        rows = (("interpolated union", U), ("its members alone (kr.UnionSet)",
+                                            kr.UnionSet(U.members)))
+        for name, V in rows:
+            pred = V.contains(Xs)
+            print(f"{name}: agreement with a 241-value dense union on 2000 near-boundary "
+                  f"states {100 * np.mean(pred == truth):.2f} % (false negatives "
+                  f"{int(np.sum(truth & ~pred))}, false positives {int(np.sum(~truth & pred))})")
 
 
 if __name__ == "__main__":

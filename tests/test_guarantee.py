@@ -136,17 +136,16 @@ def test_union_guarantee_covers_the_interval(union):
 
 @pytest.fixture(scope="module")
 def near_union(union):
-    """2000 states within ±5 % of the radius of the member boundaries, and the truth:
-    pre-image in the ball for one of 121 evenly spaced mu or a member's."""
+    """2000 states within ±5 % of the radius of the union's boundary, and the truth:
+    pre-image in the ball for one of 241 evenly spaced mu or a member's (a coarser grid
+    is itself an inner approximation of the union)."""
     U = union.inner
     rng = np.random.default_rng(2)
-    B = np.vstack([m.boundary_points(200, seed=i)
-                   for i, m in enumerate(U.members)])
-    B = B[rng.choice(len(B), 2000, replace=False)]
+    B = U.sample_boundary(2000, seed=2)
     normal = U.gradient(B)
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     X = B + normal * (0.05 * S0.radius * rng.uniform(-1, 1, (len(B), 1)))
-    grid = np.unique(np.concatenate([np.linspace(MU.lo, MU.hi, 121),
+    grid = np.unique(np.concatenate([np.linspace(MU.lo, MU.hi, 241),
                                      [v["mu"] for v in U.values]]))
     truth = np.zeros(len(X), bool)
     for mu in grid:
@@ -162,14 +161,15 @@ def test_calibrated_union_is_outer_near_the_boundary(union, near_union):
     assert np.mean(pred == truth) >= 0.997
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 item 2: the default union over a finite "
-                   "sample of mu misses the bulges between members (measured here: 2 "
-                   "false negatives, 0 false positives of 2000 states)")
 def test_default_union_does_not_miss_systematically(union, near_union):
+    """Issue 11 item 2: the interpolated union errs in neither direction more often."""
     X, truth = near_union
     pred = union.inner.contains(X)
-    assert np.sum(truth & ~pred) <= np.sum(~truth & pred)
-    assert np.mean(pred == truth) >= 0.999
+    fn, fp = np.sum(truth & ~pred), np.sum(~truth & pred)
+    assert fn <= fp and np.mean(pred == truth) >= 0.999, (fn, fp)
+    # Its members alone (the union over the nodes) miss what lies between them.
+    alone = kr.UnionSet(union.inner.members).contains(X)
+    assert np.sum(truth & ~alone) > 20 * max(fn, 1)
 
 
 # -- guaranteed bounds -----------------------------------------------------------------------

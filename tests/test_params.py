@@ -107,19 +107,25 @@ def test_union_set_basics():
     assert u.t == 0.2 and u.direction == "forward" and u.base_set == S0
     assert u.params == {"Ks1": kr.Interval(5600, 5800), "C": 300.0}
     assert all(v["C"] == 300.0 for v in u.values)
-    assert u.diagnostics["converged"] and u.diagnostics["criterion"] == "boundary"
+    assert u.diagnostics["converged"] and u.diagnostics["criterion"] == "interpolation"
+    assert isinstance(u, kr.ParametricUnion) and u.grid == (5,)
     X = np.vstack([m.pushforward(S0.sample(200, seed=3))[0] for m in u.members])
     levels = np.stack([m.level(X) for m in u.members])
-    np.testing.assert_array_equal(u.level(X), levels.min(axis=0))
+    # The minimum over the whole interval is at most the members' (its nodes).
+    assert np.all(u.level(X) <= levels.min(axis=0) + 1e-12)
     assert np.all(u.contains(X))
     lo, hi = u.bounds()
     assert np.all(X >= lo) and np.all(X <= hi)
     B = u.sample_boundary(300, seed=1)
     assert B.shape == (300, 4) and np.max(np.abs(u.level(B))) < 1e-6
-    G = u.gradient(B)
-    active = np.argmin(np.stack([m.level(B) for m in u.members]), axis=0)
-    for i in np.unique(active):
-        np.testing.assert_allclose(G[active == i], u.members[i].gradient(B[active == i]))
+    # The gradient (envelope theorem) against central differences of the level.
+    G = u.gradient(B[:20])
+    h = 1e-6
+    for i in range(4):
+        e = np.zeros(4)
+        e[i] = h
+        fd = (u.level(B[:20] + e) - u.level(B[:20] - e)) / (2 * h)
+        np.testing.assert_allclose(G[:, i], fd, rtol=1e-4, atol=1e-4 * np.abs(G).max())
 
 
 def test_union_bad_inputs():
@@ -151,7 +157,7 @@ def test_union_budget_warns():
     reach = kr.KoopmanReach(kr.quarter_car())
     with pytest.warns(kr.AccuracyWarning, match="did not converge within 5"):
         U = kr.reach_union(reach, S0, 0.5, {"Ks1": kr.Interval(4000, 7000)}, max_members=5,
-                           progress=False)
+                           tol=1e-6, progress=False)
     assert not U.diagnostics["converged"] and U.diagnostics["n_members"] == 5
 
 
@@ -172,7 +178,7 @@ def test_union_agrees_with_dense_time_domain_union():
     reach = kr.KoopmanReach(sys)
     U = kr.reach_union(reach, S0, 0.5, {"Ks1": kr.Interval(5000, 6500)}, tol=0.02,
                        progress=False)
-    assert U.diagnostics["converged"] and U.diagnostics["excess"] <= 0.02
+    assert U.diagnostics["converged"] and U.diagnostics["error"] <= 0.02
     # States within ±5 % of the set's size of the union's boundary.
     rng = np.random.default_rng(2)
     B = U.sample_boundary(1000, seed=1)

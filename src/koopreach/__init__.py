@@ -28,6 +28,7 @@ from .analysis.tube import simulate_tube
 from .estimator.diagnostics import FitDiagnostics
 from .estimator.guarantee import CalibratedSet, calibrate
 from .estimator.parameters import Interval
+from .estimator.parametric import ParametricUnion
 from .estimator.persistence import load
 from .estimator.reach import KoopmanReach
 from .estimator.reachable_set import ReachableSet
@@ -46,7 +47,8 @@ from .systems.road import BumpRoad, RoadOutput, road_car, road_outputs
 __all__ = ["AccuracyWarning", "Set", "Ball", "Box", "Ellipsoid", "LevelSet", "LevelShift",
            "quarter_car", "half_car", "simulate_tube", "KoopmanReach", "ReachableSet",
            "FitDiagnostics",
-           "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "reach_union",
+           "ProjectedSet", "reachable_set_plot", "Interval", "UnionSet", "ParametricUnion",
+           "reach_union",
            "sensitivity", "SensitivityTable", "support", "check_bounds", "Bound", "BoundCheck",
            "design_sweep", "DesignPoint", "config", "load", "IntegrationError",
            "calibrate", "CalibratedSet", "GuaranteedBound", "BumpRoad", "RoadOutput", "road_car",

@@ -85,9 +85,12 @@ Queries (`koopreach.ReachableSet`, `koopreach.ProjectedSet`)
         warnings enabled; it must not exceed ``query.trust_level``.
 
 Unions over parameter intervals (`koopreach.reach_union`)
-    ``union.tol`` (0.01), ``union.max_members`` (128), ``union.n_boundary`` (600)
-        Convergence tolerance (relative), member budget and boundary states per
-        member of the adaptive union.
+    ``union.tol`` (1e-3), ``union.support_tol`` (0.01), ``union.max_members`` (128),
+    ``union.n_boundary`` (600)
+        Convergence tolerances, relative to the base set's size: the
+        leave-one-out interpolation error of the interpolated union's
+        pre-images, and the support criterion's unresolved support; the member
+        budget; the base-set boundary states measuring the interpolation.
 
 Support functions (`koopreach.Set.support`)
     ``support.n_candidates`` (4000), ``support.n_starts`` (6),
@@ -126,7 +129,8 @@ _DEFAULTS: dict[str, Any] = {
     "query.trust_level": 0.25,
     "query.bounds_pad": 0.05,
     "projection.trust_level": 0.1,
-    "union.tol": 0.01,
+    "union.tol": 1e-3,
+    "union.support_tol": 0.01,
     "union.max_members": 128,
     "union.n_boundary": 600,
     "support.n_candidates": 4000,

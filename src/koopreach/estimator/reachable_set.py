@@ -110,16 +110,17 @@ class ReachableSet(Set):
         pad = defaults["query.bounds_pad"] * (hi - lo)
         return lo - pad, hi + pad
 
-    def pullback(self, X: ArrayLike) -> tuple[FloatArray, np.ndarray]:
+    def pullback(self, X: ArrayLike, jacobian: bool = False) -> tuple[FloatArray, ...]:
         """States of the base set's time that flow to (or from) X.
 
         Returns ``(X0, ok)``: X0 (N, n) the image of X under ``s_{−t}``
         (forward) or ``s_t`` (backward); ok marks rows whose Newton solve
-        converged inside the fitted region.
+        converged inside the fitted region.  With ``jacobian=True``,
+        ``(X0, ok, J)`` with J (N, n, n) the derivative ``∂X0/∂X``.
         """
         X = self._check_points(X)
-        X0, ok, _ = self._fit.conjugacy.pullback(X, self.t)
-        return X0, ok
+        X0, ok, J = self._fit.conjugacy.pullback(X, self.t, jacobian=jacobian)
+        return (X0, ok, J) if jacobian else (X0, ok)
 
     def pushforward(self, X0: ArrayLike) -> tuple[FloatArray, np.ndarray]:
         """Images at this set's time of base-set states X0 (N, n).

@@ -3,51 +3,49 @@ r"""Reachable sets over uncertain parameters: unions over a parameter box.
 With parameters θ known only to lie in a box Θ (one `koopreach.Interval`
 per uncertain parameter), the reachable set at time t is the union
 
-    R_Θ(t) = ∪_{θ ∈ Θ} R_θ(t)
+    R_Θ(t) = ∪_{θ ∈ Θ} R_θ(t) = {x : min_θ g(s^θ_{∓t}(x)) <= 0}.
 
-of the reachable sets for fixed values.  `reach_union` (and
-`KoopmanReach.forward` / `KoopmanReach.backward` when a parameter value is
-an `Interval`) returns the union over a finite, adaptively chosen sample
-``θ_1, …, θ_N`` of Θ, as a `UnionSet` with level function
-``min_i g_i(x)``.
+`reach_union` (and `KoopmanReach.forward` / `KoopmanReach.backward` when a
+parameter value is an `Interval`) builds one of two approximations.
 
-What is claimed
----------------
-* The result is the union over the finite sample, so (up to the fit error of
-  each member, see `KoopmanReach`) it lies inside the true union: refining
-  approaches ``R_Θ(t)`` from inside, never from outside.
-* The sample starts with the box's corners and centre and is refined by
-  bisection: a cell of the box is split into its 2^k halves (k uncertain
-  parameters), adding the midpoints of its edges, faces and its centre,
-  whenever one of the values new in the last round moved the union's
-  boundary outward by more than ``tol`` times the base set's size (half
-  the smallest side of its bounds).  Boundary criterion (default): the
-  movement is measured on `n_boundary` boundary states of each new member
-  (the base set's boundary pushed forward, at every requested time) as the
-  first-order distance ``g_U(x) / |∇g_U(x)|`` (state units) outside the
-  union ``U`` of the earlier members.  Support criterion (``directions``
-  given): the movement is how far the new member's support ``max cᵀx``
-  exceeds the union's, divided by ``|c|``, for each direction c; this is
-  what output bounds need, and much cheaper.
-* Refinement stops when no cell moves the boundary by more than ``tol``;
-  the union is then converged in this sense, and `diagnostics` says so.
-  This is a convergence test, not a bound: a set that bulges out between
-  two sample values and not at the midpoint (a feature narrower than the
-  final cells, e.g. an oscillation phase that wraps around) is missed.
-  When the member budget runs out first, `koopreach.AccuracyWarning` is
-  issued.
+Interpolated union (default): a `ParametricUnion`
+----------------------------------------------------
+Reachable sets are fitted at the nodes of a regular grid of Θ (5 nodes for
+one interval, 3 per axis for a box), and the flow maps back to the base set,
+smooth in θ, are interpolated between them (local cubic Lagrange, see
+`koopreach.estimator.parametric`); the level ``min_θ`` is minimized over the
+whole box, so parameter values between the nodes count.  An axis's nodes
+are doubled (2m - 1 nodes from m) until the leave-one-out error of the
+interpolation along it, the distance between a node's base-set boundary
+states and their pre-images interpolated from the other nodes, is at most
+``tol`` times the base set's size (half the smallest side of its bounds).
 
-Cost: each member is one Koopman fit.  Sets that sweep through the state
-space by more than their own thickness need many: the quarter car's forward
-set at t = 0.5 s from the ball of radius 0.3 about (0.5, 0.5, 0, 0) moves by
-about its own width in x1 as Ks1 runs over [4000, 7000] N/m, and the union
-of 33 evenly spaced members agrees with a dense time-domain truth on 99.4 %
-of the states within ±5 % of the set's size of its boundary (17 members:
-98.3 %).  The support criterion needs only enough members to resolve how
-the supports vary with the parameters (3 for this Ks1 range, about 20 for
-Kt in [70000, 200000] N/m, whose wheel-hop phase at 0.5 s wraps around).  A
-thread-parallel BLAS oversubscribes the cores when several fits run at
-once; set ``OMP_NUM_THREADS=1`` for process pools.
+* What is claimed: the misclassified states are those whose membership is
+  decided within the fit error of one member plus the interpolation error;
+  the error has either sign, so the union is neither inner nor outer
+  (measured: on the quarter car over ``Ks1 ∈ [4000, 7000]`` N/m, forward
+  0.5 s, 5 members give 99.9 % agreement with a 61-value dense union near
+  the boundary, false negatives no more frequent than false positives).  Ask
+  for ``guarantee=`` for an outer set.
+* When the budget of members runs out first, `koopreach.AccuracyWarning` is
+  issued, and the union's level warns where it rests on a pre-image outside
+  a member's fitted region.
+* Not claimed: a set that changes faster in θ than the grid resolves, e.g.
+  an oscillation whose phase wraps around within a cell, is interpolated
+  wrongly where the leave-one-out test does not see it.
+
+Support criterion (``directions`` given): a `UnionSet`
+------------------------------------------------------
+The members are chosen by bisection of the box where a support ``max cᵀx``
+in one of the `directions` is not yet resolved (see `_support_scores`).
+What output bounds need, and cheap: 3 members for the Ks1 range above,
+about 20 for Kt in [70000, 200000] N/m, whose wheel-hop phase at 0.5 s
+wraps around.  Its membership is the members' alone, so it lies inside the
+true union.
+
+Cost: each member is one Koopman fit.  A thread-parallel BLAS
+oversubscribes the cores when several fits run at once; set
+``OMP_NUM_THREADS=1`` for process pools.
 """
 
 from __future__ import annotations
@@ -69,56 +67,131 @@ from ..executors import run_tasks
 from ..sets.union import UnionSet
 from .fitting import set_size
 from .parameters import split_params
+from .parametric import ParametricUnion, lagrange_weights
 
 __all__ = ["build_union", "reach_union"]
 
 Cell = tuple[tuple[float, ...], tuple[float, ...]]
 
 
-def _member(reach: Any, S: Any, ts: FloatArray, sign: int,
-            value: dict[str, float], boundary0: FloatArray | None,
+def _value_at(fixed: Mapping[str, float], intervals: Mapping[str, Any],
+              u: Sequence[float]) -> dict[str, float]:
+    """The parameter values at the point u of the unit box over the `intervals`."""
+    return {**fixed, **{n: iv.at(x) for (n, iv), x in zip(intervals.items(), u, strict=True)}}
+
+
+def _member(reach: Any, S: Any, ts: FloatArray, sign: int, value: dict[str, float],
             directions: FloatArray | None) -> tuple[list[Any], list]:
-    """Reachable sets for one parameter value, and what measures their novelty.
+    """Reachable sets for one parameter value, and their supports when refining on them.
 
     The work unit of `reach_union`: `reach` is the `KoopmanReach` itself
     (serial runs, sharing its cache) or an unfitted clone (executors).
-    Returns the sets at the times `ts` (s) and, per time, either the images
-    of the base-set boundary states `boundary0` that the conjugacy mapped
-    (boundary criterion) or the supports ``(value, state)`` in each of the
-    `directions` (support criterion).
+    Returns the sets at the times `ts` (s) and, per time, the supports
+    ``(value, state)`` in each of the `directions` (support criterion; an
+    empty list otherwise).
     """
     query = reach.forward if sign > 0 else reach.backward
     sets = query(S, ts, params=value)
-    if directions is not None:
-        return sets, [[R.support(c, return_state=True) for c in directions] for R in sets]
-    measure = []
-    for R in sets:
-        X, ok = R.pushforward(boundary0)
-        measure.append(X[ok])
-    return sets, measure
+    if directions is None:
+        return sets, []
+    return sets, [[R.support(c, return_state=True) for c in directions] for R in sets]
 
 
-def _boundary_excess(new: list[list[FloatArray]], reference: list[list[Any]]
-                     ) -> FloatArray:
-    """Largest outward distance (state units) of each new member's boundary from a union.
+def _loo_error(sets: Mapping[tuple[float, ...], list[Any]], grid: Sequence[int], axis: int,
+               boundary0: FloatArray) -> float:
+    """Largest leave-one-out error of the pre-images' interpolation along one axis.
 
-    ``new[j][k]`` are the boundary states of the j-th new member at the k-th
-    time, ``reference[i][k]`` the i-th member of the union at that time.
-    The distance of a state outside the union is ``g / |∇g|`` of the
-    smallest member level ``g``; the largest over the states and times is
-    returned per new member.
+    For every node interior to `axis`, the base-set boundary states
+    `boundary0` are carried to each time by that node's member, pulled back
+    by the others on its line along `axis`, and interpolated (local cubic
+    Lagrange, `lagrange_weights`) at the node's parameter value without it.
+    The error is the distance from the states they started from, in the base
+    set's coordinates; the largest over nodes, states and times is returned.
+    Leaving a node out doubles the spacing there, so this overstates the
+    error of the full grid (about 16-fold for a cubic).
     """
-    worst = np.zeros(len(new))
-    for k in range(len(new[0])):
-        owner = np.concatenate([np.full(len(b[k]), j) for j, b in enumerate(new)])
-        X = np.concatenate([b[k] for b in new])
-        union = UnionSet([sets[k] for sets in reference])
-        g = union.level(X)
-        out = g > 0
-        if out.any():
-            dist = g[out] / np.maximum(np.linalg.norm(union.gradient(X[out]), axis=1), 1e-300)
-            np.maximum.at(worst, owner[out], dist)
+    nodes = [np.arange(g) / (g - 1) for g in grid]
+    worst = 0.0
+    for point in itertools.product(*(range(g) for g in grid)):
+        i = point[axis]
+        if i in (0, grid[axis] - 1):
+            continue
+        others = [j for j in range(grid[axis]) if j != i]
+        idx, W = lagrange_weights(np.array([nodes[axis][i]]), nodes[axis][others])
+
+        def key(p: tuple[int, ...]) -> tuple[float, ...]:
+            return tuple(float(nodes[a][p[a]]) for a in range(len(grid)))
+
+        line = [key(point[:axis] + (others[j],) + point[axis + 1:]) for j in idx[0]]
+        for k, R in enumerate(sets[key(point)]):
+            Y, ok = R.pushforward(boundary0)
+            Y, B = Y[ok], boundary0[ok]
+            if not len(Y):
+                return np.inf
+            Q = sum(w * sets[u][k].pullback(Y)[0] for w, u in zip(W[0], line, strict=True))
+            err = np.linalg.norm(Q - B, axis=1)
+            worst = max(worst, float(np.max(np.where(np.isfinite(err), err, np.inf))))
     return worst
+
+
+def _build_grid(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[str, Any],
+                tol: float, max_members: int, n_boundary: int, executor: Any,
+                progress: bool) -> list[ParametricUnion]:
+    """The interpolated union (see the module docstring), one `ParametricUnion` per time."""
+    fixed, intervals = split_params(params)
+    names = list(intervals)
+    k = len(names)
+    grid = [5 if k == 1 else 3] * k
+    if max_members < int(np.prod(grid)):
+        raise ValueError(f"max_members must be at least the {int(np.prod(grid))} nodes of "
+                         f"the first grid over {k} interval(s), got {max_members}")
+    boundary0 = S.sample_boundary(n_boundary, seed=reach.seed)
+    size = set_size(S)
+    owner = reach if executor is None else reach.clone()
+    sets: dict[tuple[float, ...], list[Any]] = {}
+
+    def points(grid: Sequence[int]) -> list[tuple[float, ...]]:
+        """The grid's nodes in the unit box, C order (dyadic, so exact as keys)."""
+        return [tuple(float(j / (g - 1)) for j, g in zip(p, grid, strict=True))
+                for p in itertools.product(*(range(g) for g in grid))]
+
+    def evaluate(new: list[tuple[float, ...]]) -> None:
+        """Fit the members at the `new` points (one work unit each) and store them."""
+        tasks = [(owner, S, ts, sign, _value_at(fixed, intervals, u), None) for u in new]
+        results = run_tasks(_member, tasks, executor, progress,
+                            desc=f"union over {', '.join(names)}")
+        sets.update((u, r[0]) for u, r in zip(new, results, strict=True))
+
+    evaluate(points(grid))
+    open_axes = set(range(k))
+    history: list[float] = []
+    converged = True
+    while open_axes:
+        errors = {a: _loo_error(sets, grid, a, boundary0) / size for a in sorted(open_axes)}
+        history.append(max(errors.values()))
+        open_axes = {a for a, e in errors.items() if e > tol}
+        if not open_axes:
+            break
+        finer = [2 * g - 1 if a in open_axes else g for a, g in enumerate(grid)]
+        if int(np.prod(finer)) > max_members:
+            converged = False
+            warnings.warn(
+                f"the union over {names} did not converge within {max_members} parameter "
+                f"values: interpolating between {int(np.prod(grid))} of them errs by "
+                f"{history[-1]:.2e} of the base set's size (tol {tol:.1e}), so it may miss "
+                "or add states near its boundary.  Try a narrower interval, max_members=, "
+                "or guarantee= for an outer set (see docs/limitations.md)",
+                AccuracyWarning, stacklevel=4)
+            break
+        grid = finer
+        evaluate([u for u in points(grid) if u not in sets])
+    nodes = points(grid)
+    diagnostics = {"n_members": len(nodes), "grid": tuple(grid), "rounds": len(history),
+                   "converged": converged, "error": history[-1], "history": history,
+                   "tol": tol, "criterion": "interpolation"}
+    values = [_value_at(fixed, intervals, u) for u in nodes]
+    return [ParametricUnion([sets[u][i] for u in nodes], grid, values, params, names,
+                            diagnostics) for i in range(ts.size)]
 
 
 def _support_scores(cells: list[Cell], supports: dict[tuple[float, ...], list],
@@ -170,50 +243,34 @@ def _halves(cell: Cell) -> list[Cell]:
             for choice in itertools.product(*pieces)]
 
 
-def _in_cell(u: tuple[float, ...], cell: Cell) -> bool:
-    """Whether the point u lies in the closed cell."""
-    lo, hi = cell
-    return all(a <= x <= b for x, a, b in zip(u, lo, hi, strict=True))
-
-
-def _build(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[str, Any],
-           tol: float, max_members: int, n_boundary: int, directions: FloatArray | None,
-           executor: Any, progress: bool) -> list[UnionSet]:
-    """The adaptive union (see the module docstring), one `UnionSet` per time."""
+def _build_support(reach: Any, S: Any, ts: FloatArray, sign: int,
+                   params: Mapping[str, Any], tol: float, max_members: int,
+                   directions: FloatArray, executor: Any, progress: bool) -> list[UnionSet]:
+    """The union refined on supports (see the module docstring), one `UnionSet` per time."""
     fixed, intervals = split_params(params)
-    if not intervals:
-        raise ValueError("params has no Interval value: use KoopmanReach.forward or "
-                         "backward for fixed parameter values")
     names = list(intervals)
     k = len(names)
     if max_members < 2**k + 1:
         raise ValueError(f"max_members must be at least the {2**k + 1} corners and centre "
                          f"of the box of {k} interval(s), got {max_members}")
-    boundary0 = None if directions is not None else S.sample_boundary(n_boundary,
-                                                                      seed=reach.seed)
     size = set_size(S)
     owner = reach if executor is None else reach.clone()
     members: dict[tuple[float, ...], tuple[list[Any], list]] = {}
 
-    def value(u: tuple[float, ...]) -> dict[str, float]:
-        """The parameter values at the point u of the unit box."""
-        return {**fixed, **{n: intervals[n].at(x) for n, x in zip(names, u, strict=True)}}
-
     def evaluate(points: list[tuple[float, ...]]) -> None:
         """Fit the members at `points` (one work unit each) and store them."""
-        tasks = [(owner, S, ts, sign, value(u), boundary0, directions) for u in points]
+        tasks = [(owner, S, ts, sign, _value_at(fixed, intervals, u), directions) for u in points]
         results = run_tasks(_member, tasks, executor, progress,
                             desc=f"union over {', '.join(names)}")
         members.update(zip(points, results, strict=True))
 
     root: Cell = ((0.0,) * k, (1.0,) * k)
     evaluate(_corners(root) + [_centre(root)])
-    new = [_centre(root)]
     pending = [root]
     history: list[float] = []
     converged = True
     while True:
-        scores = _cell_scores(pending, new, members, directions)
+        scores = _support_scores(pending, {u: m[1] for u, m in members.items()}, directions)
         history.append(max(scores) / size)
         pending = [half for cell, score in zip(pending, scores, strict=True) if score > tol * size
                    for half in _halves(cell)]
@@ -225,45 +282,37 @@ def _build(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[str, A
             converged = False
             warnings.warn(
                 f"the union over {names} did not converge within {max_members} parameter "
-                f"values: the last refinement moved its boundary by {history[-1]:.2e} of the "
-                f"set's size (tol {tol:.1e}); it may be missing states near its boundary.  "
-                "Try a narrower interval, max_members=, directions= (support refinement) "
-                "or guarantee= for an outer set (see docs/limitations.md)",
+                f"values: the last refinement moved its supports by {history[-1]:.2e} of the "
+                f"set's size (tol {tol:.1e}); its bounds may be too low.  Try a narrower "
+                "interval, max_members=, or guarantee= (see docs/limitations.md)",
                 AccuracyWarning, stacklevel=4)
             break
         evaluate(new)
     diagnostics = {"n_members": len(members), "rounds": len(history), "converged": converged,
-                   "excess": history[-1], "history": history, "tol": tol,
-                   "criterion": "boundary" if directions is None else "support"}
-    return _per_time(members, [value(u) for u in members], ts.size, params, diagnostics,
-                     directions)
-
-
-def _cell_scores(pending: list[Cell], new: list[tuple[float, ...]],
-                 members: Mapping[tuple[float, ...], tuple[list[Any], list]],
-                 directions: FloatArray | None) -> list[float]:
-    """How far each pending cell may still move the union (state units)."""
-    if directions is not None:
-        return _support_scores(pending, {u: m[1] for u, m in members.items()}, directions)
-    old = [u for u in members if u not in new]
-    gain = _boundary_excess([members[u][1] for u in new], [members[u][0] for u in old])
-    excess = dict(zip(new, gain, strict=True))
-    return [max(excess[u] for u in new if _in_cell(u, cell)) for cell in pending]
-
-
-def _per_time(members: Mapping[tuple[float, ...], tuple[list[Any], list]],
-              values: list[dict[str, float]], n_times: int, params: Mapping[str, Any],
-              diagnostics: dict[str, Any], directions: FloatArray | None) -> list[UnionSet]:
-    """One `UnionSet` per time from the members' sets (and supports, if refined on them)."""
+                   "error": history[-1], "history": history, "tol": tol,
+                   "criterion": "support"}
     points = list(members)
-    unions = []
-    for i in range(n_times):
-        supports = None if directions is None else {
-            tuple(c.tolist()): [members[u][1][i][d] for u in points]
-            for d, c in enumerate(directions)}
-        unions.append(UnionSet([members[u][0][i] for u in points], values, params, diagnostics,
-                               supports=supports))
-    return unions
+    values = [_value_at(fixed, intervals, u) for u in points]
+    return [UnionSet([members[u][0][i] for u in points], values, params, diagnostics,
+                     supports={tuple(c.tolist()): [members[u][1][i][d] for u in points]
+                               for d, c in enumerate(directions)})
+            for i in range(ts.size)]
+
+
+def _build(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[str, Any],
+           tol: float | None, max_members: int, n_boundary: int,
+           directions: FloatArray | None, executor: Any, progress: bool) -> list[UnionSet]:
+    """Either union: interpolated (no `directions`) or refined on supports."""
+    if not split_params(params)[1]:
+        raise ValueError("params has no Interval value: use KoopmanReach.forward or "
+                         "backward for fixed parameter values")
+    if directions is None:
+        return _build_grid(reach, S, ts, sign, params,
+                           defaults["union.tol"] if tol is None else tol, max_members,
+                           n_boundary, executor, progress)
+    return _build_support(reach, S, ts, sign, params,
+                          defaults["union.support_tol"] if tol is None else tol, max_members,
+                          directions, executor, progress)
 
 
 def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
@@ -273,7 +322,7 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
                 executor: Any = None, progress: bool = True) -> UnionSet | list[UnionSet]:
     """Union of the reachable sets over parameter intervals.
 
-    See the module docstring for the construction and what it claims.
+    See the module docstring for the constructions and what they claim.
     ``reach.forward(S0, t, params={"Ks1": Interval(4000, 7000)})`` is the
     same with the default options, serially (with a progress bar per round).
 
@@ -286,7 +335,7 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
     S0 : Set
         The initial (forward) or target (backward) set.
     t : float or array_like
-        Time(s), s >= 0; one union per time, over one sample of parameter
+        Time(s), s >= 0; one union per time, over one set of parameter
         values refined for all times at once.
     params : dict
         Parameter values by name: at least one `Interval` (several form a
@@ -294,19 +343,23 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
     direction : {'forward', 'backward'}
         Forward or backward reachable sets.
     tol : float
-        Convergence tolerance: the outward movement of the boundary (or of
-        the supports), relative to the size of `S0` (half the smallest side
-        of its bounds), below which a cell of the parameter box is not
-        refined (default 0.01).
+        Convergence tolerance, relative to the size of `S0` (half the
+        smallest side of its bounds).  Interpolated union: the largest
+        leave-one-out error of the interpolated pre-images (default
+        ``union.tol``, 1e-3).  Support criterion: how far a cell of the box
+        may still raise a support (default ``union.support_tol``, 0.01).
     directions : array_like, shape (m, n), optional
-        Refine on the supports ``max cᵀx`` in these directions instead of the
-        whole boundary (support criterion): enough for output bounds
-        (`koopreach.check_bounds`), and usually far fewer parameter values.
-        The supports are kept, so `koopreach.support` on the result is free.
+        Refine on the supports ``max cᵀx`` in these directions instead
+        (support criterion): enough for output bounds
+        (`koopreach.check_bounds`), and usually fewer parameter values.  The
+        result is then a plain `UnionSet` of the members, which keeps the
+        supports, so `koopreach.support` on it is free; its membership is
+        the members' and misses states between them.
     max_members : int
         Largest number of parameter values (default 128).
     n_boundary : int
-        Boundary states per member measuring the movement (default 600).
+        Base-set boundary states measuring the interpolation error
+        (default 600).
     executor : concurrent.futures.Executor, optional
         Runs the fits of each refinement round in parallel (see
         `koopreach.executors.run_tasks`); None (default) runs them serially.
@@ -318,7 +371,8 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
 
     Returns
     -------
-    UnionSet, or a list of them when t is an array.
+    ParametricUnion or UnionSet (with `directions`), or a list of them when
+    t is an array.
 
     Raises
     ------
@@ -330,14 +384,13 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
     """
     if not (callable(getattr(reach, "forward", None)) and callable(getattr(reach, "clone", None))):
         raise TypeError(f"reach must be a koopreach.KoopmanReach, got {type(reach).__name__}")
-    tol = defaults["union.tol"] if tol is None else tol
     max_members = defaults["union.max_members"] if max_members is None else max_members
     n_boundary = defaults["union.n_boundary"] if n_boundary is None else n_boundary
     if not isinstance(params, Mapping):
         raise TypeError(f"params must be a dict of parameter values, got "
                         f"{type(params).__name__}")
-    if isinstance(tol, bool) or not (isinstance(tol, numbers.Real) and tol > 0
-                                     and math.isfinite(tol)):
+    if tol is not None and (isinstance(tol, bool) or not (
+            isinstance(tol, numbers.Real) and tol > 0 and math.isfinite(tol))):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
     check_count(max_members, "max_members", 2)
     check_count(n_boundary, "n_boundary", 16)
@@ -348,9 +401,9 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
             raise ValueError(f"directions must be a finite (m, {S0.ndim}) array, got "
                              f"shape {directions.shape}")
     sets = _build(reach, S0, check_times(t), check_sign(direction), reach._merged(params),
-                  float(tol), max_members, n_boundary, directions, executor, progress)
+                  None if tol is None else float(tol), max_members, n_boundary, directions,
+                  executor, progress)
     return sets if np.ndim(t) else sets[0]
-
 
 
 def build_union(reach: Any, S: Any, ts: FloatArray, sign: int,
@@ -373,8 +426,8 @@ def build_union(reach: Any, S: Any, ts: FloatArray, sign: int,
 
     Returns
     -------
-    list of UnionSet
+    list of ParametricUnion
         One per time.
     """
-    return _build(reach, S, ts, sign, params, defaults["union.tol"],
-                  defaults["union.max_members"], defaults["union.n_boundary"], None, None, True)
+    return _build(reach, S, ts, sign, params, None, defaults["union.max_members"],
+                  defaults["union.n_boundary"], None, None, True)
