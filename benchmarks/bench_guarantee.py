@@ -20,6 +20,9 @@ boundary draws).  For each set:
 * cost: calibration time over fit time (one fit and one calibration serve
   all times of a case), both in this process.
 
+The paper case is also calibrated backward (target the same ball; fresh
+states flowed backward; the true volume is vol(ball)·e^{-t·div f}).
+
 ``--peers`` adds immrax (optional extra ``[peers]``): the interval
 reachable box of its Jacobian-based embedding system (one box from the
 initial ball's bounding box) at each time — containment of the same fresh
@@ -34,10 +37,11 @@ docs/method.md §6.
 
 ``--union`` measures the union over Ks1 in [4000, 7000] N/m at 0.5 s
 (paper ball, forward): 2000 states within ±5 % of the ball's radius of the
-member sets' boundaries, truth "pre-image in the ball for one of 61 evenly
-spaced Ks1 values or a member's" (DOP853, rtol 1e-10): false negatives and
-positives of the default union; then the calibrated union's containment of
-2·10⁴ fresh states (boundary state and Ks1 uniform, independently).
+union's boundary, truth "pre-image in the ball for one of 241 evenly spaced
+Ks1 values or a member's" (DOP853, rtol 1e-10): false negatives and
+positives of the default (interpolated) union and of its members alone;
+then the calibrated union's containment of 2·10⁴ fresh states (boundary
+state and Ks1 uniform, independently).
 
 Run: ``python benchmarks/bench_guarantee.py [--peers] [--n-box 40000] [--promise | --union]``.
 """
@@ -80,18 +84,21 @@ def _ball_volume(S: kr.Ball) -> float:
 
 
 def _volume_ratios(C: kr.CalibratedSet, field, S: kr.Ball, div: float, n_box: int,
-                   rng: np.random.Generator) -> tuple[float, float]:
-    """vol(C)/vol(true): on shared box samples (pull-back truth), and against Liouville."""
+                   rng: np.random.Generator, sign: int) -> tuple[float, float]:
+    """vol(C)/vol(true): on shared box samples (pull-back truth), and against Liouville.
+
+    sign is +1 for a forward set (pulled back by -t), -1 for a backward one.
+    """
     Y = C.draws.states[0]
     lo, hi = Y.min(axis=0), Y.max(axis=0)
     pad = 0.03 * (hi - lo)
     lo, hi = lo - pad, hi + pad
     X = rng.uniform(lo, hi, (n_box, S.ndim))
     inside_c = C.contains(X)
-    X0 = _chunked_flow(field, X, [-C.t])[-1]
+    X0 = _chunked_flow(field, X, [-sign * C.t])[-1]
     truly = S.contains(X0)
     box = float(np.prod(hi - lo))
-    exact = _ball_volume(S) * math.exp(div * C.t)
+    exact = _ball_volume(S) * math.exp(sign * div * C.t)
     return inside_c.sum() / truly.sum(), box * inside_c.mean() / exact
 
 
@@ -132,31 +139,33 @@ def _immrax_boxes(sys_fn, S: kr.Ball, times: list[float]) -> tuple[list, float]:
 
 
 def run_case(name: str, sys: ct.NonlinearIOSystem, S: kr.Ball, times: list[float], div: float,
-             jax_field, args: argparse.Namespace) -> list[dict]:
+             jax_field, args: argparse.Namespace, direction: str = "forward") -> list[dict]:
     field = vector_field(sys)
     reach = kr.KoopmanReach(sys)
+    sign = 1 if direction == "forward" else -1
     t0 = time.perf_counter()
-    sets = reach.forward(S, times)
+    sets = getattr(reach, direction)(S, times)
     fit = time.perf_counter() - t0
     t0 = time.perf_counter()
     calibrated = kr.calibrate(reach, sets, epsilon=EPS, delta=DELTA)
     cost = time.perf_counter() - t0
-    fresh_b = _chunked_flow(field, S.sample_boundary(N_FRESH, seed=101), times)
-    fresh_u = _chunked_flow(field, S.sample(N_FRESH, seed=102), times)
+    signed = [sign * t for t in times]
+    fresh_b = _chunked_flow(field, S.sample_boundary(N_FRESH, seed=101), signed)
+    fresh_u = _chunked_flow(field, S.sample(N_FRESH, seed=102), signed)
     rng = np.random.default_rng(7)
     rows = []
     for k, C in enumerate(calibrated):
-        ratio, liouville = _volume_ratios(C, field, S, div, args.n_box, rng)
-        rows.append({"case": name, "t": C.t, "method": "koopreach calibrated",
+        ratio, liouville = _volume_ratios(C, field, S, div, args.n_box, rng, sign)
+        rows.append({"case": name, "t": C.t, "method": f"koopreach calibrated, {direction}",
                      "contain_b": np.mean(C.contains(fresh_b[k])),
                      "contain_u": np.mean(C.contains(fresh_u[k])), "volume": ratio,
                      "liouville": liouville, "time": fit + cost, "cost": cost / fit,
                      "margin": C.margin})
-        rows.append({"case": name, "t": C.t, "method": "koopreach uncalibrated",
+        rows.append({"case": name, "t": C.t, "method": f"koopreach uncalibrated, {direction}",
                      "contain_b": np.mean(C.inner.contains(fresh_b[k])),
                      "contain_u": np.mean(C.inner.contains(fresh_u[k])), "volume": math.nan,
                      "liouville": math.nan, "time": fit, "cost": math.nan, "margin": 0.0})
-    if args.peers:
+    if args.peers and direction == "forward":
         boxes, dt = _immrax_boxes(jax_field, S, times)
         for k, (lo, hi) in enumerate(boxes):
             def inbox(Y, lo=lo, hi=hi):
@@ -219,23 +228,23 @@ def union(n: int = 2000) -> None:
     U = reach.forward(S, 0.5, params={"Ks1": kr.Interval(4000, 7000)})
     build = time.perf_counter() - t0
     rng = np.random.default_rng(2)
-    B = np.vstack([kr.estimator.union.boundary_points(m, 60, seed=i)
-                   for i, m in enumerate(U.members)])
-    B = B[rng.choice(len(B), n, replace=False)]
+    B = U.sample_boundary(n, seed=1)
     normal = U.gradient(B)
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     X = B + normal * (0.05 * S.radius * rng.uniform(-1, 1, (n, 1)))
-    grid = np.unique(np.concatenate([np.linspace(4000, 7000, 61),
+    # 241 values: a coarser grid is itself an inner approximation of the union.
+    grid = np.unique(np.concatenate([np.linspace(4000, 7000, 241),
                                      [v["Ks1"] for v in U.values]]))
     truth = np.zeros(n, bool)
     for ks1 in grid:
         X0 = _chunked_flow(vector_field(car, params={"Ks1": ks1}), X, [-0.5])[-1]
         truth |= S.contains(X0)
-    pred = U.contains(X)
-    print(f"union over Ks1 in [4000, 7000] at 0.5 s: {U.diagnostics['n_members']} members "
-          f"({build:.1f} s); of {n} states near the member boundaries {int(truth.sum())} truly "
-          f"in; false negatives {int(np.sum(truth & ~pred))}, false positives "
-          f"{int(np.sum(~truth & pred))}, agreement {100 * np.mean(pred == truth):.2f} %")
+    for name, V in (("interpolated union", U), ("its members alone", kr.UnionSet(U.members))):
+        pred = V.contains(X)
+        print(f"{name} over Ks1 in [4000, 7000] at 0.5 s: {U.diagnostics['n_members']} members "
+              f"({build:.1f} s); of {n} states near its boundary {int(truth.sum())} truly in; "
+              f"false negatives {int(np.sum(truth & ~pred))}, false positives "
+              f"{int(np.sum(~truth & pred))}, agreement {100 * np.mean(pred == truth):.2f} %")
     t0 = time.perf_counter()
     C = kr.calibrate(reach, U, epsilon=EPS, delta=DELTA)
     cost = time.perf_counter() - t0
@@ -297,6 +306,8 @@ def main() -> None:
 
     rows = run_case("paper (quarter car)", car, kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3),
                     [0.1, 0.3, 0.5], div_car, car_jax, args)
+    rows += run_case("paper (quarter car)", car, kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3),
+                     [0.1, 0.3, 0.5], div_car, car_jax, args, direction="backward")
     rows += run_case("Duffing (held back)", duffing(), kr.Ball([1.0, 0.0], 0.3), [2.0], -0.5,
                      duffing_jax, args)
     print(f"guarantee eps = {EPS:g}, delta = {DELTA:g}: m = "
