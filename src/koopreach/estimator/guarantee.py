@@ -70,9 +70,10 @@ __all__ = ["CalibratedSet", "LevelShift", "TrueReach", "apply_guarantee", "calib
 RTOL = 1e-10
 ATOL = 1e-12
 #: State components per DOP853 solve: the draws are flowed in batches of
-#: ``CHUNK // n`` states, whose stage arrays stay in cache (one solve of
-#: 13 809 quarter-car states took 9.7 s, batches of 2000 states 1.1 s in all).
-CHUNK = 8192
+#: ``CHUNK // n`` states, whose stage arrays stay in cache (13 809 quarter-car
+#: states in one solve took 9.7 s; in batches of 2048 states 1.0 s, of 4096
+#: states 0.8 s).
+CHUNK = 16384
 #: Ways of drawing the base-set states.
 SAMPLES = ("boundary", "uniform")
 #: Second entry of the seed sequence of calibration draws (the fit uses the seed alone).

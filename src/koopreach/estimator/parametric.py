@@ -15,7 +15,7 @@ The level of the union is
     g_Θ(x) = min_{u ∈ [0, 1]^k} g(P(x, u)),
 
 minimized on a grid of ``u`` (`SUBDIVISIONS` points per cell and axis)
-and then by a compass search halving its step `SEARCH_STEPS` times.  A
+and then by `SEARCH_STEPS` rounds of parabolic steps along each axis.  A
 union of the members alone (`koopreach.UnionSet`) misses every state that
 is reachable only for parameter values between the nodes, so it errs
 inward; the interpolated union errs by the interpolation error, of either
@@ -39,18 +39,27 @@ from .._warnings import AccuracyWarning
 from ..config import defaults
 from ..sets.support import Output, as_output
 from ..sets.union import UnionSet
+from .fitting import set_size
 
 __all__ = ["ParametricUnion", "lagrange_weights"]
 
-#: Grid points per cell and axis of the coarse search over u.
+#: Grid points per cell of the coarse search over u, for one interval; for a
+#: box (whose grid already has (points per axis)^k points) the nodes alone.
 SUBDIVISIONS = 4
-#: Halvings of the compass search's step after the coarse search.
-SEARCH_STEPS = 20
-#: Stencils (order, shift) tried in turn where the centred cubic one rests on a
-#: pre-image outside a member's fitted region; each holds the point's cell.
-FALLBACKS = ((4, 1), (4, -1), (3, 0), (3, 1), (2, 0))
+#: Rounds of the local search after the grid search: per axis, the two
+#: neighbours at distance h and the vertex of the parabola through the three
+#: values; h shrinks fourfold per round.
+SEARCH_STEPS = 8
+#: Stencils (order, shift), in order of preference: the centred cubic, then,
+#: where it rests on a pre-image outside a member's fitted region, shifted
+#: cubics, quadratics and the cell's corners; each holds the point's cell.
+STENCILS = ((4, 0), (4, 1), (4, -1), (3, 0), (3, 1), (2, 0))
 #: Rows whose best level on the search grid exceeds this are not refined.
 REFINE_LEVEL = 1.0
+#: Newton steps of `ParametricUnion.sample_boundary`'s projection: where two
+#: minimizing parameter values trade places the level has a kink and Newton
+#: cycles; such rows are dropped (most converge in 4-6 steps).
+NEWTON_STEPS = 12
 #: Rows mapped at once (bounds the (members, rows, n) pre-image array).
 CHUNK_ROWS = 16384
 
@@ -151,33 +160,50 @@ class ParametricUnion(UnionSet):
                 f"params={self.params!r})")
 
     # -- interpolation -------------------------------------------------------------------
-    def _stencil(self, U: FloatArray, ok: np.ndarray | None = None
+    def _plan(self, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which stencil each row uses in each cell, and whether it is trusted.
+
+        A stencil's nodes depend on the cell alone, so this is settled once
+        per batch of rows: in each cell (flat index, C order), the first of
+        `STENCILS` whose members' pre-images of the row (``ok``, shape
+        (members, N)) are all inside their fitted regions; the cell's corners
+        (the last) when none is, untrusted.  Returns ``(choice, trusted)``,
+        shapes (cells, N).
+        """
+        axes = [np.arange(g - 1) for g in self.grid]
+        centres = np.array([[(c + 0.5) / (g - 1) for c, g in zip(cell, self.grid, strict=True)]
+                            for cell in itertools.product(*axes)])
+        N = ok.shape[1]
+        choice = np.full((len(centres), N), len(STENCILS) - 1, np.int8)
+        trusted = np.zeros((len(centres), N), bool)
+        for q in reversed(range(len(STENCILS))):
+            idx, _ = self._tensor(centres, *STENCILS[q])
+            good = np.stack([np.all(ok[nodes], axis=0) for nodes in idx])
+            choice[good] = q
+            trusted |= good
+        return choice, trusted
+
+    def _stencil(self, U: FloatArray, plan: tuple[np.ndarray, np.ndarray] | None = None
                  ) -> tuple[np.ndarray, FloatArray, np.ndarray]:
         """Member indices (N, q), weights (N, q) and trust (N,) interpolating at unit points U.
 
-        The centred tensor cubic stencil; where `ok` (members, N) marks one of
-        its pre-images as outside a member's fitted region, the first of the
-        other stencils holding the point's cell (`FALLBACKS`: shifted cubics,
-        quadratics, then the cell's corners) whose pre-images all are inside.
-        A row is trusted when such a stencil exists (else the corners serve).
+        The centred tensor cubic stencil, or, with a `plan` (`_plan`), the
+        stencil it chose for each row in the cell of its point.
         """
-        idx, W = self._tensor(U, 4, 0)
-        trusted = np.ones(U.shape[0], bool)
-        if ok is None:
-            return idx, W, trusted
-        trusted = np.all(ok[idx, np.arange(U.shape[0])[:, None]], axis=1)
-        for order, shift in FALLBACKS:
-            fall = np.flatnonzero(~trusted)
-            if not fall.size:
-                break
-            i2, w2 = self._tensor(U[fall], order, shift)
-            good = np.all(ok[i2, fall[:, None]], axis=1)
-            if (order, shift) == FALLBACKS[-1]:
-                good[:] = True  # the corners, trusted or not
-            rows = fall[good]
-            idx[rows], W[rows] = 0, 0.0
-            idx[rows, :i2.shape[1]], W[rows, :w2.shape[1]] = i2[good], w2[good]
-            trusted[rows] = np.all(ok[i2[good], rows[:, None]], axis=1)
+        if plan is None:
+            idx, W = self._tensor(U, *STENCILS[0])
+            return idx, W, np.ones(U.shape[0], bool)
+        cell = np.zeros(U.shape[0], int)
+        for axis, g in enumerate(self.grid):
+            cell = cell * (g - 1) + np.clip((U[:, axis] * (g - 1)).astype(int), 0, g - 2)
+        rows = np.arange(U.shape[0])
+        choice, trusted = plan[0][cell, rows], plan[1][cell, rows]
+        width = 4 ** len(self.grid)
+        idx, W = np.zeros((U.shape[0], width), int), np.zeros((U.shape[0], width))
+        for q in np.unique(choice):
+            sel = np.flatnonzero(choice == q)
+            i, w = self._tensor(U[sel], *STENCILS[q])
+            idx[sel, :i.shape[1]], W[sel, :w.shape[1]] = i, w
         return idx, W, trusted
 
     def _tensor(self, U: FloatArray, order: int, shift: int) -> tuple[np.ndarray, FloatArray]:
@@ -190,10 +216,10 @@ class ParametricUnion(UnionSet):
             W = (W[:, :, None] * w[:, None, :]).reshape(U.shape[0], -1)
         return idx, W
 
-    def _at(self, P: FloatArray, U: FloatArray, ok: np.ndarray | None = None
-            ) -> tuple[FloatArray, np.ndarray]:
+    def _at(self, P: FloatArray, U: FloatArray,
+            plan: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[FloatArray, np.ndarray]:
         """Interpolated rows ``Σ w_j P[j]`` (N, n) at unit points U, and their trust."""
-        idx, W, trusted = self._stencil(U, ok)
+        idx, W, trusted = self._stencil(U, plan)
         rows = np.arange(P.shape[1])[:, None]
         return np.einsum("nq,nqd->nd", W, P[idx, rows]), trusted
 
@@ -210,42 +236,66 @@ class ParametricUnion(UnionSet):
         g[finite] = self.base_set.level(Y[finite])
         return g
 
-    def _minimize(self, P: FloatArray, ok: np.ndarray) -> tuple[FloatArray, FloatArray]:
+    def _minimize(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray]
+                  ) -> tuple[FloatArray, FloatArray]:
         """``min_u g(P(x, u))`` per row of the pre-images P, and the minimizing u (N, k).
 
-        A grid search, then a compass search for the rows whose best level is
-        at most `REFINE_LEVEL` (the others are far outside: sign and rough
+        A grid search, then parabolic steps along each axis for the rows whose
+        best level is at most `REFINE_LEVEL` (the others are far outside: sign and rough
         size are all that matters there).
         """
         N, k = P.shape[1], len(self.grid)
-        axes = [np.linspace(0.0, 1.0, SUBDIVISIONS * (g - 1) + 1) for g in self.grid]
+        axes = self._search_grid()
         best, U = np.full(N, np.inf), np.zeros((N, k))
         for point in itertools.product(*axes):
-            g = self._base_level(self._at_point(P, ok, np.array(point)))
+            g = self._base_level(self._at_point(P, plan, np.array(point)))
             better = g < best
             best[better], U[better] = g[better], point
         rows = np.flatnonzero(best <= REFINE_LEVEL)
-        P, ok, g0, u0 = P[:, rows], ok[:, rows], best[rows], U[rows]
-        step = np.array([1.0 / (SUBDIVISIONS * (g - 1)) for g in self.grid]) / 2
+        P, g0, u0 = P[:, rows], best[rows], U[rows]
+        plan = (plan[0][:, rows], plan[1][:, rows])
+        h = np.array([1.0 / (len(a) - 1) for a in axes])
         for _ in range(SEARCH_STEPS):
-            for axis, sign in itertools.product(range(k), (-1.0, 1.0)):
+            for axis in range(k):
+                trial = []
+                for offset in (-h[axis], h[axis]):
+                    u = u0.copy()
+                    u[:, axis] = np.clip(u[:, axis] + offset, 0.0, 1.0)
+                    trial.append((self._base_level(self._at(P, u, plan)[0]), u))
+                (gm, um), (gp, up) = trial
+                # Vertex of the parabola through the three values (a Newton step
+                # on the level along the axis), kept within the bracket.
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    step = 0.5 * h[axis] * (gm - gp) / (gm - 2.0 * g0 + gp)
+                step = np.clip(np.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0),
+                               -h[axis], h[axis])
                 u = u0.copy()
-                u[:, axis] = np.clip(u[:, axis] + sign * step[axis], 0.0, 1.0)
-                g = self._base_level(self._at(P, u, ok)[0])
-                better = g < g0
-                g0[better], u0[better] = g[better], u[better]
-            step /= 2
+                u[:, axis] = np.clip(u[:, axis] + step, 0.0, 1.0)
+                trial.append((self._base_level(self._at(P, u, plan)[0]), u))
+                for g, u in trial:
+                    better = g < g0
+                    g0[better], u0[better] = g[better], u[better]
+            h /= 4
         best[rows], U[rows] = g0, u0
         return best, U
 
-    def _at_point(self, P: FloatArray, ok: np.ndarray, point: FloatArray) -> FloatArray:
-        """`_at` for one unit point shared by every row (one stencil, rows falling back alone)."""
-        idx, W = self._tensor(point[None], 4, 0)
-        Y = np.tensordot(W[0], P[idx[0]], axes=1)
-        bad = ~np.all(ok[idx[0]], axis=0)
-        if bad.any():
-            Y[bad] = self._at(P[:, bad], np.broadcast_to(point, (int(bad.sum()), point.size)),
-                              ok[:, bad])[0]
+    def _search_grid(self) -> list[FloatArray]:
+        """The coarse search's points along each axis of the unit box."""
+        per_cell = SUBDIVISIONS if len(self.grid) == 1 else 1
+        return [np.linspace(0.0, 1.0, per_cell * (g - 1) + 1) for g in self.grid]
+
+    def _at_point(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray],
+                  point: FloatArray) -> FloatArray:
+        """`_at` for one unit point shared by every row: one stencil per choice of the plan."""
+        cell = 0
+        for u, g in zip(point, self.grid, strict=True):
+            cell = cell * (g - 1) + min(int(u * (g - 1)), g - 2)
+        choice = plan[0][cell]
+        Y = np.empty(P.shape[1:])
+        for q in np.unique(choice):
+            sel = choice == q
+            idx, W = self._tensor(point[None], *STENCILS[q])
+            Y[sel] = np.tensordot(W[0], P[idx[0]][:, sel], axes=1)
         return Y
 
     def _solve(self, X: FloatArray) -> tuple[FloatArray, FloatArray, np.ndarray]:
@@ -255,8 +305,9 @@ class ParametricUnion(UnionSet):
         for a in range(0, N, CHUNK_ROWS):
             sl = slice(a, a + CHUNK_ROWS)
             P, ok = self.pullback(X[sl])
-            g[sl], U[sl] = self._minimize(P, ok)
-            trusted[sl] = self._stencil(U[sl], ok)[2]
+            plan = self._plan(ok)
+            g[sl], U[sl] = self._minimize(P, plan)
+            trusted[sl] = self._stencil(U[sl], plan)[2]
         return g, U, trusted
 
     def level(self, X: ArrayLike) -> FloatArray:
@@ -286,7 +337,7 @@ class ParametricUnion(UnionSet):
         """
         X = self._check_points(X)
         _, U, _ = self._solve(X)
-        idx, W, _ = self._stencil(U, self.pullback(X)[1])
+        idx, W, _ = self._stencil(U, self._plan(self.pullback(X)[1]))
         N, n = X.shape
         P, J = np.zeros((N, n)), np.zeros((N, n, n))
         for j in np.unique(idx[W != 0]):
@@ -313,9 +364,14 @@ class ParametricUnion(UnionSet):
         """Draw states on the union's boundary.
 
         Base-set boundary states are carried to time t at parameter values
-        drawn uniformly in the box (through the interpolated flow maps); those
+        drawn uniformly in the box (for a box of several intervals, a quarter
+        of them on its faces; after the first round, half of the pairs of
+        base-set state and parameter values near those that gave boundary
+        states) through the interpolated flow maps;
+        those
         that no other parameter value holds well inside (union level above
-        -0.05) are Newton-projected onto the union's level 0 (`Set._project`).
+        -0.05) are Newton-projected onto the union's level 0 (`Set._project`,
+        `NEWTON_STEPS` steps at most).
         They are not uniform on the boundary.
 
         Parameters
@@ -336,17 +392,37 @@ class ParametricUnion(UnionSet):
         """
         n = check_count(n)
         rng = np.random.default_rng(seed)
+        k = len(self.grid)
+        base = self.base_set
+        scale = 0.05 * set_size(base)
         kept, count, batch = [], 0, max(64, 2 * n)
+        hits_b, hits_u = np.empty((0, self.ndim)), np.empty((0, k))
         for _ in range(10):
             if count >= n:
                 break
-            U = rng.random((batch, len(self.grid)))
-            X = self._images(self.base_set.sample_boundary(batch, seed=rng), U)
-            X = X[np.all(np.isfinite(X), axis=1)]
-            X = self._project(X[self._solve(X)[0] > -0.05])
+            B, U = base.sample_boundary(batch, seed=rng), rng.random((batch, k))
+            if k > 1:  # a quarter on the box's faces, where a box's union bulges
+                face = rng.integers(k, size=batch // 4)
+                U[np.arange(batch // 4), face] = rng.integers(2, size=batch // 4)
+            if len(hits_u):  # half near the pairs that gave boundary states
+                half = batch // 2
+                pick = rng.integers(len(hits_u), size=half)
+                near_b = base._project(hits_b[pick] + rng.normal(scale=scale,
+                                                                 size=(half, self.ndim)))
+                m = len(near_b)
+                B[-m:] = near_b
+                U[-m:] = np.clip(hits_u[pick[:m]] + rng.normal(scale=0.05, size=(m, k)), 0, 1)
+            X = self._images(B, U)
+            finite = np.all(np.isfinite(X), axis=1)
+            X, B, U = X[finite], B[finite], U[finite]
+            near = self._solve(X)[0] > -0.05
+            hits_b, hits_u = np.vstack([hits_b, B[near]]), np.vstack([hits_u, U[near]])
+            X = self._project(X[near], iterations=NEWTON_STEPS)
             kept.append(X)
             count += len(X)
-            batch = min(20 * n, max(batch, int(1.5 * (n - count) * batch / max(len(X), 1))))
+            # Grow at most fourfold: the resampled half hits far more often.
+            batch = min(20 * n, 4 * batch,
+                        max(batch, int(1.5 * (n - count) * batch / max(len(X), 1))))
         if count < n:
             raise RuntimeError(f"found only {count} of {n} boundary states of {self!r}")
         X = np.concatenate(kept)
@@ -377,8 +453,7 @@ class ParametricUnion(UnionSet):
         if not out.linear:
             X0 = np.vstack([X0, self.base_set.sample(defaults["support.n_candidates"], seed=1)])
         Y = np.stack([m.pushforward(X0)[0] for m in self.members])
-        axes = [np.linspace(0.0, 1.0, SUBDIVISIONS * (g - 1) + 1) for g in self.grid]
-        for point in itertools.product(*axes):
+        for point in itertools.product(*self._search_grid()):
             u = np.broadcast_to(np.array(point), (X0.shape[0], len(self.grid)))
             X = self._at(Y, u)[0]
             finite = np.all(np.isfinite(X), axis=1)

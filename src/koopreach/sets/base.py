@@ -512,8 +512,9 @@ class Set(abc.ABC):
                 f"Newton projection onto g = 0 failed for {n - count} of {n} points of {self!r}")
         return np.concatenate(chunks)[:n]
 
-    def _project(self, X: FloatArray) -> FloatArray:
-        """Newton-project the rows of ``X`` onto ``g = 0``; drop the failures."""
+    def _project(self, X: FloatArray, iterations: int = _NEWTON_ITERS) -> FloatArray:
+        """Newton-project the rows of ``X`` onto ``g = 0`` (at most `iterations` steps); drop
+        the failures."""
         X = X.copy()
         g = self.level(X)
         tol = _BOUNDARY_TOL * np.maximum(1.0, np.abs(g))
@@ -522,7 +523,7 @@ class Set(abc.ABC):
         # the test and are dropped.
         active = ~(np.abs(g) <= tol)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            for _ in range(_NEWTON_ITERS):
+            for _ in range(iterations):
                 idx = np.flatnonzero(active)
                 if idx.size == 0:
                     break

@@ -1,0 +1,138 @@
+"""The interpolated union over parameter intervals against exact unions of a linear system.
+
+The system, a damped rotation ``x' = A(a, w) x`` with ``A = [[-a, w], [-w, -a]]``,
+has exact Koopman eigenfunctions, and its forward set at t from a ball is the
+ball carried by ``e^{At}``: the pre-image of x is ``e^{-At} x = e^{at} R(wt) x``
+(R a rotation by wt).  The union over ``w ∈ [w1, w2]`` rotates the ball through an
+arc, a band that no finite union of members covers.  Truth: for one interval,
+the exact minimum over w of the distance of the pre-image to the ball's centre
+(the rotation angle closest to the centre's within the interval's range);
+for a box, the minimum over a dense grid (201 × 81 values).  The tolerance on
+agreement, 99.9 % of states within ±5 % of the radius of the union's boundary,
+is what the fit error of the members allows; the unions of the members alone
+fail it by far.
+"""
+
+from __future__ import annotations
+
+import control as ct
+import numpy as np
+import pytest
+
+import koopreach as kr
+
+S0 = kr.Ball([1.0, 0.0], 0.2)
+T = 1.0
+W = kr.Interval(1.0, 2.0)
+W_BOX, A_BOX = kr.Interval(1.0, 1.5), kr.Interval(0.4, 0.6)
+
+
+def _rotation(t, x, u, p):
+    return np.stack([-p["a"] * x[0] + p["w"] * x[1], -p["w"] * x[0] - p["a"] * x[1]])
+
+
+def rotation() -> ct.NonlinearIOSystem:
+    return ct.nlsys(_rotation, states=2, inputs=0, params={"a": 0.5, "w": 1.5},
+                    name="damped_rotation")
+
+
+def _preimage(X, a, w, sign=1):
+    """``e^{-sign A t} x`` for rows of X (exact)."""
+    c, s = np.cos(sign * w * T), np.sin(sign * w * T)
+    return np.exp(sign * a * T) * np.stack([c * X[:, 0] - s * X[:, 1],
+                                            s * X[:, 0] + c * X[:, 1]], axis=1)
+
+
+def _truth_interval(X, a, sign=1):
+    """Exact: min over w in W of |pre-image - c| <= r.  The pre-image has modulus
+    e^{sign a T}|x| and angle arg(x) + sign w T, which sweeps an arc (1 rad) as w runs
+    over W; the distance to c = (1, 0) is smallest at the arc's angle closest to 0."""
+    rho = np.exp(sign * a * T) * np.linalg.norm(X, axis=1)
+    phi = np.arctan2(X[:, 1], X[:, 0])
+    ends = np.stack([phi + sign * W.lo * T, phi + sign * W.hi * T])
+    lo, hi = ends.min(axis=0), ends.max(axis=0)
+    holds_zero = 2 * np.pi * np.ceil(lo / (2 * np.pi)) <= hi
+
+    def wrapped(v):
+        return np.abs((v + np.pi) % (2 * np.pi) - np.pi)
+
+    angle = np.where(holds_zero, 0.0, np.minimum(wrapped(lo), wrapped(hi)))
+    dist = np.sqrt(rho**2 + 1.0 - 2.0 * rho * np.cos(angle))
+    return dist <= S0.radius
+
+
+def _truth_box(X):
+    best = np.full(len(X), np.inf)
+    for a in np.linspace(A_BOX.lo, A_BOX.hi, 81):
+        for w in np.linspace(W_BOX.lo, W_BOX.hi, 201):
+            best = np.minimum(best, np.linalg.norm(_preimage(X, a, w) - S0.center, axis=1))
+    return best <= S0.radius
+
+
+def _near_boundary(U, n=2000, seed=3):
+    rng = np.random.default_rng(seed)
+    B = U.sample_boundary(n, seed=seed)
+    normal = U.gradient(B)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    return B + normal * (0.05 * S0.radius * rng.uniform(-1, 1, (n, 1)))
+
+
+@pytest.fixture(scope="module")
+def reach():
+    return kr.KoopmanReach(rotation())
+
+
+def test_truth_helpers_agree():
+    """The two truths (exact arc, dense grid) agree where the box has one value of a."""
+    X = np.random.default_rng(0).uniform(-1.2, 1.2, (4000, 2))
+    best = np.full(len(X), np.inf)
+    for w in np.linspace(W.lo, W.hi, 4001):
+        best = np.minimum(best, np.linalg.norm(_preimage(X, 0.5, w) - S0.center, axis=1))
+    dense = best <= S0.radius
+    exact = _truth_interval(X, 0.5)
+    assert 0.01 < exact.mean() < 0.5 and np.mean(dense == exact) >= 0.9995
+
+
+def test_union_over_one_interval_matches_the_exact_union(reach):
+    U = reach.forward(S0, T, params={"w": W})
+    assert isinstance(U, kr.ParametricUnion) and U.diagnostics["converged"]
+    X = _near_boundary(U)
+    truth = _truth_interval(X, 0.5)
+    assert 0.2 < truth.mean() < 0.8
+    pred = U.contains(X)
+    assert np.mean(pred == truth) >= 0.999
+    alone = kr.UnionSet(U.members).contains(X)
+    assert np.mean(alone == truth) < 0.97 and not np.any(alone & ~truth & ~pred)
+
+
+def test_union_backward(reach):
+    U = reach.backward(S0, T, params={"w": W})
+    X = _near_boundary(U)
+    truth = _truth_interval(X, 0.5, sign=-1)
+    assert 0.2 < truth.mean() < 0.8
+    assert np.mean(U.contains(X) == truth) >= 0.999
+
+
+def test_union_over_a_box(reach):
+    U = reach.forward(S0, T, params={"w": W_BOX, "a": A_BOX})
+    assert U.names == ("w", "a") and len(U.grid) == 2 and U.diagnostics["converged"]
+    assert len(U.members) == int(np.prod(U.grid))
+    X = _near_boundary(U, n=1000)
+    truth = _truth_box(X)
+    assert 0.2 < truth.mean() < 0.8
+    assert np.mean(U.contains(X) == truth) >= 0.998
+
+
+def test_support_between_members(reach):
+    """The support in a direction is reached between the nodes: the interpolated
+    union finds it (exactly: the largest cᵀx over the rotated balls), the members
+    alone fall short."""
+    U = reach.forward(S0, T, params={"w": W})
+    c = np.array([0.3, -1.0])
+    ws = np.linspace(W.lo, W.hi, 20001)
+    centres = np.exp(-0.5 * T) * np.stack([np.cos(ws * T), -np.sin(ws * T)], axis=1)  # e^{At} c
+    exact = np.max(centres @ c) + np.exp(-0.5 * T) * S0.radius * np.linalg.norm(c)
+    value, state, params = U.support_witness(c)
+    assert value == pytest.approx(exact, abs=2e-3 * np.linalg.norm(c))
+    assert set(params) == {"w"} and W.lo <= params["w"] <= W.hi
+    assert U.members[0].support(c) < value - 1e-3 and U.members[-1].support(c) < value - 1e-3
