@@ -37,25 +37,31 @@ from numpy.typing import ArrayLike
 from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
+from ..sets.base import Set
+from ..sets.shift import LevelShift
 from ..sets.support import Output, as_output
 from ..sets.union import UnionSet
-from .fitting import set_size
 
 __all__ = ["ParametricUnion", "lagrange_weights"]
 
-#: Grid points per cell of the coarse search over u, for one interval; for a
-#: box (whose grid already has (points per axis)^k points) the nodes alone.
-SUBDIVISIONS = 4
+#: Grid points per cell and axis of the search over u, by the number of
+#: intervals (the nodes alone for larger boxes, whose grids have many cells).
+SUBDIVISIONS = {1: 8, 2: 2}
 #: Rounds of the local search after the grid search: per axis, the two
 #: neighbours at distance h and the vertex of the parabola through the three
-#: values; h shrinks fourfold per round.
+#: values; h starts at the grid's spacing and shrinks by `SHRINK` per round.
 SEARCH_STEPS = 8
+SHRINK = 4.0
 #: Stencils (order, shift), in order of preference: the centred cubic, then,
 #: where it rests on a pre-image outside a member's fitted region, shifted
 #: cubics, quadratics and the cell's corners; each holds the point's cell.
 STENCILS = ((4, 0), (4, 1), (4, -1), (3, 0), (3, 1), (2, 0))
-#: Rows whose best level on the search grid exceeds this are not refined.
-REFINE_LEVEL = 1.0
+#: Local search: rows whose best grid level is below ``-REFINE_LEVEL`` are
+#: well inside and not refined; cells within `REFINE_LEVEL` of a row's best
+#: grid level, and at most `CLOSE_LEVEL`, are searched (besides those its
+#: pre-images may pass through, `ParametricUnion._may_enter`).
+REFINE_LEVEL = 0.25
+CLOSE_LEVEL = 1.0
 #: Newton steps of `ParametricUnion.sample_boundary`'s projection: where two
 #: minimizing parameter values trade places the level has a kink and Newton
 #: cycles; such rows are dropped (most converge in 4-6 steps).
@@ -79,9 +85,10 @@ def lagrange_weights(u: FloatArray, nodes: FloatArray, order: int = 4, shift: in
         (all of them when there are fewer), i.e. polynomials of degree
         ``order - 1``.
     shift : int
-        Move the stencil by this many nodes (kept inside the nodes); a
-        stencil shifted by at most ``(order - 1) // 2`` down or ``order // 2``
-        up still holds the point's cell.
+        Move the stencil by this many nodes (kept inside the nodes).  The
+        centred stencil starts ``(order - 1) // 2`` nodes below the point's
+        cell; it still holds the cell for shifts from ``-(order // 2 - 1)``
+        (order >= 2) to ``(order - 1) // 2``.
 
     Returns
     -------
@@ -221,7 +228,9 @@ class ParametricUnion(UnionSet):
         """Interpolated rows ``Σ w_j P[j]`` (N, n) at unit points U, and their trust."""
         idx, W, trusted = self._stencil(U, plan)
         rows = np.arange(P.shape[1])[:, None]
-        return np.einsum("nq,nqd->nd", W, P[idx, rows]), trusted
+        # Padding and exact zeros carry no weight, even against a NaN pre-image.
+        terms = np.where((W != 0)[:, :, None], P[idx, rows], 0.0)
+        return np.einsum("nq,nqd->nd", W, terms), trusted
 
     def pullback(self, X: ArrayLike) -> tuple[FloatArray, np.ndarray]:
         """Every member's pre-images of X: ``(P, ok)``, shapes (M, N, n) and (M, N)."""
@@ -240,29 +249,88 @@ class ParametricUnion(UnionSet):
                   ) -> tuple[FloatArray, FloatArray]:
         """``min_u g(P(x, u))`` per row of the pre-images P, and the minimizing u (N, k).
 
-        A grid search, then parabolic steps along each axis for the rows whose
-        best level is at most `REFINE_LEVEL` (the others are far outside: sign and rough
-        size are all that matters there).
+        A grid search (`_search_grid`) keeps each cell's best point; then,
+        for rows whose best is above ``-REFINE_LEVEL`` (those below are well
+        inside), a local search runs in every cell that may hold the minimum:
+        its best grid level is within `REFINE_LEVEL` of the row's best (and at
+        most `CLOSE_LEVEL`), or the box around its corners' pre-images,
+        widened by half its extent on each side (room for the cubic between
+        them), meets the base set's bounds.  In other cells the level stays
+        far above the minimum.
         """
         N, k = P.shape[1], len(self.grid)
-        axes = self._search_grid()
-        best, U = np.full(N, np.inf), np.zeros((N, k))
-        for point in itertools.product(*axes):
+        cells = list(itertools.product(*(range(g - 1) for g in self.grid)))
+        cell_best, cell_u = np.full((len(cells), N), np.inf), np.zeros((len(cells), N, k))
+        for point in itertools.product(*self._search_grid()):
             g = self._base_level(self._at_point(P, plan, np.array(point)))
-            better = g < best
-            best[better], U[better] = g[better], point
-        rows = np.flatnonzero(best <= REFINE_LEVEL)
-        P, g0, u0 = P[:, rows], best[rows], U[rows]
-        plan = (plan[0][:, rows], plan[1][:, rows])
-        h = np.array([1.0 / (len(a) - 1) for a in axes])
+            for c in self._cells_of(np.array(point)):
+                better = g < cell_best[c]
+                cell_best[c, better], cell_u[c, better] = g[better], point
+        best = cell_best.min(axis=0)
+        # Rows already well inside need no better level; for the others, the
+        # cells near their best and those the pre-images may pass through.
+        close = cell_best <= np.minimum(best + REFINE_LEVEL, CLOSE_LEVEL)
+        near = (close | self._may_enter(P, cells)) & (best > -REFINE_LEVEL)
+        pair_cell, pair_row = np.nonzero(near)
+        U = cell_u[cell_best.argmin(axis=0), np.arange(N)]
+        if not pair_row.size:
+            return best, U
+        lo = np.array(cells, float)[pair_cell] / (np.array(self.grid) - 1)
+        hi = lo + 1.0 / (np.array(self.grid) - 1)
+        g0, u0 = self._local_search(P[:, pair_row], (plan[0][:, pair_row], plan[1][:, pair_row]),
+                                    cell_best[pair_cell, pair_row], cell_u[pair_cell, pair_row],
+                                    lo, hi)
+        order = np.lexsort((g0, pair_row))
+        first = order[np.r_[True, pair_row[order][1:] != pair_row[order][:-1]]]
+        rows = pair_row[first]
+        better = g0[first] < best[rows]
+        best[rows[better]], U[rows[better]] = g0[first][better], u0[first][better]
+        return best, U
+
+    def _cells_of(self, point: FloatArray) -> list[int]:
+        """Flat indices of the cells holding a unit point (several on their faces)."""
+        per_axis = []
+        for u, g in zip(point, self.grid, strict=True):
+            m = g - 1
+            below, above = int(np.ceil(u * m)) - 1, int(np.floor(u * m))
+            per_axis.append(sorted({c for c in (below, above) if 0 <= c < m}))
+        flat = []
+        for cell in itertools.product(*per_axis):
+            c = 0
+            for i, g in zip(cell, self.grid, strict=True):
+                c = c * (g - 1) + i
+            flat.append(c)
+        return flat
+
+    def _may_enter(self, P: FloatArray, cells: list[tuple[int, ...]]) -> np.ndarray:
+        """Cells (cells, N) whose widened corner box of pre-images meets the base set's bounds."""
+        lo_b, hi_b = self.base_set.bounds()
+        strides = np.cumprod((1,) + self.grid[:0:-1])[::-1]
+        out = np.zeros((len(cells), P.shape[1]), bool)
+        for c, cell in enumerate(cells):
+            corners = [int(np.dot(np.add(cell, d), strides))
+                       for d in itertools.product((0, 1), repeat=len(cell))]
+            Q = P[corners]
+            lo, hi = Q.min(axis=0), Q.max(axis=0)
+            pad = 0.5 * (hi - lo)
+            with np.errstate(invalid="ignore"):
+                out[c] = np.all((lo - pad <= hi_b) & (hi + pad >= lo_b), axis=1)
+        return out
+
+    def _local_search(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray], g0: FloatArray,
+                      u0: FloatArray, lo: FloatArray, hi: FloatArray
+                      ) -> tuple[FloatArray, FloatArray]:
+        """`SEARCH_STEPS` rounds of parabolic steps along each axis, inside the boxes [lo, hi]."""
+        g0, u0 = g0.copy(), u0.copy()
+        h = np.array([1.0 / (len(a) - 1) for a in self._search_grid()])
         for _ in range(SEARCH_STEPS):
-            for axis in range(k):
+            for axis in range(u0.shape[1]):
                 trial = []
                 for offset in (-h[axis], h[axis]):
                     u = u0.copy()
-                    u[:, axis] = np.clip(u[:, axis] + offset, 0.0, 1.0)
+                    u[:, axis] = np.clip(u[:, axis] + offset, lo[:, axis], hi[:, axis])
                     trial.append((self._base_level(self._at(P, u, plan)[0]), u))
-                (gm, um), (gp, up) = trial
+                (gm, _), (gp, _) = trial
                 # Vertex of the parabola through the three values (a Newton step
                 # on the level along the axis), kept within the bracket.
                 with np.errstate(divide="ignore", invalid="ignore"):
@@ -270,18 +338,17 @@ class ParametricUnion(UnionSet):
                 step = np.clip(np.nan_to_num(step, nan=0.0, posinf=0.0, neginf=0.0),
                                -h[axis], h[axis])
                 u = u0.copy()
-                u[:, axis] = np.clip(u[:, axis] + step, 0.0, 1.0)
+                u[:, axis] = np.clip(u[:, axis] + step, lo[:, axis], hi[:, axis])
                 trial.append((self._base_level(self._at(P, u, plan)[0]), u))
                 for g, u in trial:
                     better = g < g0
                     g0[better], u0[better] = g[better], u[better]
-            h /= 4
-        best[rows], U[rows] = g0, u0
-        return best, U
+            h /= SHRINK
+        return g0, u0
 
     def _search_grid(self) -> list[FloatArray]:
-        """The coarse search's points along each axis of the unit box."""
-        per_cell = SUBDIVISIONS if len(self.grid) == 1 else 1
+        """The grid search's points along each axis of the unit box (ends and nodes included)."""
+        per_cell = SUBDIVISIONS.get(len(self.grid), 1)
         return [np.linspace(0.0, 1.0, per_cell * (g - 1) + 1) for g in self.grid]
 
     def _at_point(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray],
@@ -295,7 +362,8 @@ class ParametricUnion(UnionSet):
         for q in np.unique(choice):
             sel = choice == q
             idx, W = self._tensor(point[None], *STENCILS[q])
-            Y[sel] = np.tensordot(W[0], P[idx[0]][:, sel], axes=1)
+            used = W[0] != 0  # exact zeros (at nodes) carry no weight, even against NaN
+            Y[sel] = np.tensordot(W[0][used], P[idx[0][used]][:, sel], axes=1)
         return Y
 
     def _solve(self, X: FloatArray) -> tuple[FloatArray, FloatArray, np.ndarray]:
@@ -365,9 +433,9 @@ class ParametricUnion(UnionSet):
 
         Base-set boundary states are carried to time t at parameter values
         drawn uniformly in the box (for a box of several intervals, a quarter
-        of them on its faces; after the first round, half of the pairs of
-        base-set state and parameter values near those that gave boundary
-        states) through the interpolated flow maps;
+        of them on its faces; after the first round, half of them at the
+        base-set states that gave boundary states, with their parameter
+        values jittered) through the interpolated flow maps;
         those
         that no other parameter value holds well inside (union level above
         -0.05) are Newton-projected onto the union's level 0 (`Set._project`,
@@ -394,8 +462,7 @@ class ParametricUnion(UnionSet):
         rng = np.random.default_rng(seed)
         k = len(self.grid)
         base = self.base_set
-        scale = 0.05 * set_size(base)
-        kept, count, batch = [], 0, max(64, 2 * n)
+        kept, count, batch = [np.empty((0, self.ndim))], 0, max(64, 2 * n)
         hits_b, hits_u = np.empty((0, self.ndim)), np.empty((0, k))
         for _ in range(10):
             if count >= n:
@@ -404,14 +471,11 @@ class ParametricUnion(UnionSet):
             if k > 1:  # a quarter on the box's faces, where a box's union bulges
                 face = rng.integers(k, size=batch // 4)
                 U[np.arange(batch // 4), face] = rng.integers(2, size=batch // 4)
-            if len(hits_u):  # half near the pairs that gave boundary states
+            if len(hits_u):  # half at the pairs that gave boundary states, u jittered
                 half = batch // 2
                 pick = rng.integers(len(hits_u), size=half)
-                near_b = base._project(hits_b[pick] + rng.normal(scale=scale,
-                                                                 size=(half, self.ndim)))
-                m = len(near_b)
-                B[-m:] = near_b
-                U[-m:] = np.clip(hits_u[pick[:m]] + rng.normal(scale=0.05, size=(m, k)), 0, 1)
+                B[-half:] = hits_b[pick]
+                U[-half:] = np.clip(hits_u[pick] + rng.normal(scale=0.05, size=(half, k)), 0, 1)
             X = self._images(B, U)
             finite = np.all(np.isfinite(X), axis=1)
             X, B, U = X[finite], B[finite], U[finite]
@@ -434,24 +498,35 @@ class ParametricUnion(UnionSet):
 
     def maximize(self, out: Output) -> tuple[float, FloatArray]:
         """The largest output: the members' maxima and interpolated images between them."""
-        value, state, _ = self._best(out)
+        value, state, _ = self._best(out, self.base_set, [m.maximize(out) for m in self.members])
+        return value, state
+
+    def maximize_shifted(self, out: Output, margin: float) -> tuple[float, FloatArray]:
+        """Over ``{level <= margin}``: the same search from the base set's ``{g <= margin}``."""
+        value, state, _ = self._best(out, LevelShift(self.base_set, margin),
+                                     [m.maximize_shifted(out, margin) for m in self.members])
         return value, state
 
     def support_witness(self, c: ArrayLike | Callable[[FloatArray], ArrayLike]
                         ) -> tuple[float, FloatArray, dict[str, float]]:
         """The largest output, its state, and the parameter values where it is reached."""
-        return self._best(as_output(c, self))
+        out = as_output(c, self)
+        return self._best(out, self.base_set, [m.maximize(out) for m in self.members])
 
-    def _best(self, out: Output) -> tuple[float, FloatArray, dict[str, float]]:
-        """Best of the members' maxima and of interpolated images on a grid of u between them.
+    def _best(self, out: Output, base: Set, found: list[tuple[float, FloatArray]]
+              ) -> tuple[float, FloatArray, dict[str, float]]:
+        """Best of the members' maxima `found` and of interpolated images on the search grid.
 
+        The images of `base`'s boundary samples (and interior ones for a
+        callable output) are interpolated at every point of `_search_grid`.
         A lower bound of the fitted union's support, like the members' own.
         """
-        value, state, i = self._best_member(out)
+        i = int(np.argmax([v for v, _ in found]))
+        value, state = float(found[i][0]), found[i][1]
         params = {**self.values[i], **(getattr(self.members[i], "params", None) or {})}
-        X0 = self.base_set.sample_boundary(defaults["support.n_candidates"], seed=0)
+        X0 = base.sample_boundary(defaults["support.n_candidates"], seed=0)
         if not out.linear:
-            X0 = np.vstack([X0, self.base_set.sample(defaults["support.n_candidates"], seed=1)])
+            X0 = np.vstack([X0, base.sample(defaults["support.n_candidates"], seed=1)])
         Y = np.stack([m.pushforward(X0)[0] for m in self.members])
         for point in itertools.product(*self._search_grid()):
             u = np.broadcast_to(np.array(point), (X0.shape[0], len(self.grid)))

@@ -10,8 +10,8 @@ parameter value is an `Interval`) builds one of two approximations.
 
 Interpolated union (default): a `ParametricUnion`
 ----------------------------------------------------
-Reachable sets are fitted at the nodes of a regular grid of Θ (5 nodes for
-one interval, 3 per axis for a box), and the flow maps back to the base set,
+Reachable sets are fitted at the nodes of a regular grid of Θ (5 nodes per
+interval at first: 5^k members for a box of k intervals), and the flow maps back to the base set,
 smooth in θ, are interpolated between them (local cubic Lagrange, see
 `koopreach.estimator.parametric`); the level ``min_θ`` is minimized over the
 whole box, so parameter values between the nodes count.  An axis's nodes
@@ -24,7 +24,7 @@ states and their pre-images interpolated from the other nodes, is at most
   decided within the fit error of one member plus the interpolation error;
   the error has either sign, so the union is neither inner nor outer
   (measured: on the quarter car over ``Ks1 ∈ [4000, 7000]`` N/m, forward
-  0.5 s, 5 members give 99.9 % agreement with a 61-value dense union near
+  0.5 s, 5 members give 99.9 % agreement with a 241-value dense union near
   the boundary, false negatives no more frequent than false positives).  Ask
   for ``guarantee=`` for an outer set.
 * When the budget of members runs out first, `koopreach.AccuracyWarning` is
@@ -141,7 +141,7 @@ def _build_grid(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[s
     fixed, intervals = split_params(params)
     names = list(intervals)
     k = len(names)
-    grid = [5 if k == 1 else 3] * k
+    grid = [5] * k
     if max_members < int(np.prod(grid)):
         raise ValueError(f"max_members must be at least the {int(np.prod(grid))} nodes of "
                          f"the first grid over {k} interval(s), got {max_members}")
@@ -289,7 +289,7 @@ def _build_support(reach: Any, S: Any, ts: FloatArray, sign: int,
             break
         evaluate(new)
     diagnostics = {"n_members": len(members), "rounds": len(history), "converged": converged,
-                   "error": history[-1], "history": history, "tol": tol,
+                   "excess": history[-1], "history": history, "tol": tol,
                    "criterion": "support"}
     points = list(members)
     values = [_value_at(fixed, intervals, u) for u in points]

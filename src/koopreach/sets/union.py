@@ -49,10 +49,10 @@ class UnionSet(Set):
         ``(value, state)`` pair per member (`reach_union` keeps those it
         computed with ``directions``), so that `support` is free there.
     diagnostics : dict, optional
-        How the union was built: ``n_members``, ``rounds``, ``converged``,
-        ``criterion`` ('boundary' or 'support'), ``history`` (each round's
-        largest boundary movement relative to the base set's size),
-        ``excess`` (the last of them) and ``tol``.
+        How the union was built (by `reach_union` with ``directions``):
+        ``n_members``, ``rounds``, ``converged``, ``criterion`` ('support'),
+        ``history`` (each round's largest unresolved support relative to the
+        base set's size), ``excess`` (the last of them) and ``tol``.
 
     Attributes
     ----------
