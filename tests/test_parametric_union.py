@@ -136,3 +136,37 @@ def test_support_between_members(reach):
     assert value == pytest.approx(exact, abs=2e-3 * np.linalg.norm(c))
     assert set(params) == {"w"} and W.lo <= params["w"] <= W.hi
     assert U.members[0].support(c) < value - 1e-3 and U.members[-1].support(c) < value - 1e-3
+
+
+def test_shifted_set_and_degenerate_requests(reach):
+    """A calibrated union's support searches between members too (it fell back to
+    the members' before); zero boundary samples is an empty array."""
+    U = reach.forward(S0, T, params={"w": W})
+    c = np.array([0.3, -1.0])
+    members = max(m.support(c) for m in U.members)
+    shifted = kr.LevelShift(U, 0.0).support(c)
+    assert shifted == pytest.approx(U.support(c), abs=1e-9) and shifted > members + 1e-4
+    assert U.sample_boundary(0).shape == (0, 2)
+
+
+def test_a_failed_pre_image_spoils_only_its_stencils(reach, monkeypatch):
+    """Member 0 returning NaN pre-images (a failed flow map) must not reach rows whose
+    stencils give it no weight: their levels stay as they were."""
+    U = reach.forward(S0, T, params={"w": W})
+    X = _near_boundary(U, n=400)
+    before = U.level(X)
+    _, ustar, _ = U._solve(X)
+    far = ustar[:, 0] > 0.5  # the centred cubic stencils there do not hold node 0
+    bad = U.members[0]
+    real = type(bad).pullback
+
+    def nan_pullback(self, Y, jacobian=False):
+        out = real(self, Y, jacobian)
+        if self is bad:
+            out = (np.full_like(out[0], np.nan), np.zeros_like(out[1]), *out[2:])
+        return out
+
+    monkeypatch.setattr(type(bad), "pullback", nan_pullback)
+    after = U.level(X)
+    assert far.sum() > 100
+    np.testing.assert_allclose(after[far], before[far], rtol=0, atol=1e-12)

@@ -121,7 +121,11 @@ class ParametricUnion(UnionSet):
     `docs/method.md` for what it claims).  Its `members` are the reachable
     sets fitted at the nodes of a regular grid of the box; membership
     interpolates their flow maps between the nodes, so parameter values
-    between them count.
+    between them count.  Membership always uses the members' fitted flow
+    maps (their conjugacy, as ``method="flow"``), whatever their `method`;
+    `bounds` is the box around the members' own, which holds the sets
+    between the nodes when those move less than its padding between two
+    nodes.
 
     Parameters
     ----------
