@@ -19,8 +19,8 @@ and then by `SEARCH_STEPS` rounds of parabolic steps along each axis.  A
 union of the members alone (`koopreach.UnionSet`) misses every state that
 is reachable only for parameter values between the nodes, so it errs
 inward; the interpolated union errs by the interpolation error, of either
-sign.  `build_grid_union` chooses the grid: it doubles the nodes along an
-axis until the leave-one-out error of the interpolation there is below a
+sign.  `koopreach.reach_union` chooses the grid: it doubles the nodes along
+an axis until the leave-one-out error of the interpolation there is below a
 tolerance.
 """
 
