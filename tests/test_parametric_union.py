@@ -155,8 +155,10 @@ def test_a_failed_pre_image_spoils_only_its_stencils(reach, monkeypatch):
     U = reach.forward(S0, T, params={"w": W})
     X = _near_boundary(U, n=400)
     before = U.level(X)
-    _, ustar, _ = U._solve(X)
-    far = ustar[:, 0] > 0.5  # the centred cubic stencils there do not hold node 0
+    _, _, idx, weights = U._solve(X)
+    # Minimizers in the upper half (of 9 nodes): their stencils hold nodes >= 3 only,
+    # and no cubic stencil of the cells there holds node 0.
+    far = np.all((idx >= 3) | (weights == 0), axis=1)
     bad = U.members[0]
     real = type(bad).pullback
 

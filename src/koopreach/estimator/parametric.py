@@ -163,8 +163,6 @@ class ParametricUnion(UnionSet):
         if self.t is None or self.direction is None:
             raise ValueError("members must be reachable sets of one direction and time")
         self._nodes = tuple(np.linspace(0.0, 1.0, g) for g in self.grid)
-        self._lo = np.array([params[n].lo for n in self.names])
-        self._width = np.array([params[n].width for n in self.names])
 
     def __repr__(self) -> str:
         return (f"ParametricUnion({self.direction}, t={self.t:g}, grid={self.grid}, "
@@ -204,9 +202,7 @@ class ParametricUnion(UnionSet):
         if plan is None:
             idx, W = self._tensor(U, *STENCILS[0])
             return idx, W, np.ones(U.shape[0], bool)
-        cell = np.zeros(U.shape[0], int)
-        for axis, g in enumerate(self.grid):
-            cell = cell * (g - 1) + np.clip((U[:, axis] * (g - 1)).astype(int), 0, g - 2)
+        cell = self._cell_index(U)
         rows = np.arange(U.shape[0])
         choice, trusted = plan[0][cell, rows], plan[1][cell, rows]
         width = 4 ** len(self.grid)
@@ -216,6 +212,13 @@ class ParametricUnion(UnionSet):
             i, w = self._tensor(U[sel], *STENCILS[q])
             idx[sel, :i.shape[1]], W[sel, :w.shape[1]] = i, w
         return idx, W, trusted
+
+    def _cell_index(self, U: FloatArray) -> np.ndarray:
+        """Flat (C order) index of the cell holding each unit point U (N, k); the upper
+        cell on a face, the last one at u = 1."""
+        cells = np.array(self.grid) - 1
+        multi = np.clip((U * cells).astype(int), 0, cells - 1)
+        return np.ravel_multi_index(tuple(multi.T), tuple(cells))
 
     def _tensor(self, U: FloatArray, order: int, shift: int) -> tuple[np.ndarray, FloatArray]:
         """Tensor product of the axes' Lagrange stencils of `order` nodes, shifted alike."""
@@ -298,21 +301,15 @@ class ParametricUnion(UnionSet):
             m = g - 1
             below, above = int(np.ceil(u * m)) - 1, int(np.floor(u * m))
             per_axis.append(sorted({c for c in (below, above) if 0 <= c < m}))
-        flat = []
-        for cell in itertools.product(*per_axis):
-            c = 0
-            for i, g in zip(cell, self.grid, strict=True):
-                c = c * (g - 1) + i
-            flat.append(c)
-        return flat
+        cells = tuple(g - 1 for g in self.grid)
+        return [int(np.ravel_multi_index(cell, cells)) for cell in itertools.product(*per_axis)]
 
     def _may_enter(self, P: FloatArray, cells: list[tuple[int, ...]]) -> np.ndarray:
         """Cells (cells, N) whose widened corner box of pre-images meets the base set's bounds."""
         lo_b, hi_b = self.base_set.bounds()
-        strides = np.cumprod((1,) + self.grid[:0:-1])[::-1]
         out = np.zeros((len(cells), P.shape[1]), bool)
         for c, cell in enumerate(cells):
-            corners = [int(np.dot(np.add(cell, d), strides))
+            corners = [int(np.ravel_multi_index(np.add(cell, d), self.grid))
                        for d in itertools.product((0, 1), repeat=len(cell))]
             Q = P[corners]
             lo, hi = Q.min(axis=0), Q.max(axis=0)
@@ -358,10 +355,7 @@ class ParametricUnion(UnionSet):
     def _at_point(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray],
                   point: FloatArray) -> FloatArray:
         """`_at` for one unit point shared by every row: one stencil per choice of the plan."""
-        cell = 0
-        for u, g in zip(point, self.grid, strict=True):
-            cell = cell * (g - 1) + min(int(u * (g - 1)), g - 2)
-        choice = plan[0][cell]
+        choice = plan[0][self._cell_index(point[None])[0]]
         Y = np.empty(P.shape[1:])
         for q in np.unique(choice):
             sel = choice == q
@@ -370,17 +364,19 @@ class ParametricUnion(UnionSet):
             Y[sel] = np.tensordot(W[0][used], P[idx[0][used]][:, sel], axes=1)
         return Y
 
-    def _solve(self, X: FloatArray) -> tuple[FloatArray, FloatArray, np.ndarray]:
-        """Level, minimizing u and the trust flag of every row of X, chunk by chunk."""
-        N = X.shape[0]
-        g, U, trusted = np.empty(N), np.empty((N, len(self.grid))), np.empty(N, bool)
+    def _solve(self, X: FloatArray) -> tuple[FloatArray, np.ndarray, FloatArray, np.ndarray]:
+        """Level, trust flag and the stencil (members, weights) at the minimizing u of
+        every row of X, chunk by chunk."""
+        N, width = X.shape[0], 4 ** len(self.grid)
+        g, trusted = np.empty(N), np.empty(N, bool)
+        idx, W = np.empty((N, width), int), np.empty((N, width))
         for a in range(0, N, CHUNK_ROWS):
             sl = slice(a, a + CHUNK_ROWS)
             P, ok = self.pullback(X[sl])
             plan = self._plan(ok)
-            g[sl], U[sl] = self._minimize(P, plan)
-            trusted[sl] = self._stencil(U[sl], plan)[2]
-        return g, U, trusted
+            g[sl], U = self._minimize(P, plan)
+            idx[sl], W[sl], trusted[sl] = self._stencil(U, plan)
+        return g, trusted, idx, W
 
     def level(self, X: ArrayLike) -> FloatArray:
         """Evaluate ``min_u g(P(x, u))``, the interpolated union's level; see `Set.level`.
@@ -389,7 +385,7 @@ class ParametricUnion(UnionSet):
         rests on a pre-image outside a member's fitted region.
         """
         X = self._check_points(X)
-        g, _, trusted = self._solve(X)
+        g, trusted, _, _ = self._solve(X)
         lo, hi = self.bounds()
         near = (g <= defaults["query.trust_level"]) & np.all((X >= lo) & (X <= hi), axis=1)
         bad = near & ~trusted
@@ -408,8 +404,7 @@ class ParametricUnion(UnionSet):
         with x does not contribute (at an interior minimum).
         """
         X = self._check_points(X)
-        _, U, _ = self._solve(X)
-        idx, W, _ = self._stencil(U, self._plan(self.pullback(X)[1]))
+        _, _, idx, W = self._solve(X)
         N, n = X.shape
         P, J = np.zeros((N, n)), np.zeros((N, n, n))
         for j in np.unique(idx[W != 0]):
@@ -423,14 +418,17 @@ class ParametricUnion(UnionSet):
         """The parameter values (by name) at unit-box points U (N, k)."""
         U = np.atleast_2d(np.asarray(U, float))
         fixed = {n: float(v) for n, v in self.params.items() if n not in self.names}
-        return [{**fixed, **dict(zip(self.names, map(float, self._lo + u * self._width),
-                                     strict=True))} for u in U]
+        return [{**fixed, **{n: float(self.params[n].at(x))
+                             for n, x in zip(self.names, u, strict=True)}} for u in U]
 
     # -- boundary and support ----------------------------------------------------------
+    def _pushforward(self, X0: FloatArray) -> FloatArray:
+        """Every member's images of base-set states X0, shape (M, N, n)."""
+        return np.stack([m.pushforward(X0)[0] for m in self.members])
+
     def _images(self, X0: FloatArray, U: FloatArray) -> FloatArray:
         """Base-set states X0 carried to this set's time at parameter points U (interpolated)."""
-        Y = np.stack([m.pushforward(X0)[0] for m in self.members])
-        return self._at(Y, U)[0]
+        return self._at(self._pushforward(X0), U)[0]
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states on the union's boundary.
@@ -439,12 +437,10 @@ class ParametricUnion(UnionSet):
         drawn uniformly in the box (for a box of several intervals, a quarter
         of them on its faces; after the first round, half of them at the
         base-set states that gave boundary states, with their parameter
-        values jittered) through the interpolated flow maps;
-        those
-        that no other parameter value holds well inside (union level above
-        -0.05) are Newton-projected onto the union's level 0 (`Set._project`,
-        `NEWTON_STEPS` steps at most).
-        They are not uniform on the boundary.
+        values jittered) through the interpolated flow maps; those that no
+        other parameter value holds well inside (union level above -0.05) are
+        Newton-projected onto the union's level 0 (`Set._project`,
+        `NEWTON_STEPS` steps at most).  They are not uniform on the boundary.
 
         Parameters
         ----------
@@ -531,7 +527,7 @@ class ParametricUnion(UnionSet):
         X0 = base.sample_boundary(defaults["support.n_candidates"], seed=0)
         if not out.linear:
             X0 = np.vstack([X0, base.sample(defaults["support.n_candidates"], seed=1)])
-        Y = np.stack([m.pushforward(X0)[0] for m in self.members])
+        Y = self._pushforward(X0)
         for point in itertools.product(*self._search_grid()):
             u = np.broadcast_to(np.array(point), (X0.shape[0], len(self.grid)))
             X = self._at(Y, u)[0]

@@ -11,9 +11,9 @@ parameter value is an `Interval`) builds one of two approximations.
 Interpolated union (default): a `ParametricUnion`
 ----------------------------------------------------
 Reachable sets are fitted at the nodes of a regular grid of Θ (5 nodes per
-interval at first: 5^k members for a box of k intervals), and the flow maps back to the base set,
-smooth in θ, are interpolated between them (local cubic Lagrange, see
-`koopreach.estimator.parametric`); the level ``min_θ`` is minimized over the
+interval at first: 5^k members for a box of k intervals), and the flow maps
+back to the base set, smooth in θ, are interpolated between them (local
+cubic Lagrange, see `koopreach.estimator.parametric`); the level ``min_θ`` is minimized over the
 whole box, so parameter values between the nodes count.  An axis's nodes
 are doubled (2m - 1 nodes from m) until the leave-one-out error of the
 interpolation along it, the distance between a node's base-set boundary
@@ -111,6 +111,10 @@ def _loo_error(sets: Mapping[tuple[float, ...], list[Any]], grid: Sequence[int],
     error of the full grid (about 16-fold for a cubic).
     """
     nodes = [np.arange(g) / (g - 1) for g in grid]
+
+    def key(p: tuple[int, ...]) -> tuple[float, ...]:
+        return tuple(float(nodes[a][p[a]]) for a in range(len(grid)))
+
     worst = 0.0
     for point in itertools.product(*(range(g) for g in grid)):
         i = point[axis]
@@ -118,10 +122,6 @@ def _loo_error(sets: Mapping[tuple[float, ...], list[Any]], grid: Sequence[int],
             continue
         others = [j for j in range(grid[axis]) if j != i]
         idx, W = lagrange_weights(np.array([nodes[axis][i]]), nodes[axis][others])
-
-        def key(p: tuple[int, ...]) -> tuple[float, ...]:
-            return tuple(float(nodes[a][p[a]]) for a in range(len(grid)))
-
         line = [key(point[:axis] + (others[j],) + point[axis + 1:]) for j in idx[0]]
         for k, R in enumerate(sets[key(point)]):
             Y, ok = R.pushforward(boundary0)
