@@ -147,3 +147,23 @@ def test_polynomial_blocks_match_the_dense_basis(n, degree):
         values, D = poly(X, jacobian=True, chunk=chunk)
         np.testing.assert_allclose(values, dense, rtol=1e-12, atol=1e-12 * np.abs(dense).max())
         np.testing.assert_allclose(D, jac, rtol=1e-12, atol=1e-12 * np.abs(jac).max())
+
+
+def test_per_row_times_are_the_scalar_pushforward(paper):
+    """`pushforward` with one elapsed time per row gives the one-time call's rows, and
+    `Eigenfunctions.evolution` of an array of times is expm of each."""
+    conj = paper[0]
+    X0 = PAPER_BALL.sample(300, seed=4)
+    t = np.repeat([0.0, 0.1, 0.37, T], 75)
+    Y, ok = conj.pushforward(X0, t)
+    for tk in np.unique(t):
+        rows = t == tk
+        Yk, okk = conj.pushforward(X0[rows], float(tk))
+        np.testing.assert_allclose(Y[rows], Yk, rtol=0, atol=1e-12)
+        assert np.array_equal(ok[rows], okk)
+    ef = conj.segments[0].ef
+    for tk in (-0.3, 0.0, 0.2):
+        np.testing.assert_allclose(ef.evolution(np.array([tk]))[0], ef.evolution(tk),
+                                   rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="one finite elapsed time"):
+        conj.pushforward(X0, -t)

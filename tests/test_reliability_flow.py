@@ -119,3 +119,30 @@ def test_flow_arguments():
         flow(square, np.array([[0.1]]), [0.0, np.inf])  # would integrate forever
     with pytest.raises(ValueError, match=r"X0 must have shape \(n, N\)"):
         flow(square, np.array([0.1, 0.2]), [0.0, 1.0])
+
+
+def test_per_trajectory_output_times_match_solve_ivp():
+    """timepts of shape (N, T): each column at its own times, as solve_ivp per trajectory;
+    a common grid given per row is the (T,) call bit for bit."""
+    A = np.array([[-0.5, 2.0], [-2.0, -0.5]])
+
+    def field(X):
+        return A @ X - 0.1 * X**3
+
+    rng = np.random.default_rng(0)
+    X0 = rng.normal(size=(2, 40))
+    times = np.sort(rng.uniform(0, 2, (40, 6)), axis=1)
+    times[:, 0] = 0.0
+    times[5, 3] = times[5, 2]  # repeated times are allowed
+    Y = flow(field, X0, times, rtol=1e-11, atol=1e-13)
+    for j in range(40):
+        sol = solve_ivp(lambda t, x: field(x[:, None])[:, 0], (0, times[j, -1]), X0[:, j],
+                        t_eval=np.unique(times[j]), method="DOP853", rtol=1e-12, atol=1e-14)
+        want = sol.y[:, np.searchsorted(np.unique(times[j]), times[j])]
+        np.testing.assert_allclose(Y[:, j], want, rtol=0, atol=1e-9)
+    grid = np.linspace(0, 2, 7)
+    assert np.array_equal(flow(field, X0, grid), flow(field, X0, np.tile(grid, (40, 1))))
+    with pytest.raises(ValueError, match="non-decreasing"):
+        flow(field, X0, times[:, ::-1])
+    with pytest.raises(ValueError, match="one per trajectory"):
+        flow(field, X0, times[:3])

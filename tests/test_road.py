@@ -297,3 +297,102 @@ def test_pade_delayed_road_misses_the_rear_bump(road, order):
                     method="DOP853", rtol=1e-10, atol=1e-14)
     delayed = (C @ sol.y[3:])[0] + D[0, 0] * sol.y[:3].sum(axis=0)
     assert np.abs(delayed - exact).max() / h > 0.4
+
+
+# -- the half car: front and rear generator, the rear reset at τ = wheelbase / v -------
+@pytest.fixture(scope="module")
+def half() -> ct.InterconnectedSystem:
+    return kr.road_car(kr.BumpRoad(), kr.half_car())
+
+
+@pytest.fixture(scope="module")
+def half_events(road) -> kr.BumpEvents:
+    p = kr.half_car().params
+    return kr.BumpEvents(road, H, L, V, car_states=8, wheelbase=p["a"] + p["b"])
+
+
+def test_half_car_road_car_and_outputs(half):
+    """Two generators behind the half car; the outputs are the axle quantities."""
+    assert half.nstates == 14 and half.ninputs == 0
+    assert list(half.output_labels[-2:]) == ["rf", "rr"]
+    outs = {o.name: o for o in kr.road_outputs(half)}
+    assert list(outs) == ["front_travel", "rear_travel", "front_tyre_load", "rear_tyre_load",
+                          "body_acceleration", "pitch_acceleration"]
+    p = kr.half_car().params
+    X = np.random.default_rng(1).normal(scale=0.01, size=(5, 14))
+    z, th, zf, zr = X[:, :4].T
+    rf, rr = X[:, 8:11].sum(axis=1), X[:, 11:14].sum(axis=1)
+    np.testing.assert_allclose(outs["front_travel"](X), z + p["a"] * th - zf, rtol=1e-13)
+    np.testing.assert_allclose(outs["rear_travel"](X), z - p["b"] * th - zr, rtol=1e-13)
+    static_r = (p["M"] * p["a"] / (p["a"] + p["b"]) + p["mr"]) * 9.80665
+    np.testing.assert_allclose(outs["rear_tyre_load"](X), p["Ktr"] * (zr - rr) / static_r,
+                               rtol=1e-12)
+    want = np.stack([kr.half_car().updfcn(0, x[:8], np.array([a, b]), p)
+                     for x, a, b in zip(X, rf, rr, strict=True)])
+    np.testing.assert_allclose(outs["body_acceleration"](X), want[:, 4], rtol=1e-12)
+    np.testing.assert_allclose(outs["pitch_acceleration"](X), want[:, 5], rtol=1e-12)
+
+
+def test_delayed_trajectories_match_the_half_car_on_the_delayed_road(half, half_events):
+    """`BumpEvents.trajectories` (batched, with the rear reset) against the half car
+    alone driven by r(t) in front and r(t − τ) behind (solve_ivp, per event)."""
+    Q = np.array([[0.08, 0.5, 60 * KMH], [0.03, 1.0, 30 * KMH], [0.05, 0.7, 12.0]])
+    ts = np.linspace(0.0, 0.6, 31)
+    X = half_events.trajectories(vector_field(half), Q, ts)
+    car, road = kr.half_car(), half_events.road
+    p = np.array(road.poles)
+    for j, (h, length, v) in enumerate(Q):
+        c = road.initial_state(h, length, v)[0]
+        tau = half_events.wheelbase / v
+
+        def rhs(t, x, c=c, tau=tau):
+            r = np.array([np.exp(p * t) @ c, np.exp(p * (t - tau)) @ c if t >= tau else 0.0])
+            return car.updfcn(t, x, r, car.params)
+
+        # two pieces: the rear road has a kink at τ
+        a = solve_ivp(rhs, (0, tau), np.zeros(8), t_eval=ts[ts < tau], method="DOP853",
+                      rtol=1e-11, atol=1e-14, dense_output=True)
+        b = solve_ivp(rhs, (tau, ts[-1]), a.sol(tau), t_eval=ts[ts >= tau], method="DOP853",
+                      rtol=1e-11, atol=1e-14)
+        want = np.hstack([a.y, b.y]).T
+        np.testing.assert_allclose(X[:, j, :8], want, rtol=0, atol=1e-9)
+        late = ts >= tau
+        np.testing.assert_allclose(X[late, j, 11:14],
+                                   np.exp(np.outer(ts[late] - tau, p)) * c, rtol=0, atol=1e-11)
+        assert np.all(X[~late, j, 11:14] == 0)
+
+
+def test_half_car_event_arguments(road, half_events):
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="wheelbase"):
+            kr.BumpEvents(road, H, L, V, car_states=8, wheelbase=bad)
+    assert half_events.coordinates == ("h", "L", "v") and half_events.ndim == 14
+    np.testing.assert_allclose(half_events.box, [[H.lo, H.hi], [L.lo, L.hi], [V.lo, V.hi]])
+    with pytest.raises(ValueError, match=r"coords must be events \('h', 'L', 'v'\)"):
+        half_events.check_coordinates([[0.05, 0.07]])
+    with pytest.raises(ValueError, match="n_grid"):
+        kr.reach_envelope(kr.road_car(road, kr.half_car()), half_events, [0.1], n_grid=(3, 9))
+
+
+@pytest.mark.slow
+def test_half_car_envelope_against_simulated_grid(half, half_events):
+    """The half car's envelopes against DOP853 on an independent grid of 4 × 11 × 121
+    events (h, L, v), edges included, none of them a point of the search's start grid
+    (3 × 9 × 97) but its corners: within 1 % of the grid truth and never inside it by
+    more than 0.5 % of each output's scale (the issue's targets); 0.36 % is measured,
+    at the rear impact, whose timing makes the response sharp in v.  The forward
+    check of the flow map through the rear reset is asserted at 1e-6 (1e-7 measured),
+    and 2000 random events stay inside (1e-5 of the scale)."""
+    ts = np.linspace(0.0, 0.6, 16)
+    env = kr.reach_envelope(half, half_events, ts)
+    assert env.check_error <= 1e-6
+    (h0, h1), (L0, L1), (v0, v1) = half_events.box
+    G = np.array(np.meshgrid(np.linspace(h0, h1, 4), np.linspace(L0, L1, 11),
+                             np.linspace(v0, v1, 121), indexing="ij")).reshape(3, -1).T
+    truth = kr.monte_carlo_envelope(half, half_events, ts, coords=G, rtol=1e-10, atol=1e-14)
+    cmp_ = env.compare(truth)
+    assert np.all(cmp_["error"] <= 1e-2) and np.all(cmp_["inside"] <= 5e-3), cmp_
+    mc = kr.monte_carlo_envelope(half, half_events, ts, n=2000, seed=3)
+    s = env.scale()
+    assert np.all(mc.upper <= env.upper + 1e-5 * s)
+    assert np.all(mc.lower >= env.lower - 1e-5 * s)

@@ -12,7 +12,9 @@ are fitted once, for a full-dimensional box around the events
 (`BumpEvents.fit_set`; the events themselves are a two-parameter family, the
 car at rest, and the flow preserves dimension, so no full-dimensional set
 consists of events only), and at each t the output is maximized over the
-events' coordinates (h, T) through `ReachableSet.pushforward`: the best local
+events' coordinates (`BumpEvents.coordinates`: (h, T), or (h, L, v) for a
+half car, whose rear wheel meets the bump later) through the fitted flow map
+(`BumpEvents.images`): the best local
 maxima of a grid of events, then a few rounds of a batched quadratic-model
 trust-region search (`_maximize`).  The values are attained by events, so up
 to the fit's error they lie inside the exact envelope, which they approach
@@ -26,6 +28,7 @@ parameter on such envelopes.
 from __future__ import annotations
 
 import math
+import numbers
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -50,6 +53,12 @@ FloatArray = NDArray[np.float64]
 
 #: Grid of events per uncertain coordinate that starts the search.
 N_GRID = 13
+#: The same with a rear wheel, per coordinate (h, L, v): the response is
+#: close to linear in h, and the rear wheel's is sharp in v, since v moves
+#: the rear impact (τ = wheelbase / v, 0.16-0.31 s at 30-60 km/h on a 2.6 m
+#: wheelbase, by 29 ms per m/s at 30 km/h) against features of a few ms
+#: (the bump's rise, the tyre's fast mode).
+N_GRID_DELAYED = (3, 9, 97)
 #: Local maxima of the start grid searched from, per output and side.
 N_STARTS = 3
 #: Rounds of the quadratic-model search, and the largest factor by which its
@@ -91,11 +100,18 @@ class BumpEvents:
     """An uncertain bump: heights, lengths and speeds, each a number or an interval.
 
     The composed system of `koopreach.road_car` starts with the car at rest
-    on the road and the generator in the bump's initial state.  That state
-    depends on the event through ``(h, T = L/v)`` only, so the events'
-    coordinates are the box `box` in ``(h, T)``: T ranges over
-    ``[L_lo / v_hi, L_hi / v_lo]``, every value of which some (L, v) of the
-    event box attains.
+    on the road and the generator in the bump's initial state.  For a car
+    with one road input (the quarter car) that state depends on the event
+    through ``(h, T = L/v)`` only, so the events' coordinates are the box
+    `box` in ``(h, T)``: T ranges over ``[L_lo / v_hi, L_hi / v_lo]``, every
+    value of which some (L, v) of the event box attains.
+
+    With a `wheelbase` (the half car: front and rear generator) the rear
+    wheel meets the bump ``τ = wheelbase / v`` after the front one: the rear
+    generator starts at rest and is reset to the bump's initial state at
+    t = τ (exact, since the rear road is the front one delayed by τ; see
+    docs/road_events.md).  The response then depends on (h, T, τ), and the
+    coordinates are the event box itself, ``(h, L, v)``.
 
     Parameters
     ----------
@@ -109,14 +125,18 @@ class BumpEvents:
         Speed (m/s), ``> 0``.
     car_states : int
         Number of car states ahead of the road's in the composed system
-        (default 4, the quarter car).
+        (default 4, the quarter car; 8 for the half car).
+    wheelbase : float, optional
+        Distance between the axles (m), ``> 0``, for a car with a front and
+        a rear generator (``a + b`` of `koopreach.half_car`).
 
     Raises
     ------
     ValueError
         As `BumpRoad.check`, naming the argument, for any corner of the
         event box: a negative height, a speed or length that is not
-        positive, a duration L/v the generator's poles do not produce.
+        positive, a duration L/v the generator's poles do not produce; or a
+        wheelbase that is not a positive number.
     """
 
     road: BumpRoad
@@ -124,6 +144,7 @@ class BumpEvents:
     L: float | Interval
     v: float | Interval
     car_states: int = 4
+    wheelbase: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.road, BumpRoad):
@@ -131,6 +152,11 @@ class BumpEvents:
         if isinstance(self.car_states, bool) or not isinstance(self.car_states, int) \
                 or self.car_states < 1:
             raise ValueError(f"car_states must be a positive integer, got {self.car_states!r}")
+        if self.wheelbase is not None and (
+                isinstance(self.wheelbase, bool) or not isinstance(self.wheelbase, numbers.Real)
+                or not (math.isfinite(self.wheelbase) and self.wheelbase > 0)):
+            raise ValueError(f"wheelbase must be a positive distance (m), got "
+                             f"{self.wheelbase!r}")
         ranges = [_range(self.h, "h", "m"), _range(self.L, "L", "m"),
                   _range(self.v, "v", "m/s")]
         corners = np.array(np.meshgrid(*ranges, indexing="ij")).reshape(3, -1)
@@ -142,37 +168,75 @@ class BumpEvents:
         return np.array([_range(self.h, "h", "m"), _range(self.L, "L", "m"),
                          _range(self.v, "v", "m/s")])
 
+    @property
+    def coordinates(self) -> tuple[str, ...]:
+        """Names of the event coordinates: ``("h", "T")``; ``("h", "L", "v")`` with a wheelbase."""
+        return ("h", "T") if self.wheelbase is None else ("h", "L", "v")
+
     @cached_property
     def box(self) -> FloatArray:
-        """Rows ``(lo, hi)`` of the event coordinates h (m) and T (s), shape (2, 2)."""
+        """Rows ``(lo, hi)`` of the event coordinates (h m, T s; or h, L m, v m/s)."""
+        if self.wheelbase is not None:
+            return self.ranges
         (h0, h1), (L0, L1), (v0, v1) = self.ranges
         return np.array([[h0, h1], [L0 / v1, L1 / v0]])
 
     @property
     def ndim(self) -> int:
         """State dimension of the composed system."""
-        return self.car_states + self.road.nstates
+        return self.car_states + self.road.nstates * (1 if self.wheelbase is None else 2)
+
+    @property
+    def front(self) -> slice:
+        """Columns of the (front) generator in the composed state."""
+        return slice(self.car_states, self.car_states + self.road.nstates)
+
+    @property
+    def rear(self) -> slice | None:
+        """Columns of the rear generator, or None without a wheelbase."""
+        if self.wheelbase is None:
+            return None
+        return slice(self.front.stop, self.front.stop + self.road.nstates)
+
+    def coefficients(self, Q: ArrayLike) -> FloatArray:
+        """The bump's generator state ``c(h, T)`` (m) at event coordinates Q, shape (N, 3)."""
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        T = Q[:, 1] if self.wheelbase is None else Q[:, 1] / Q[:, 2]
+        return self.road.coefficients(Q[:, 0], T)
+
+    def delays(self, Q: ArrayLike) -> FloatArray | None:
+        """Delays ``τ = wheelbase / v`` (s) of the rear wheel, shape (N,); None without one."""
+        if self.wheelbase is None:
+            return None
+        return self.wheelbase / np.atleast_2d(np.asarray(Q, dtype=float))[:, 2]
 
     def states(self, Q: ArrayLike) -> FloatArray:
-        """Initial states of the composed system at event coordinates (h, T).
+        """Initial states of the composed system at event coordinates Q.
 
         Parameters
         ----------
-        Q : array_like, shape (N, 2)
-            Heights (m) and durations (s), inside `box`.
+        Q : array_like, shape (N, d)
+            Event coordinates (`coordinates`), inside `box`.
 
         Returns
         -------
         ndarray, shape (N, ndim)
-            Car at rest, generator in the bump's initial state.
+            Car at rest, front generator in the bump's initial state, the
+            rear generator (if any) at rest.
         """
-        Q = np.atleast_2d(np.asarray(Q, dtype=float))
-        X = np.zeros((Q.shape[0], self.ndim))
-        X[:, self.car_states:] = self.road.coefficients(Q[:, 0], Q[:, 1])
+        C = self.coefficients(Q)
+        X = np.zeros((C.shape[0], self.ndim))
+        X[:, self.front] = C
+        return X
+
+    def reset(self, X: FloatArray, Q: ArrayLike) -> FloatArray:
+        """States X (N, ndim) with the rear generator set to the bump's c(Q): the rear impact."""
+        X = np.array(X, dtype=float)
+        X[:, self.rear] = self.coefficients(Q)
         return X
 
     def sample(self, n: int, seed: int | np.random.Generator | None = 0) -> FloatArray:
-        """Draw events uniformly in (h, L, v); return their coordinates (h, T).
+        """Draw events uniformly in (h, L, v); return their coordinates.
 
         Parameters
         ----------
@@ -183,12 +247,90 @@ class BumpEvents:
 
         Returns
         -------
-        ndarray, shape (n, 2)
-            Heights (m) and durations L/v (s).
+        ndarray, shape (n, d)
+            Heights (m) and durations L/v (s); or (h, L, v) with a wheelbase.
         """
         rng = np.random.default_rng(seed)
         P = rng.uniform(self.ranges[:, 0], self.ranges[:, 1], size=(int(n), 3))
-        return np.column_stack([P[:, 0], P[:, 1] / P[:, 2]])
+        return P if self.wheelbase is not None else np.column_stack([P[:, 0], P[:, 1] / P[:, 2]])
+
+    def check_coordinates(self, Q: ArrayLike, name: str = "coords") -> FloatArray:
+        """Validate event coordinates (N, d) inside `box`; return them as an array."""
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        lo, hi = self.box[:, 0], self.box[:, 1]
+        d = lo.size
+        if Q.ndim != 2 or Q.shape[1] != d or np.any(Q < lo * (1 - 1e-12)) \
+                or np.any(Q > hi * (1 + 1e-12)):
+            raise ValueError(f"{name} must be events {self.coordinates} of shape (N, {d}) "
+                             f"inside the box {self.box.tolist()}")
+        return Q
+
+    def trajectories(self, field: Callable[[FloatArray], FloatArray], Q: ArrayLike,
+                     t: ArrayLike, *, rtol: float = 1e-10, atol: float = 1e-14) -> FloatArray:
+        """States of events Q at times t (s, increasing, from 0), by DOP853.
+
+        Without a wheelbase one batched integration; with one, two: the
+        front wheel's phase from 0 to each event's τ, then the rear
+        generator reset (`reset`) and the phase from τ on, each batched with
+        per-event output times (`koopreach.koopman.flow.flow`).
+
+        Parameters
+        ----------
+        field : callable
+            The composed system's vector field on (n, N) batches.
+        Q : array_like, shape (N, d)
+            Event coordinates.
+        t : array_like, shape (T,)
+            Times (s), increasing, ``t[0] >= 0``.
+        rtol, atol : float
+            DOP853 tolerances.
+
+        Returns
+        -------
+        ndarray, shape (T, N, ndim)
+        """
+        Q = np.atleast_2d(np.asarray(Q, dtype=float))
+        ts = np.asarray(t, dtype=float)
+        X0 = self.states(Q)
+        tau = self.delays(Q)
+        if tau is None:
+            grid = np.union1d([0.0], ts)
+            X = flow(field, X0.T, grid, rtol=rtol, atol=atol).transpose(2, 1, 0)
+            return X[np.searchsorted(grid, ts)]
+        early = ts[None, :] <= tau[:, None]  # (N, T)
+        # Phase 1 to min(t, τ), with τ itself last; phase 2 in time since τ.
+        first = np.column_stack([np.minimum(ts[None, :], tau[:, None]), tau])
+        X1 = flow(field, X0.T, np.column_stack([np.zeros(tau.size), first]), rtol=rtol,
+                  atol=atol)[:, :, 1:]  # (n, N, T + 1)
+        Xr = self.reset(X1[:, :, -1].T, Q)
+        since = np.column_stack([np.zeros(tau.size), np.maximum(ts[None, :] - tau[:, None], 0)])
+        X2 = flow(field, Xr.T, since, rtol=rtol, atol=atol)[:, :, 1:]
+        return np.where(early[None], X1[:, :, :-1], X2).transpose(2, 1, 0)
+
+    def images(self, R: ReachableSet, Q: FloatArray) -> tuple[FloatArray, np.ndarray]:
+        """States at R's time of events Q through R's fitted flow map: ``(X, ok)``.
+
+        Without a wheelbase ``R.pushforward(states(Q))``.  With one, the
+        composition ``s_{t−τ}(reset(s_τ(x0)))`` for events with τ < t (two
+        pushforwards with per-event times); it needs a fit with one segment
+        over the fitted region (``KoopmanReach(region=...)``, as
+        `reach_envelope` makes), whose flow map holds for any start state in
+        the region.
+        """
+        X0 = self.states(Q)
+        tau = self.delays(Q)
+        if tau is None:
+            return R.pushforward(X0)
+        conj = R.fit.conjugacy
+        if len(conj.segments) != 1 or conj.sign != 1:
+            raise ValueError("delayed events need a forward fit with one segment over a region "
+                             "(KoopmanReach(region=...), as reach_envelope makes)")
+        X, ok = conj.pushforward(X0, np.minimum(R.t, tau))
+        late = np.flatnonzero(tau < R.t)
+        if late.size:
+            X[late], ok_late = conj.pushforward(self.reset(X[late], Q[late]), R.t - tau[late])
+            ok[late] &= ok_late
+        return X, ok
 
     def fit_set(self, car_margin: float = 0.25, road_margin: float = 0.1) -> Box:
         """A full-dimensional box of composed states around the events.
@@ -196,9 +338,11 @@ class BumpEvents:
         The base set of `reach_envelope`'s Koopman query (the events
         themselves are not full-dimensional).
 
-        Generator coordinates: the events' range, padded by `road_margin`
-        of it; car coordinates: ``±car_margin`` times the largest height (m)
-        and, for the velocities, that height over the shortest duration (m/s).
+        Generator coordinates (front and rear alike): the events' range,
+        padded by `road_margin` of it; car coordinates: ``±car_margin`` times
+        the largest height (m) and, for the velocities, that height over the
+        shortest duration (m/s) (the quarter car's states alternate position
+        and velocity; with a wheelbase the car's positions come first).
 
         Parameters
         ----------
@@ -212,16 +356,21 @@ class BumpEvents:
         if not (car_margin > 0 and road_margin > 0):
             raise ValueError(f"margins must be positive, got car_margin={car_margin!r}, "
                              f"road_margin={road_margin!r}")
-        (h0, h1), (T0, T1) = self.box
+        (h0, h1), (L0, L1), (v0, v1) = self.ranges
+        T0, T1 = L0 / v1, L1 / v0
         if h1 <= 0:
             raise ValueError("h: the events are all flat road (largest height 0 m)")
         Ts = np.linspace(T0, T1, 201)
         C = np.vstack([self.road.coefficients(np.full(Ts.size, hh), Ts) for hh in (h0, h1)])
         lo, hi = C.min(axis=0), C.max(axis=0)
         pad = road_margin * np.maximum(hi - lo, 1e-3 * h1)
-        car = np.resize([h1, h1 / T0], self.car_states)
-        return Box(np.concatenate([-car_margin * car, lo - pad]),
-                   np.concatenate([car_margin * car, hi + pad]))
+        scales = [h1, h1 / T0]
+        car = np.resize(scales, self.car_states) if self.wheelbase is None \
+            else np.repeat(scales, [self.car_states - self.car_states // 2,
+                                    self.car_states // 2])
+        gens = 1 if self.wheelbase is None else 2
+        return Box(np.concatenate([-car_margin * car] + [lo - pad] * gens),
+                   np.concatenate([car_margin * car] + [hi + pad] * gens))
 
 
 @dataclass(frozen=True)
@@ -238,8 +387,8 @@ class Envelope:
         Output units.
     lower, upper : ndarray, shape (T, m)
         Smallest and largest value of each output at each time.
-    argmin, argmax : ndarray, shape (T, m, 2) or None
-        Event coordinates (h m, T s) attaining them.
+    argmin, argmax : ndarray, shape (T, m, k) or None
+        Event coordinates (`BumpEvents.coordinates`) attaining them.
     n_events : int
         Number of events simulated (Monte Carlo) or evaluated at each time
         (Koopman).
@@ -309,7 +458,7 @@ def _outputs(sys: ct.NonlinearIOSystem, outputs: Sequence[RoadOutput] | None,
 
 
 def _scaled_box(events: BumpEvents) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The uncertain coordinates: mask, lower ends and widths of the (h, T) box."""
+    """The uncertain coordinates: mask, lower ends and widths of the events' box."""
     lo, hi = events.box[:, 0], events.box[:, 1]
     free = hi > lo * (1 + 1e-12) + 1e-300
     return free, lo, np.where(free, hi - lo, 0.0)
@@ -379,37 +528,46 @@ def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: Fl
 
 
 def _extremes(R: ReachableSet, events: BumpEvents, outputs: Sequence[RoadOutput],
-              n_grid: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+              n_grid: tuple[int, ...]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """Smallest and largest output values over the events at R's time.
 
-    Returns ``(lower, upper, argmin, argmax)``: shapes (m,), (m,), (m, 2), (m, 2).
+    Returns ``(lower, upper, argmin, argmax)``: shapes (m,), (m,), (m, k), (m, k) for
+    k event coordinates.
     """
     free, lo, width = _scaled_box(events)
     d = int(free.sum())
     m = len(outputs)
 
     def coords(U: FloatArray) -> FloatArray:
-        Q = np.broadcast_to(lo, U.shape[:-1] + (2,)).copy()
+        Q = np.broadcast_to(lo, U.shape[:-1] + lo.shape).copy()
         Q[..., free] += U * width[free]
         return Q
 
-    def evaluate(U: FloatArray) -> FloatArray:
-        """Signed values (J = 2m, P): rows 0..m-1 maximize y, rows m..2m-1 maximize −y."""
-        J, P, _ = U.shape
-        X, ok = R.pushforward(events.states(coords(U).reshape(-1, 2)))
-        Y = np.stack([o(X) for o in outputs])  # (m, J P)
-        Y = np.where(ok, Y, np.nan).reshape(m, J, P)
-        rows = np.arange(J)
-        signed = np.where(rows[:, None] < m, Y[rows % m, rows], -Y[rows % m, rows])
-        return np.where(np.isfinite(signed), signed, -np.inf)
+    def values(U: FloatArray) -> FloatArray:
+        """Outputs (m, P) at points U (P, d); NaN where the flow map failed."""
+        X, ok = events.images(R, coords(U))
+        return np.where(ok, np.stack([o(X) for o in outputs]), np.nan)
 
-    grid = np.array(np.meshgrid(*[np.linspace(0.0, 1.0, n_grid)] * d,
+    def finite(F: FloatArray) -> FloatArray:
+        return np.where(np.isfinite(F), F, -np.inf)
+
+    def evaluate(U: FloatArray) -> FloatArray:
+        """Signed values (J = 2m, P) at points U (J, P, d): rows 0..m-1 maximize y,
+        rows m..2m-1 maximize −y, each at its own points; failures are −inf."""
+        J, P, _ = U.shape
+        Y = values(U.reshape(J * P, d)).reshape(m, J, P)
+        rows = np.arange(J)
+        return finite(np.where(rows < m, 1.0, -1.0)[:, None] * Y[rows % m, rows])
+
+    shape = tuple(k for k, f in zip(n_grid, free, strict=True) if f)
+    grid = np.array(np.meshgrid(*[np.linspace(0.0, 1.0, k) for k in shape],
                                 indexing="ij")).reshape(d, -1).T if d else np.zeros((1, 0))
-    F = evaluate(np.broadcast_to(grid, (2 * m,) + grid.shape))
+    Y = values(grid)  # every objective on the same grid: one evaluation
+    F = finite(np.concatenate([Y, -Y]))
     if not np.all(np.isfinite(F).any(axis=1)):
         raise RuntimeError(f"the flow map of {R!r} failed on every event of the start grid")
     J = 2 * m
-    starts = _grid_maxima(F, n_grid, d)  # (J, N_STARTS) grid indices
+    starts = _grid_maxima(F, shape)  # (J, N_STARTS) grid indices
     U0 = grid[starts].reshape(J * N_STARTS, d)
     F0 = np.take_along_axis(F, starts, axis=1).reshape(-1)
 
@@ -427,21 +585,35 @@ def _extremes(R: ReachableSet, events: BumpEvents, outputs: Sequence[RoadOutput]
     return -F[m:], F[:m], Q[m:], Q[:m]
 
 
-def _grid_maxima(F: FloatArray, n_grid: int, d: int) -> NDArray[np.int64]:
+def _grid_shape(events: BumpEvents, n_grid: int | Sequence[int] | None) -> tuple[int, ...]:
+    """Start-grid points per event coordinate (see `reach_envelope`'s `n_grid`)."""
+    k = len(events.coordinates)
+    if n_grid is None:
+        return (N_GRID,) * k if events.wheelbase is None else N_GRID_DELAYED
+    shape = (n_grid,) * k if isinstance(n_grid, numbers.Integral) else tuple(n_grid)
+    if len(shape) != k or not all(isinstance(m, numbers.Integral) and not isinstance(m, bool)
+                                  and m >= 3 for m in shape):
+        raise ValueError(f"n_grid must be an integer >= 3 or {k} of them (one per coordinate "
+                         f"{events.coordinates}), got {n_grid!r}")
+    return tuple(int(m) for m in shape)
+
+
+def _grid_maxima(F: FloatArray, shape: tuple[int, ...]) -> NDArray[np.int64]:
     """Indices of the N_STARTS best local maxima of each row of F on the start grid.
 
-    F (J, n_grid^d): values on the grid (C order).  A point is a local
+    F (J, prod(shape)): values on the grid of that shape (C order).  A point is a local
     maximum when no neighbour (3^d − 1 of them) is larger; rows with fewer
     local maxima are filled with their best points.
     """
-    J = F.shape[0]
+    J, d = F.shape[0], len(shape)
     if d == 0:
         return np.zeros((J, N_STARTS), dtype=np.int64)
-    G = F.reshape((J,) + (n_grid,) * d)
+    G = F.reshape((J,) + shape)
     padded = np.pad(G, [(0, 0)] + [(1, 1)] * d, constant_values=-np.inf)
     is_max = np.ones_like(G, dtype=bool)
     for shift in np.ndindex(*(3,) * d):
-        window = tuple([slice(None)] + [slice(s, s + n_grid) for s in shift])
+        window = tuple([slice(None)] + [slice(s, s + k) for s, k in zip(shift, shape,
+                                                                     strict=True)])
         is_max &= G >= padded[window]
     score = np.where(is_max.reshape(J, -1), F, -np.inf)
     order = np.argsort(-score, axis=1, kind="stable")[:, :N_STARTS]
@@ -451,26 +623,29 @@ def _grid_maxima(F: FloatArray, n_grid: int, d: int) -> NDArray[np.int64]:
 
 
 def _corners_and_sample(events: BumpEvents, n: int, seed: int) -> FloatArray:
-    """Event coordinates: the corners and centre of the (h, T) box, then random events."""
-    (h0, h1), (T0, T1) = events.box
-    fixed = np.array([[a, b] for a in (h0, h1) for b in (T0, T1)] + [[(h0 + h1) / 2,
-                                                                      (T0 + T1) / 2]])
+    """Event coordinates: the corners and centre of the events' box, then random events."""
+    box = events.box
+    corners = np.array(np.meshgrid(*box, indexing="ij")).reshape(len(box), -1).T
+    fixed = np.vstack([corners, box.mean(axis=1)])
     return np.vstack([fixed, events.sample(max(n - len(fixed), 0), seed=seed)])
 
 
 def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Sequence[float],
                    outputs: Sequence[RoadOutput] | None = None,
                    params: Mapping[str, float] | None = None, *, degree: int = 3,
-                   n_trajectories: int = 300, n_grid: int = N_GRID, n_check: int = N_CHECK,
+                   n_trajectories: int = 300, n_grid: int | Sequence[int] | None = None,
+                   n_check: int = N_CHECK,
                    check_tol: float = CHECK_TOL, seed: int = 0) -> Envelope:
     """Envelopes of outputs over uncertain bumps, from the Koopman flow map.
 
-    Steps: (1) `n_check` events (the corners and centre of the (h, T) box
-    and random ones) are integrated by DOP853 (rtol 1e-10): their extent,
+    Steps: (1) `n_check` events (the corners and centre of the events' box
+    and random ones) are integrated by DOP853 (rtol 1e-10;
+    `BumpEvents.trajectories`, which resets the rear generator of a half
+    car when its wheel meets the bump): their extent,
     with the fit set's, padded by 25 %, is the region the eigenfunctions are
     fitted on (`KoopmanReach` with ``region``); (2) ``KoopmanReach.forward``
     of `BumpEvents.fit_set` gives the flow maps at all t; (3) the same
-    events pushed forward are compared with their DOP853 trajectories, and
+    events mapped by them (`BumpEvents.images`) are compared with their DOP853 trajectories, and
     `koopreach.AccuracyWarning` is issued when the largest difference of an
     output exceeds `check_tol` times the output's largest magnitude; (4) at
     each t each output is maximized and minimized over the events (`_maximize`).
@@ -498,8 +673,10 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
         Degree of the eigenfunctions' polynomial basis (default 3).
     n_trajectories : int
         Trajectories from the fit set (`KoopmanReach`; default 300).
-    n_grid : int
-        Events per uncertain coordinate of the start grid (default 13).
+    n_grid : int or sequence of int, optional
+        Events per coordinate of the start grid (``>= 3``), one number or
+        one per coordinate (`BumpEvents.coordinates`); default 13 each, or
+        `N_GRID_DELAYED` (3, 9, 97) in (h, L, v) for a car with a rear wheel.
     n_check : int
         Events of the region estimate and the forward check (default 32).
     check_tol : float
@@ -522,8 +699,7 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
     ts = _times(t)
     if events.ndim != sys.nstates:
         raise ValueError(f"events have {events.ndim} states, sys {sys.nstates}")
-    if not isinstance(n_grid, int) or n_grid < 3:
-        raise ValueError(f"n_grid must be an integer >= 3, got {n_grid!r}")
+    grid_shape = _grid_shape(events, n_grid)
     if not isinstance(n_check, int) or n_check < 5:
         raise ValueError(f"n_check must be an integer >= 5, got {n_check!r}")
     if not check_tol > 0:
@@ -533,8 +709,7 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
     # (1) reference trajectories of the check events, and the fit region
     Qc = _corners_and_sample(events, n_check, seed)
     grid = np.union1d(ts, [0.0])
-    ref = flow(vector_field(sys, params=params), events.states(Qc).T, grid,
-               rtol=1e-10, atol=1e-14).transpose(2, 1, 0)  # (T, N, n)
+    ref = events.trajectories(vector_field(sys, params=params), Qc, grid)  # (T, N, n)
     lo = np.minimum(ref.min(axis=(0, 1)), S.lower)
     hi = np.maximum(ref.max(axis=(0, 1)), S.upper)
     region = Box(lo - REGION_PAD * (hi - lo), hi + REGION_PAD * (hi - lo))
@@ -545,11 +720,10 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
         sets = reach.forward(S, ts)
     # (3) forward check
     ref = ref[np.searchsorted(grid, ts)]
-    X0c = events.states(Qc)
     scale = np.zeros(len(outs))
     worst = np.zeros(len(outs))
     for k, R in enumerate(sets):
-        X, ok = R.pushforward(X0c)
+        X, ok = events.images(R, Qc)
         Yk = np.stack([o(X) for o in outs])
         Yr = np.stack([o(ref[k]) for o in outs])
         scale = np.maximum(scale, np.abs(Yr).max(axis=1))
@@ -562,10 +736,11 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
             "degree or n_trajectories, or narrow the event box (see docs/limitations.md)",
             AccuracyWarning, stacklevel=2)
     # (4) extremes at each time
-    rows = [_extremes(R, events, outs, n_grid) for R in sets]
+    rows = [_extremes(R, events, outs, grid_shape) for R in sets]
     lower, upper, amin, amax = (np.array(a) for a in zip(*rows, strict=True))
     d = int(_scaled_box(events)[0].sum())
-    n_eval = n_grid**d + (N_ROUNDS + 1) * (3**d + 1) * 2 * len(outs) * N_STARTS if d else 1
+    n_start = math.prod(k for k, f in zip(grid_shape, _scaled_box(events)[0], strict=True) if f)
+    n_eval = n_start + (N_ROUNDS + 1) * (3**d + 1) * 2 * len(outs) * N_STARTS if d else 1
     return Envelope(ts, tuple(o.name for o in outs), tuple(o.unit for o in outs), lower, upper,
                     amin, amax, n_eval, check)
 
@@ -597,9 +772,9 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
         Parameter overrides.
     seed : int
         Seed of the events.
-    coords : array_like, shape (N, 2), optional
-        Simulate these events (h m, T s; e.g. a grid of `BumpEvents.box`)
-        instead of n random ones.
+    coords : array_like, shape (N, k), optional
+        Simulate these events (`BumpEvents.coordinates`, e.g. a grid of
+        `BumpEvents.box`) instead of n random ones.
     rtol, atol : float
         DOP853 tolerances (defaults 1e-8, 1e-12 m).
     batch : int
@@ -608,7 +783,7 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
     Returns
     -------
     Envelope
-        With ``argmin``/``argmax`` the coordinates (h, T) of the extreme events.
+        With ``argmin``/``argmax`` the coordinates of the extreme events.
     """
     ts = _times(t)
     if ts[0] != 0.0:
@@ -624,20 +799,14 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
     if coords is None:
         Q = events.sample(n, seed=seed)
     else:
-        Q = np.atleast_2d(np.asarray(coords, dtype=float))
-        lo, hi = events.box[:, 0], events.box[:, 1]
-        if Q.ndim != 2 or Q.shape[1] != 2 or np.any(Q < lo * (1 - 1e-12)) \
-                or np.any(Q > hi * (1 + 1e-12)):
-            raise ValueError(f"coords must be events (h, T) of shape (N, 2) inside the box "
-                             f"{events.box.tolist()}")
+        Q = events.check_coordinates(coords)
         n = Q.shape[0]
     m, T = len(outs), ts.size
     lower, upper = np.full((T, m), np.inf), np.full((T, m), -np.inf)
-    amin, amax = np.zeros((T, m, 2)), np.zeros((T, m, 2))
+    amin, amax = (np.zeros((T, m, Q.shape[1])) for _ in range(2))
     for start in range(0, n, batch):
         Qb = Q[start:start + batch]
-        traj = flow(field_, events.states(Qb).T, ts, rtol=rtol, atol=atol)  # (n, N, T)
-        X = traj.transpose(2, 1, 0).reshape(-1, sys.nstates)
+        X = events.trajectories(field_, Qb, ts, rtol=rtol, atol=atol).reshape(-1, sys.nstates)
         Y = np.stack([o(X) for o in outs], axis=-1).reshape(T, Qb.shape[0], m)
         kmin, kmax = Y.argmin(axis=1), Y.argmax(axis=1)
         ymin = np.take_along_axis(Y, kmin[:, None, :], axis=1)[:, 0]

@@ -143,13 +143,13 @@ class Segment:
 
     def _map(self, X: np.ndarray, E: np.ndarray, jacobian: bool, to_start: bool
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-        """`map` with the evolution matrix E = E(τ) given."""
+        """`map` with the evolution matrix E = E(τ) (n, n) given, or one per row (N, n, n)."""
         with np.errstate(all="ignore"):  # far rows overflow; they are flagged
             if jacobian:
                 P, D = self.ef.values_and_jacobian(X)
             else:
                 P, D = self.ef(X), None
-            Pt = P @ E.T
+            Pt = P @ E.T if E.ndim == 2 else np.einsum("kij,kj->ki", E, P)
             tight = to_start and self.start_box is not None
             box = self.start_box if tight else self.inverse.basis
             reached = self.in_region(X) & (np.abs(box.scale(Pt)).max(axis=1) <= REGION_LIMIT)
@@ -239,23 +239,43 @@ class Conjugacy:
                 out.jacobian[sl] = J
         return out
 
-    def pushforward(self, X0: np.ndarray, t: float, *, chunk: int = CHUNK_ROWS
+    def pushforward(self, X0: np.ndarray, t: float | np.ndarray, *, chunk: int = CHUNK_ROWS
                     ) -> tuple[np.ndarray, np.ndarray]:
         """Map base-set states to elapsed time `t` (the inverse of `pullback`).
 
         ``s_t`` for a forward tube, ``s_{−t}`` for a backward one.  Returns
-        ``(X, ok)``; rows are mapped `chunk` at a time.
+        ``(X, ok)``; rows are mapped `chunk` at a time.  `t` may hold one
+        elapsed time per row (shape (N,), each in ``[0, horizon]``).
         """
-        self._check_time(t)
         if not isinstance(chunk, (int, np.integer)) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
         X0 = np.asarray(X0, float)
+        if np.ndim(t) != 0:
+            return self._pushforward_rows(X0, np.asarray(t, float), chunk)
+        self._check_time(t)
         Y, ok = np.empty(X0.shape), np.empty(X0.shape[0], bool)
         steps = [(seg, seg.ef.evolution(self.sign * (min(t, seg.stop) - seg.start)))
                  for seg in self.segments if seg.start < t]
         for a in range(0, X0.shape[0], chunk):
             sl = slice(a, a + chunk)
             Y[sl], ok[sl] = self._pushforward(X0[sl], steps)
+        return Y, ok
+
+    def _pushforward_rows(self, X0: np.ndarray, t: np.ndarray, chunk: int
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """`pushforward` with elapsed times t (N,): each segment maps the rows that reach it."""
+        if t.shape != (X0.shape[0],) or not np.all(np.isfinite(t)) or np.any(t < 0):
+            raise ValueError(f"t must be one finite elapsed time >= 0 per row, shape "
+                             f"({X0.shape[0]},), got shape {t.shape}")
+        self._check_time(float(t.max(initial=0.0)))
+        Y, ok = X0.copy(), np.ones(X0.shape[0], bool)
+        for seg in self.segments:
+            rows = np.flatnonzero(t > seg.start)
+            for a in range(0, rows.size, chunk):
+                r = rows[a:a + chunk]
+                E = seg.ef.evolution(self.sign * (np.minimum(t[r], seg.stop) - seg.start))
+                Y[r], ok_k, _, _ = seg._map(Y[r], E, False, False)
+                ok[r] &= ok_k
         return Y, ok
 
     def _check_time(self, t: float) -> None:

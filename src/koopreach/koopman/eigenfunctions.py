@@ -243,9 +243,28 @@ class Eigenfunctions:
         """Φ(X) (N, n) and DΦ(X) (N, n, n) with ``DΦ[k, i, j] = ∂φ_i/∂x_j``."""
         return self._poly(X, jacobian=True)
 
-    def evolution(self, t: float) -> np.ndarray:
-        """E(t) (n, n) with ``Φ(s_t(x)) = E(t) Φ(x)`` in real coordinates."""
-        return scipy.linalg.expm(self.generator() * t)
+    def evolution(self, t: float | np.ndarray) -> np.ndarray:
+        """E(t) (n, n) with ``Φ(s_t(x)) = E(t) Φ(x)`` in real coordinates.
+
+        For times t of shape (N,), the N matrices (N, n, n), in closed form:
+        Λ_r is block diagonal, ``e^{λt}`` for a real eigenvalue and
+        ``e^{at} [[cos bt, −sin bt], [sin bt, cos bt]]`` for a pair a ± ib.
+        """
+        if np.ndim(t) == 0:
+            return scipy.linalg.expm(self.generator() * t)
+        t = np.asarray(t, float).reshape(-1)
+        n = self.xeq.size
+        E = np.zeros((t.size, n, n))
+        for i in range(n):
+            lam = self.eigenvalues[i]
+            if self.kinds[i] == 0:
+                E[:, i, i] = np.exp(lam.real * t)
+            elif self.kinds[i] == 1:
+                decay, angle = np.exp(lam.real * t), lam.imag * t
+                E[:, i, i] = E[:, i + 1, i + 1] = decay * np.cos(angle)
+                E[:, i, i + 1] = -decay * np.sin(angle)
+                E[:, i + 1, i] = decay * np.sin(angle)
+        return E
 
     def generator(self) -> np.ndarray:
         """Λ in real coordinates: ``dΦ/dt = Λ_r Φ`` along trajectories."""

@@ -9,7 +9,8 @@ Koopman queries with.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 from scipy.integrate import DOP853
@@ -118,9 +119,14 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
         `time_dependent`, ``field(t, X)`` with t the time (s).
     X0 : ndarray, shape (n, N)
         Initial states, one per column, finite.
-    timepts : array_like, shape (T,)
+    timepts : array_like, shape (T,) or (N, T)
         Strictly monotone times (s), starting at the initial time;
-        decreasing times integrate backward.
+        decreasing times integrate backward.  Shape (N, T): output times of
+        each trajectory (row j for column j of `X0`), non-decreasing along
+        each row, all from the common initial time ``timepts.min()``
+        forward; each is interpolated in the step that holds it, column by
+        column (the road events of `koopreach.analysis.envelope`, whose
+        trajectories switch at their own times).
     rtol, atol : float
         Tolerances of DOP853.
     time_dependent : bool, optional
@@ -129,7 +135,7 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     Returns
     -------
     ndarray, shape (n, N, T)
-        The states at `timepts`.
+        The states at `timepts` (for (N, T) times, column j at row j's).
 
     Raises
     ------
@@ -147,7 +153,10 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     if X0.ndim != 2:
         raise ValueError(f"X0 must have shape (n, N), got {X0.shape}")
     n, N = X0.shape
-    timepts = np.asarray(timepts, float).reshape(-1)
+    timepts = np.asarray(timepts, float)
+    if timepts.ndim == 2:
+        return _flow_rows(field, X0, timepts, rtol, atol, time_dependent)
+    timepts = timepts.reshape(-1)
     T = timepts.size
     check_size((n, N, T), "the trajectories", "states x trajectories x times",
                "request fewer output times (timepts) or a shorter horizon t, or fewer "
@@ -167,6 +176,24 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     if not np.all(sign * steps > 0):
         raise ValueError("timepts must be strictly increasing or strictly decreasing")
 
+    out = np.empty((n * N, T))
+    grid = sign * timepts  # increasing
+    done = 0
+    for solver in _steps(field, X0, timepts[0], timepts[-1], rtol, atol, time_dependent):
+        reached = int(np.searchsorted(grid, sign * solver.t, side="right"))
+        if reached > done:
+            out[:, done:reached] = solver.dense_output()(timepts[done:reached])
+            done = reached
+        if done == T:
+            break
+    return out.reshape(n, N, T)
+
+
+def _steps(field: Field | TimeField, X0: np.ndarray, t0: float, t1: float, rtol: float,
+           atol: float, time_dependent: bool) -> Iterator[DOP853]:
+    """The DOP853 solver of `flow` after each step from t0 towards t1 (errors raised)."""
+    n, N = X0.shape
+
     def evaluate(t: float, Y: np.ndarray) -> np.ndarray:
         return np.asarray(field(t, Y) if time_dependent else field(Y), float).reshape(n, N)
 
@@ -182,11 +209,8 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
                 " e.g. square roots or divisions, or shrink the set)")
         return F.reshape(-1)
 
-    solver = DOP853(rhs, timepts[0], X0.reshape(-1), timepts[-1], rtol=rtol, atol=atol)
-    out = np.empty((n * N, T))
-    grid = sign * timepts  # increasing
-    done = 0
-    while done < T:
+    solver = DOP853(rhs, t0, X0.reshape(-1), t1, rtol=rtol, atol=atol)
+    while solver.status == "running":
         solver.step()
         if solver.status == "failed":
             # The step size fell below the spacing of t: the trajectories that change
@@ -197,11 +221,58 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
             order = np.argsort(-rate, kind="stable")
             cols = order[rate[order] >= 1e-2 * rate[order[0]]]
             raise _blow_up(solver.t, X0, Y, cols, rate)
-        reached = int(np.searchsorted(grid, sign * solver.t, side="right"))
-        if reached > done:
-            out[:, done:reached] = solver.dense_output()(timepts[done:reached])
-            done = reached
-    return out.reshape(n, N, T)
+        yield solver
+
+
+def _flow_rows(field: Field | TimeField, X0: np.ndarray, times: np.ndarray, rtol: float,
+               atol: float, time_dependent: bool) -> np.ndarray:
+    """`flow` with output times per trajectory, times (N, T) (see there)."""
+    n, N = X0.shape
+    if times.shape[0] != N:
+        raise ValueError(f"timepts of shape (N, T) needs N = {N} rows (one per trajectory), "
+                         f"got {times.shape}")
+    if not np.all(np.isfinite(times)):
+        raise ValueError("timepts must be finite")
+    if np.any(np.diff(times, axis=1) < 0):
+        raise ValueError("timepts of shape (N, T) must be non-decreasing along each row")
+    T = times.shape[1]
+    check_size((n, N, T), "the trajectories", "states x trajectories x times",
+               "request fewer output times (timepts) or fewer initial states")
+    out = np.empty((n, N, T))
+    if T == 0:
+        return out
+    t0, t1 = float(times.min()), float(times.max())
+    if t1 == t0:
+        out[:] = X0[:, :, None]
+        return out
+    filled = times <= t0
+    out[:, filled] = np.repeat(X0[:, :, None], T, axis=2)[:, filled]
+    for solver in _steps(field, X0, t0, t1, rtol, atol, time_dependent):
+        due = ~filled & (times <= solver.t)
+        if due.any():
+            rows, cols = np.nonzero(due)
+            out[:, rows, cols] = _dense_columns(solver.dense_output(), n, N, rows,
+                                                times[rows, cols])
+            filled |= due
+        if filled.all():
+            break
+    return out
+
+
+def _dense_columns(dense: Any, n: int, N: int, cols: np.ndarray, t: np.ndarray
+                   ) -> np.ndarray:
+    """DOP853's dense output of trajectories `cols` at their own times t: (n, K).
+
+    Scipy's `Dop853DenseOutput` evaluates every component at one time; this
+    is its polynomial (same arithmetic) restricted to one trajectory per time.
+    """
+    x = (t - dense.t_old) / dense.h
+    F = dense.F.reshape(dense.F.shape[0], n, N)[:, :, cols]  # (7, n, K)
+    y = np.zeros((n, cols.size))
+    for i, f in enumerate(reversed(F)):
+        y += f
+        y *= x if i % 2 == 0 else 1 - x
+    return y + dense.y_old.reshape(n, N)[:, cols]
 
 
 def rk4(field: Field, X0: np.ndarray, t: float, steps: int) -> np.ndarray:

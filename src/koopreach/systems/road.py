@@ -29,10 +29,10 @@ geometric progression its ratio T_max / T_min is about the progression's
 ratio); an event outside it raises ValueError naming the length.  The initial
 state is linear in h and a smooth (spline-tabulated) function of T.
 
-`road_car` composes a generator with `koopreach.quarter_car` through
-`control.interconnect`; the outputs that matter for suspension design are
-in `road_outputs`.  Uncertain events and their envelopes are in
-`koopreach.analysis.envelope`.
+`road_car` composes a generator with `koopreach.quarter_car`, or two (front
+and rear) with `koopreach.half_car`, through `control.interconnect`; the
+outputs that matter for suspension design are in `road_outputs`.  Uncertain
+events and their envelopes are in `koopreach.analysis.envelope`.
 """
 
 from __future__ import annotations
@@ -188,11 +188,16 @@ class BumpRoad:
         """Number of generator states (3)."""
         return 3
 
-    def system(self) -> ct.NonlinearIOSystem:
+    def system(self, name: str | None = None) -> ct.NonlinearIOSystem:
         """The generator as a `control.NonlinearIOSystem` without inputs.
 
         The dynamics are linear, ``dz/dt = diag(p) z``; the update function
         broadcasts over batches of states.
+
+        Parameters
+        ----------
+        name : str, optional
+            System name (default this generator's `name`).
 
         Returns
         -------
@@ -202,7 +207,8 @@ class BumpRoad:
         """
         return ct.nlsys(_road_update, _road_output, inputs=0, outputs=["r"],
                         states=[f"z{i + 1}" for i in range(self.nstates)],
-                        params=dict(zip(_POLE_NAMES, self.poles, strict=True)), name=self.name)
+                        params=dict(zip(_POLE_NAMES, self.poles, strict=True)),
+                        name=self.name if name is None else name)
 
     def check(self, h: ArrayLike, L: ArrayLike, v: ArrayLike) -> tuple[FloatArray, ...]:
         """Validate heights, lengths and speeds; return them and the durations.
@@ -287,13 +293,21 @@ def road_car(road: BumpRoad | None = None, car: ct.NonlinearIOSystem | None = No
              name: str = "road_car") -> ct.InterconnectedSystem:
     """A car driving over a generated road: `control.interconnect` of car and road.
 
+    A car with one road input ``r`` (`koopreach.quarter_car`) gets one
+    generator.  A car with a front and a rear road input ``rf``, ``rr``
+    (`koopreach.half_car`) gets two copies of it, ``front_road`` and
+    ``rear_road``: the front one carries the bump from t = 0, the rear one
+    starts at rest and takes the same initial state when the rear wheel
+    reaches the bump, a delay wheelbase / speed later (the reset of
+    `koopreach.BumpEvents` with ``wheelbase``; see docs/road_events.md).
+
     Parameters
     ----------
     road : BumpRoad, optional
         The road generator (default ``BumpRoad()``).
     car : control.NonlinearIOSystem, optional
-        A car with a road-height input ``r``; default
-        ``koopreach.quarter_car(params)``.
+        A car with a road-height input ``r``, or inputs ``rf`` and ``rr``;
+        default ``koopreach.quarter_car(params)``.
     params : dict, optional
         Quarter-car parameters when `car` is not given.
     name : str
@@ -302,15 +316,17 @@ def road_car(road: BumpRoad | None = None, car: ct.NonlinearIOSystem | None = No
     Returns
     -------
     control.InterconnectedSystem
-        States: the car's (first), then the road's; outputs: the car's
-        outputs and ``r`` (m); inputs: the car's inputs other than ``r``.
+        States: the car's (first), then the road's (front, then rear);
+        outputs: the car's outputs and ``r`` (or ``rf``, ``rr``) (m); inputs:
+        the car's inputs other than the road heights.
 
     Raises
     ------
     TypeError
         If `road` is not a `BumpRoad`.
     ValueError
-        If `car` has no input ``r``, or `params` is given with `car`.
+        If `car` has neither an input ``r`` nor inputs ``rf`` and ``rr``, or
+        `params` is given with `car`.
     """
     road = BumpRoad() if road is None else road
     if not isinstance(road, BumpRoad):
@@ -320,15 +336,22 @@ def road_car(road: BumpRoad | None = None, car: ct.NonlinearIOSystem | None = No
     elif params is not None:
         raise ValueError("params applies to the default quarter car; pass a configured car "
                          "or params, not both")
-    if "r" not in car.input_labels:
-        raise ValueError(f"car must have a road input 'r', got inputs {car.input_labels}")
-    gen = road.system()
-    others = [u for u in car.input_labels if u != "r"]
+    labels = list(car.input_labels)
+    if "r" in labels:
+        wheels = {"r": road.system()}
+    elif "rf" in labels and "rr" in labels:
+        wheels = {"rf": road.system("front_road"), "rr": road.system("rear_road")}
+    else:
+        raise ValueError(f"car must have a road input 'r' or inputs 'rf' and 'rr', got inputs "
+                         f"{labels}")
+    others = [u for u in labels if u not in wheels]
     return ct.interconnect(
-        [car, gen], connections=[[f"{car.name}.r", f"{gen.name}.r"]],
+        [car, *wheels.values()],
+        connections=[[f"{car.name}.{u}", f"{g.name}.r"] for u, g in wheels.items()],
         inplist=[f"{car.name}.{u}" for u in others], inputs=others,
-        outlist=[f"{car.name}.{y}" for y in car.output_labels] + [f"{gen.name}.r"],
-        outputs=list(car.output_labels) + ["r"], name=name)
+        outlist=[f"{car.name}.{y}" for y in car.output_labels]
+        + [f"{g.name}.r" for g in wheels.values()],
+        outputs=list(car.output_labels) + list(wheels), name=name)
 
 
 @dataclass(frozen=True)
@@ -368,8 +391,8 @@ def road_outputs(sys: ct.InterconnectedSystem,
                  params: Mapping[str, float] | None = None) -> tuple[RoadOutput, ...]:
     """Suspension travel, relative dynamic tyre load and body acceleration.
 
-    With the quarter car's states first (x1 chassis, x3 wheel displacement,
-    m) and the road height ``r = Σ z_i`` (m):
+    Quarter car (states x1 chassis, x3 wheel displacement, m, first) and
+    road height ``r = Σ z_i`` (m):
 
     * ``suspension_travel = x1 - x3`` (m), positive in extension;
     * ``tyre_load = Kt (x3 - r) / ((Ms + Mus) g)`` (1), the loss of tyre load
@@ -377,12 +400,23 @@ def road_outputs(sys: ct.InterconnectedSystem,
     * ``body_acceleration = dx2/dt`` (m/s²) from the car's update function,
       nonlinear through the cubic spring.
 
+    Half car (heave z, pitch θ, wheels z_f, z_r first; front and rear road
+    heights r_f, r_r), each axle as the quarter car's, the static load of an
+    axle being its share of the body, ``M g b/(a+b)`` at the front and
+    ``M g a/(a+b)`` at the rear, plus its wheel's weight:
+
+    * ``front_travel = z + aθ - z_f``, ``rear_travel = z - bθ - z_r`` (m);
+    * ``front_tyre_load = Ktf (z_f - r_f) / ((M b/(a+b) + mf) g)`` and
+      ``rear_tyre_load`` likewise (1);
+    * ``body_acceleration = d²z/dt²`` (m/s²) and ``pitch_acceleration =
+      d²θ/dt²`` (rad/s²), from the update function.
+
     Parameters
     ----------
     sys : control.InterconnectedSystem
-        From `road_car` with the quarter car.
+        From `road_car` with the quarter or the half car.
     params : dict, optional
-        Quarter-car parameter overrides used for the analysis (as passed to
+        Car parameter overrides used for the analysis (as passed to
         `koopreach.KoopmanReach`).
 
     Returns
@@ -390,20 +424,42 @@ def road_outputs(sys: ct.InterconnectedSystem,
     tuple of RoadOutput
     """
     car = sys.syslist[0]
-    merged = {**car.params, **(params or {})}
+    p = {**car.params, **(params or {})}
     n = sys.nstates
-    road_cols = slice(car.nstates, n)
-    travel = np.zeros(n)
-    travel[[0, 2]] = 1.0, -1.0
-    tyre = np.zeros(n)
-    tyre[2] = 1.0
-    tyre[road_cols] = -1.0
-    tyre *= merged["Kt"] / ((merged["Ms"] + merged["Mus"]) * GRAVITY)
     field_ = vector_field(sys, params=params)
 
-    def accel(X: FloatArray) -> FloatArray:
-        return field_(X.T)[1]
+    def coefficients(*entries: tuple[int | slice, float]) -> FloatArray:
+        c = np.zeros(n)
+        for k, value in entries:
+            c[k] = value
+        return c
 
-    return (RoadOutput("suspension_travel", "m", _linear(travel), travel),
-            RoadOutput("tyre_load", "1", _linear(tyre), tyre),
-            RoadOutput("body_acceleration", "m/s²", accel))
+    def rate(k: int) -> Callable[[FloatArray], FloatArray]:
+        def fn(X: FloatArray) -> FloatArray:
+            return field_(X.T)[k]
+
+        return fn
+
+    def linear(name: str, unit: str, c: FloatArray) -> RoadOutput:
+        return RoadOutput(name, unit, _linear(c), c)
+
+    nroad = sys.syslist[1].nstates
+    if len(sys.syslist) == 2:  # the quarter car and its road
+        road = slice(car.nstates, car.nstates + nroad)
+        tyre = coefficients((2, 1.0), (road, -1.0)) * p["Kt"] / ((p["Ms"] + p["Mus"]) * GRAVITY)
+        return (linear("suspension_travel", "m", coefficients((0, 1.0), (2, -1.0))),
+                linear("tyre_load", "1", tyre),
+                RoadOutput("body_acceleration", "m/s²", rate(1)))
+    front = slice(car.nstates, car.nstates + nroad)
+    rear = slice(car.nstates + nroad, car.nstates + 2 * nroad)
+    a, b = p["a"], p["b"]
+    static_f = (p["M"] * b / (a + b) + p["mf"]) * GRAVITY
+    static_r = (p["M"] * a / (a + b) + p["mr"]) * GRAVITY
+    return (linear("front_travel", "m", coefficients((0, 1.0), (1, a), (2, -1.0))),
+            linear("rear_travel", "m", coefficients((0, 1.0), (1, -b), (3, -1.0))),
+            linear("front_tyre_load", "1", coefficients((2, 1.0), (front, -1.0)) * p["Ktf"]
+                   / static_f),
+            linear("rear_tyre_load", "1", coefficients((3, 1.0), (rear, -1.0)) * p["Ktr"]
+                   / static_r),
+            RoadOutput("body_acceleration", "m/s²", rate(4)),
+            RoadOutput("pitch_acceleration", "rad/s²", rate(5)))
