@@ -21,7 +21,12 @@ Rows, all in this process:
 * Grid: DOP853 on a 5 × 161 grid of (h, T) — a baseline that knows the
   events reduce to (h, T).
 
-Run: ``python benchmarks/bench_envelope.py [--n 100000]``.
+Run: ``python benchmarks/bench_envelope.py [--n 100000] [--half-car]``.
+
+``--half-car``: `koopreach.half_car` with a front and a rear generator (the
+rear reset when the rear wheel meets the bump, τ = wheelbase / v), the same
+bumps, 31 times in [0, 0.6] s; truth on a 4 × 11 × 121 grid of (h, L, v);
+no RK4 row (its loop has no reset).
 """
 
 from __future__ import annotations
@@ -43,11 +48,10 @@ from koopreach.systems.dynamics import vector_field  # noqa: E402
 KMH = 1 / 3.6
 
 
-def grid(events: kr.BumpEvents, nh: int, nT: int) -> np.ndarray:
-    """Events (h, T) on an nh × nT grid of the box, edges included."""
-    (h0, h1), (T0, T1) = events.box
-    hh, TT = np.meshgrid(np.linspace(h0, h1, nh), np.linspace(T0, T1, nT), indexing="ij")
-    return np.column_stack([hh.ravel(), TT.ravel()])
+def grid(events: kr.BumpEvents, *counts: int) -> np.ndarray:
+    """Events on a grid of the box (one count per coordinate), edges included."""
+    axes = [np.linspace(lo, hi, k) for (lo, hi), k in zip(events.box, counts, strict=True)]
+    return np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(axes), -1).T
 
 
 def rk4_envelope(sys, events: kr.BumpEvents, ts: np.ndarray, n: int, dt: float,
@@ -81,16 +85,27 @@ def row(label: str, seconds: float, env: kr.Envelope, truth: kr.Envelope,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=100_000, help="largest Monte Carlo sample")
+    parser.add_argument("--half-car", action="store_true",
+                        help="the half car (front and rear wheel, rear reset at wheelbase/v)")
     args = parser.parse_args()
     road = kr.BumpRoad()
-    sys = kr.road_car(road)
-    events = kr.BumpEvents(road, kr.Interval(0.0, 0.08), kr.Interval(0.5, 1.0),
-                           kr.Interval(30 * KMH, 60 * KMH))
-    ts = np.linspace(0.0, 0.8, 81)
+    h, length, v = kr.Interval(0.0, 0.08), kr.Interval(0.5, 1.0), kr.Interval(30 * KMH, 60 * KMH)
+    if args.half_car:
+        car = kr.half_car()
+        sys = kr.road_car(road, car)
+        events = kr.BumpEvents(road, h, length, v, car_states=8,
+                               wheelbase=car.params["a"] + car.params["b"])
+        ts = np.linspace(0.0, 0.6, 31)
+        truth_grid, coarse = (4, 11, 121), (3, 9, 49)
+    else:
+        sys = kr.road_car(road)
+        events = kr.BumpEvents(road, h, length, v)
+        ts = np.linspace(0.0, 0.8, 81)
+        truth_grid, coarse = (9, 321), (5, 161)
 
     start = time.perf_counter()
-    truth = kr.monte_carlo_envelope(sys, events, ts, coords=grid(events, 9, 321), rtol=1e-10,
-                                    atol=1e-14)
+    truth = kr.monte_carlo_envelope(sys, events, ts, coords=grid(events, *truth_grid),
+                                    rtol=1e-10, atol=1e-14)
     print(f"truth: {truth.n_events} grid events, DOP853 rtol 1e-10, "
           f"{time.perf_counter() - start:.1f} s")
 
@@ -110,14 +125,16 @@ def main() -> None:
         seconds.append(time.perf_counter() - start)
         errors.append(row(f"Monte Carlo DOP853 n={n}", seconds[-1], mc, truth, tk))
     n_rk4 = min(args.n, 10_000)  # keeps the run under ~2 min; cost is linear in n
-    start = time.perf_counter()
-    mc = rk4_envelope(sys, events, ts, n_rk4, dt=1e-3, seed=1)
-    row(f"Monte Carlo RK4 dt=1 ms n={n_rk4}", time.perf_counter() - start, mc, truth, tk)
+    if not args.half_car:  # (rk4_envelope has no rear reset)
+        start = time.perf_counter()
+        mc = rk4_envelope(sys, events, ts, n_rk4, dt=1e-3, seed=1)
+        row(f"Monte Carlo RK4 dt=1 ms n={n_rk4}", time.perf_counter() - start, mc, truth, tk)
 
     start = time.perf_counter()
-    g = kr.monte_carlo_envelope(sys, events, ts, coords=grid(events, 5, 161), rtol=1e-6,
+    g = kr.monte_carlo_envelope(sys, events, ts, coords=grid(events, *coarse), rtol=1e-6,
                                 atol=1e-10)
-    row(f"grid in (h, T) DOP853 n={g.n_events}", time.perf_counter() - start, g, truth, tk)
+    row(f"grid in {events.coordinates} DOP853 n={g.n_events}", time.perf_counter() - start, g,
+        truth, tk)
 
     # Monte Carlo of matching accuracy, extrapolated: error ~ a n^(-b) fitted to
     # the DOP853 rows, time linear in n from the largest run.

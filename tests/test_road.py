@@ -356,7 +356,7 @@ def test_delayed_trajectories_match_the_half_car_on_the_delayed_road(half, half_
                       rtol=1e-11, atol=1e-14)
         want = np.hstack([a.y, b.y]).T
         np.testing.assert_allclose(X[:, j, :8], want, rtol=0, atol=1e-9)
-        late = ts >= tau
+        late = ts >= tau  # at t = τ the rear generator has been reset
         np.testing.assert_allclose(X[late, j, 11:14],
                                    np.exp(np.outer(ts[late] - tau, p)) * c, rtol=0, atol=1e-11)
         assert np.all(X[~late, j, 11:14] == 0)
@@ -370,8 +370,26 @@ def test_half_car_event_arguments(road, half_events):
     np.testing.assert_allclose(half_events.box, [[H.lo, H.hi], [L.lo, L.hi], [V.lo, V.hi]])
     with pytest.raises(ValueError, match=r"coords must be events \('h', 'L', 'v'\)"):
         half_events.check_coordinates([[0.05, 0.07]])
+    half, quarter = kr.road_car(road, kr.half_car()), kr.road_car(road)
     with pytest.raises(ValueError, match="n_grid"):
-        kr.reach_envelope(kr.road_car(road, kr.half_car()), half_events, [0.1], n_grid=(3, 9))
+        kr.reach_envelope(half, half_events, [0.1], n_grid=(3, 9))
+    # events that do not match the system, even where the state counts agree
+    for sys, ev, match in (
+            (half, kr.BumpEvents(road, H, L, V, car_states=8), "states"),
+            (half, kr.BumpEvents(road, H, L, V, car_states=11), "car_states"),
+            (half, kr.BumpEvents(road, H, L, V, car_states=8, wheelbase=100.0), "wheelbase"),
+            (quarter, kr.BumpEvents(road, H, L, V, car_states=1, wheelbase=2.6), "car_states")):
+        with pytest.raises(ValueError, match=match):
+            kr.monte_carlo_envelope(sys, ev, [0.0, 0.1], n=5)
+    with pytest.raises(ValueError, match="wheelbase"):
+        kr.BumpEvents(road, H, L, V).reset(np.zeros((1, 7)), [[0.05, 0.07]])
+    # at t = τ exactly the rear generator has been reset
+    v = half_events.wheelbase / 0.25
+    X = half_events.trajectories(vector_field(half), [[0.08, 0.6, v]], [0.0, 0.1, 0.25, 0.3])
+    np.testing.assert_array_equal(X[2, 0, 11:14], half_events.coefficients([[0.08, 0.6, v]])[0])
+    assert np.all(X[:2, 0, 11:14] == 0)
+    with pytest.raises(ValueError, match="t must"):
+        half_events.trajectories(vector_field(half), [[0.08, 0.6, v]], [0.2, 0.1])
 
 
 @pytest.mark.slow
@@ -379,10 +397,10 @@ def test_half_car_envelope_against_simulated_grid(half, half_events):
     """The half car's envelopes against DOP853 on an independent grid of 4 × 11 × 121
     events (h, L, v), edges included, none of them a point of the search's start grid
     (3 × 9 × 97) but its corners: within 1 % of the grid truth and never inside it by
-    more than 0.5 % of each output's scale (the issue's targets); 0.36 % is measured,
-    at the rear impact, whose timing makes the response sharp in v.  The forward
-    check of the flow map through the rear reset is asserted at 1e-6 (1e-7 measured),
-    and 2000 random events stay inside (1e-5 of the scale)."""
+    more than 0.5 % of each output's scale (the issue's targets); 0.59 % and 0.27 % are
+    measured, at the rear impact, whose timing makes the response sharp in v.  The
+    forward check of the flow map through the rear reset is asserted at 1e-6 (1e-7
+    measured), and 2000 random events stay inside (1e-5 of the scale)."""
     ts = np.linspace(0.0, 0.6, 16)
     env = kr.reach_envelope(half, half_events, ts)
     assert env.check_error <= 1e-6

@@ -56,7 +56,7 @@ N_GRID = 13
 #: The same with a rear wheel, per coordinate (h, L, v): the response is
 #: close to linear in h, and the rear wheel's is sharp in v, since v moves
 #: the rear impact (τ = wheelbase / v, 0.16-0.31 s at 30-60 km/h on a 2.6 m
-#: wheelbase, by 29 ms per m/s at 30 km/h) against features of a few ms
+#: wheelbase, by 37 ms per m/s at 30 km/h) against features of a few ms
 #: (the bump's rise, the tyre's fast mode).
 N_GRID_DELAYED = (3, 9, 97)
 #: Local maxima of the start grid searched from, per output and side.
@@ -198,6 +198,20 @@ class BumpEvents:
             return None
         return slice(self.front.stop, self.front.stop + self.road.nstates)
 
+    def at(self, U: ArrayLike) -> FloatArray:
+        """Event coordinates at points U (..., d) of the unit cube, the search's variables.
+
+        Linear in each coordinate, except the speed of a car with a rear
+        wheel, which is uniform in the delay ``τ = wheelbase / v`` (in
+        ``1/v``): the rear impact moves by equal times between grid points.
+        """
+        U = np.asarray(U, dtype=float)
+        lo, hi = self.box[:, 0], self.box[:, 1]
+        Q = lo + U * (hi - lo)
+        if self.wheelbase is not None:
+            Q[..., 2] = 1.0 / (1.0 / lo[2] + U[..., 2] * (1.0 / hi[2] - 1.0 / lo[2]))
+        return Q
+
     def coefficients(self, Q: ArrayLike) -> FloatArray:
         """The bump's generator state ``c(h, T)`` (m) at event coordinates Q, shape (N, 3)."""
         Q = np.atleast_2d(np.asarray(Q, dtype=float))
@@ -231,6 +245,8 @@ class BumpEvents:
 
     def reset(self, X: FloatArray, Q: ArrayLike) -> FloatArray:
         """States X (N, ndim) with the rear generator set to the bump's c(Q): the rear impact."""
+        if self.rear is None:
+            raise ValueError("reset needs events with a wheelbase (a rear generator)")
         X = np.array(X, dtype=float)
         X[:, self.rear] = self.coefficients(Q)
         return X
@@ -290,14 +306,14 @@ class BumpEvents:
         ndarray, shape (T, N, ndim)
         """
         Q = np.atleast_2d(np.asarray(Q, dtype=float))
-        ts = np.asarray(t, dtype=float)
+        ts = _times(t)
         X0 = self.states(Q)
         tau = self.delays(Q)
         if tau is None:
             grid = np.union1d([0.0], ts)
             X = flow(field, X0.T, grid, rtol=rtol, atol=atol).transpose(2, 1, 0)
             return X[np.searchsorted(grid, ts)]
-        early = ts[None, :] <= tau[:, None]  # (N, T)
+        early = ts[None, :] < tau[:, None]  # (N, T); at t = τ the rear is reset
         # Phase 1 to min(t, τ), with τ itself last; phase 2 in time since τ.
         first = np.column_stack([np.minimum(ts[None, :], tau[:, None]), tau])
         X1 = flow(field, X0.T, np.column_stack([np.zeros(tau.size), first]), rtol=rtol,
@@ -311,7 +327,7 @@ class BumpEvents:
         """States at R's time of events Q through R's fitted flow map: ``(X, ok)``.
 
         Without a wheelbase ``R.pushforward(states(Q))``.  With one, the
-        composition ``s_{t−τ}(reset(s_τ(x0)))`` for events with τ < t (two
+        composition ``s_{t−τ}(reset(s_τ(x0)))`` for events with τ <= t (two
         pushforwards with per-event times); it needs a fit with one segment
         over the fitted region (``KoopmanReach(region=...)``, as
         `reach_envelope` makes), whose flow map holds for any start state in
@@ -326,7 +342,7 @@ class BumpEvents:
             raise ValueError("delayed events need a forward fit with one segment over a region "
                              "(KoopmanReach(region=...), as reach_envelope makes)")
         X, ok = conj.pushforward(X0, np.minimum(R.t, tau))
-        late = np.flatnonzero(tau < R.t)
+        late = np.flatnonzero(tau <= R.t)
         if late.size:
             X[late], ok_late = conj.pushforward(self.reset(X[late], Q[late]), R.t - tau[late])
             ok[late] &= ok_late
@@ -441,6 +457,28 @@ class Envelope:
         return {"error": err, "inside": inside}
 
 
+def _check_events(sys: ct.NonlinearIOSystem, events: BumpEvents) -> None:
+    """Refuse events that do not match the composed system of `koopreach.road_car`."""
+    if events.ndim != sys.nstates:
+        raise ValueError(f"events have {events.ndim} states, sys {sys.nstates}")
+    parts = getattr(sys, "syslist", None)
+    if not parts:
+        return  # a user's own composition: the state count is all there is to check
+    car, generators = parts[0], len(parts) - 1
+    if events.car_states != car.nstates:
+        raise ValueError(f"car_states={events.car_states} does not match the car's "
+                         f"{car.nstates} states")
+    if (events.wheelbase is None) != (generators == 1):
+        raise ValueError(f"wheelbase={events.wheelbase!r}: a car with {generators} road "
+                         "generator(s) needs " + ("no wheelbase" if generators == 1 else
+                                                  "the distance between its axles (m)"))
+    p = car.params
+    if events.wheelbase is not None and {"a", "b"} <= p.keys() \
+            and not math.isclose(events.wheelbase, p["a"] + p["b"], rel_tol=1e-9):
+        raise ValueError(f"wheelbase={events.wheelbase!r} m differs from the car's a + b = "
+                         f"{p['a'] + p['b']:g} m")
+
+
 def _times(t: float | Sequence[float]) -> FloatArray:
     ts = np.atleast_1d(np.asarray(t, dtype=float))
     if ts.ndim != 1 or ts.size < 1 or not np.all(np.isfinite(ts)) or np.any(ts < 0) \
@@ -457,11 +495,10 @@ def _outputs(sys: ct.NonlinearIOSystem, outputs: Sequence[RoadOutput] | None,
     return outs
 
 
-def _scaled_box(events: BumpEvents) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The uncertain coordinates: mask, lower ends and widths of the events' box."""
+def _free(events: BumpEvents) -> NDArray[np.bool_]:
+    """Mask of the uncertain event coordinates (an interval of positive width)."""
     lo, hi = events.box[:, 0], events.box[:, 1]
-    free = hi > lo * (1 + 1e-12) + 1e-300
-    return free, lo, np.where(free, hi - lo, 0.0)
+    return hi > lo * (1 + 1e-12) + 1e-300
 
 
 def _quadratic_terms(U: FloatArray) -> FloatArray:
@@ -534,14 +571,14 @@ def _extremes(R: ReachableSet, events: BumpEvents, outputs: Sequence[RoadOutput]
     Returns ``(lower, upper, argmin, argmax)``: shapes (m,), (m,), (m, k), (m, k) for
     k event coordinates.
     """
-    free, lo, width = _scaled_box(events)
+    free = _free(events)
     d = int(free.sum())
     m = len(outputs)
 
     def coords(U: FloatArray) -> FloatArray:
-        Q = np.broadcast_to(lo, U.shape[:-1] + lo.shape).copy()
-        Q[..., free] += U * width[free]
-        return Q
+        full = np.zeros(U.shape[:-1] + free.shape)
+        full[..., free] = U
+        return events.at(full)
 
     def values(U: FloatArray) -> FloatArray:
         """Outputs (m, P) at points U (P, d); NaN where the flow map failed."""
@@ -697,8 +734,7 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
         If the events do not match `sys` or an argument is invalid.
     """
     ts = _times(t)
-    if events.ndim != sys.nstates:
-        raise ValueError(f"events have {events.ndim} states, sys {sys.nstates}")
+    _check_events(sys, events)
     grid_shape = _grid_shape(events, n_grid)
     if not isinstance(n_check, int) or n_check < 5:
         raise ValueError(f"n_check must be an integer >= 5, got {n_check!r}")
@@ -738,8 +774,9 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
     # (4) extremes at each time
     rows = [_extremes(R, events, outs, grid_shape) for R in sets]
     lower, upper, amin, amax = (np.array(a) for a in zip(*rows, strict=True))
-    d = int(_scaled_box(events)[0].sum())
-    n_start = math.prod(k for k, f in zip(grid_shape, _scaled_box(events)[0], strict=True) if f)
+    free = _free(events)
+    d = int(free.sum())
+    n_start = math.prod(k for k, f in zip(grid_shape, free, strict=True) if f)
     n_eval = n_start + (N_ROUNDS + 1) * (3**d + 1) * 2 * len(outs) * N_STARTS if d else 1
     return Envelope(ts, tuple(o.name for o in outs), tuple(o.unit for o in outs), lower, upper,
                     amin, amax, n_eval, check)
@@ -788,8 +825,7 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
     ts = _times(t)
     if ts[0] != 0.0:
         raise ValueError(f"t must start at 0, got {ts[0]!r}")
-    if events.ndim != sys.nstates:
-        raise ValueError(f"events have {events.ndim} states, sys {sys.nstates}")
+    _check_events(sys, events)
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if not isinstance(batch, int) or batch < 1:

@@ -266,7 +266,8 @@ class Conjugacy:
         """`pushforward` with elapsed times t (N,): each segment maps the rows that reach it."""
         if t.shape != (X0.shape[0],) or not np.all(np.isfinite(t)) or np.any(t < 0):
             raise ValueError(f"t must be one finite elapsed time >= 0 per row, shape "
-                             f"({X0.shape[0]},), got shape {t.shape}")
+                             f"({X0.shape[0]},), got shape {t.shape}, smallest "
+                             f"{np.min(t, initial=np.inf):g}")
         self._check_time(float(t.max(initial=0.0)))
         Y, ok = X0.copy(), np.ones(X0.shape[0], bool)
         for seg in self.segments:

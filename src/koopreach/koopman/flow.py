@@ -153,6 +153,10 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     if X0.ndim != 2:
         raise ValueError(f"X0 must have shape (n, N), got {X0.shape}")
     n, N = X0.shape
+    bad = np.flatnonzero(~np.isfinite(X0).all(axis=0))
+    if bad.size:
+        raise ValueError(f"X0 must be finite; trajectories {_listed(bad)} are not, e.g. "
+                         f"x0={_fmt(X0[:, bad[0]])}")
     timepts = np.asarray(timepts, float)
     if timepts.ndim == 2:
         return _flow_rows(field, X0, timepts, rtol, atol, time_dependent)
@@ -161,10 +165,6 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
     check_size((n, N, T), "the trajectories", "states x trajectories x times",
                "request fewer output times (timepts) or a shorter horizon t, or fewer "
                "initial states")
-    bad = np.flatnonzero(~np.isfinite(X0).all(axis=0))
-    if bad.size:
-        raise ValueError(f"X0 must be finite; trajectories {_listed(bad)} are not, e.g. "
-                         f"x0={_fmt(X0[:, bad[0]])}")
     if not np.all(np.isfinite(timepts)):
         raise ValueError(f"timepts must be finite, got {timepts[~np.isfinite(timepts)][:3]}")
     if T == 0:
