@@ -394,13 +394,19 @@ def test_half_car_event_arguments(road, half_events):
 
 @pytest.mark.slow
 def test_half_car_envelope_against_simulated_grid(half, half_events):
-    """The half car's envelopes against DOP853 on an independent grid of 4 × 11 × 121
-    events (h, L, v), edges included, none of them a point of the search's start grid
-    (3 × 9 × 97) but its corners: within 1 % of the grid truth and never inside it by
-    more than 0.5 % of each output's scale (the issue's targets); 0.59 % and 0.27 % are
-    measured, at the rear impact, whose timing makes the response sharp in v.  The
-    forward check of the flow map through the rear reset is asserted at 1e-6 (1e-7
-    measured), and 2000 random events stay inside (1e-5 of the scale)."""
+    """The half car's envelopes, from both sides, against independent simulations.
+
+    From below: DOP853 of a 4 × 11 × 121 grid of events (h, L, v), edges
+    included and none of them a point of the search's start grid (3 × 5 × 193)
+    but its corners; the envelope is never inside it by more than 1e-3 of each
+    output's scale (the issue asks 0.5 %; 1e-7 is measured here, 7e-5 on the
+    benchmark's 31 times, at the rear impact, whose timing makes the response
+    sharp in v).  From above: the events the
+    search returns, simulated by DOP853, attain the envelope (1e-5 of the
+    scale), so it is not above the exact one; against the grid it is within
+    1 % (the grid misses the narrow extremes after the rear impact).  The
+    forward check of the flow map through the rear reset is asserted at 1e-6
+    (1e-7 measured), and 2000 random events stay inside (1e-5 of the scale)."""
     ts = np.linspace(0.0, 0.6, 16)
     env = kr.reach_envelope(half, half_events, ts)
     assert env.check_error <= 1e-6
@@ -409,8 +415,17 @@ def test_half_car_envelope_against_simulated_grid(half, half_events):
                              np.linspace(v0, v1, 121), indexing="ij")).reshape(3, -1).T
     truth = kr.monte_carlo_envelope(half, half_events, ts, coords=G, rtol=1e-10, atol=1e-14)
     cmp_ = env.compare(truth)
-    assert np.all(cmp_["error"] <= 1e-2) and np.all(cmp_["inside"] <= 5e-3), cmp_
-    mc = kr.monte_carlo_envelope(half, half_events, ts, n=2000, seed=3)
+    assert np.all(cmp_["inside"] <= 1e-3) and np.all(cmp_["error"] <= 1e-2), cmp_
     s = env.scale()
+    T, m = env.upper.shape
+    Q = np.concatenate([env.argmax.reshape(-1, 3), env.argmin.reshape(-1, 3)])
+    X = half_events.trajectories(vector_field(half), Q, ts)  # (T, 2 T m, n)
+    k = np.arange(T)
+    for j, o in enumerate(kr.road_outputs(half)):
+        Y = np.stack([o(X[i]) for i in range(T)])
+        np.testing.assert_allclose(Y[k, k * m + j], env.upper[:, j], rtol=0, atol=1e-5 * s[j])
+        np.testing.assert_allclose(Y[k, T * m + k * m + j], env.lower[:, j], rtol=0,
+                                   atol=1e-5 * s[j])
+    mc = kr.monte_carlo_envelope(half, half_events, ts, n=2000, seed=3)
     assert np.all(mc.upper <= env.upper + 1e-5 * s)
     assert np.all(mc.lower >= env.lower - 1e-5 * s)

@@ -53,12 +53,12 @@ FloatArray = NDArray[np.float64]
 
 #: Grid of events per uncertain coordinate that starts the search.
 N_GRID = 13
-#: The same with a rear wheel, per coordinate (h, L, v): the response is
-#: close to linear in h, and the rear wheel's is sharp in v, since v moves
-#: the rear impact (τ = wheelbase / v, 0.16-0.31 s at 30-60 km/h on a 2.6 m
-#: wheelbase, by 37 ms per m/s at 30 km/h) against features of a few ms
-#: (the bump's rise, the tyre's fast mode).
-N_GRID_DELAYED = (3, 9, 97)
+#: The same with a rear wheel, per coordinate (h, L, v; v uniform in the
+#: delay τ = wheelbase / v): the response is close to linear in h, and the
+#: rear wheel's is sharp in τ, whose extremes after the rear impact are
+#: about 1 ms wide (the tyre's fast mode); 193 delays over 0.16-0.31 s (30-60
+#: km/h on a 2.6 m wheelbase) space them 0.8 ms apart.
+N_GRID_DELAYED = (3, 5, 193)
 #: Local maxima of the start grid searched from, per output and side.
 N_STARTS = 3
 #: Rounds of the quadratic-model search, and the largest factor by which its
@@ -509,8 +509,8 @@ def _quadratic_terms(U: FloatArray) -> FloatArray:
     return np.stack(cols, axis=-1)
 
 
-def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: FloatArray
-              ) -> tuple[FloatArray, FloatArray]:
+def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: FloatArray,
+              spacing: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Maximize J objectives over the unit box [0, 1]^d, batched, from starts U0.
 
     ``values(U)`` takes points U (J, P, d) — P points per objective — and
@@ -520,7 +520,9 @@ def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: Fl
     round's model; it fits a quadratic to the stencil by least squares and
     maximizes it on a fine grid of the stencil's box ``[u ± δ] ∩ [0, 1]^d``;
     δ becomes twice the last move (the best point's, or the model's
-    proposal), within ``[SHRINK δ, δ]``.
+    proposal), within ``[SHRINK δ, δ]``.  δ is per axis, ``s · spacing / 2``
+    with one factor s per objective, starting at 1: half the start grid's
+    spacing along each axis (`spacing`, shape (d,)).
 
     Returns
     -------
@@ -534,11 +536,13 @@ def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: Fl
     stencil = np.array(np.meshgrid(*[[-1.0, 0.0, 1.0]] * d, indexing="ij")).reshape(d, -1).T
     fine = np.array(np.meshgrid(*[np.linspace(-1.0, 1.0, 41 if d <= 2 else 11)] * d,
                                 indexing="ij")).reshape(d, -1).T
-    delta = np.full(J, 0.5 / (N_GRID - 1))
+    half = 0.5 * np.asarray(spacing, dtype=float)  # δ per axis at s = 1
+    s = np.ones(J)
     cand = U.copy()
     rows = np.arange(J)
     for _ in range(N_ROUNDS + 1):
-        S = np.concatenate([np.clip(U[:, None, :] + delta[:, None, None] * stencil, 0.0, 1.0),
+        delta = s[:, None, None] * half  # (J, 1, d)
+        S = np.concatenate([np.clip(U[:, None, :] + delta * stencil, 0.0, 1.0),
                             cand[:, None, :]], axis=1)  # (J, 3^d + 1, d)
         FS = values(S)
         allU = np.concatenate([S, U[:, None, :]], axis=1)
@@ -547,10 +551,10 @@ def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: Fl
         center = U
         U, F = allU[rows, k], allF[rows, k]
         # Quadratic model of the stencil in local coordinates (u - center) / δ.
-        local = (S[:, :-1] - center[:, None, :]) / delta[:, None, None]
+        local = (S[:, :-1] - center[:, None, :]) / delta
         A = _quadratic_terms(local)
-        G = np.clip(center[:, None, :] + delta[:, None, None] * fine, 0.0, 1.0)
-        M = _quadratic_terms((G - center[:, None, :]) / delta[:, None, None])
+        G = np.clip(center[:, None, :] + delta * fine, 0.0, 1.0)
+        M = _quadratic_terms((G - center[:, None, :]) / delta)
         ok = np.isfinite(FS[:, :-1])
         cand = U.copy()
         for j in range(J):
@@ -559,17 +563,25 @@ def _maximize(values: Callable[[FloatArray], FloatArray], U0: FloatArray, F0: Fl
                 cand[j] = G[j, int(np.argmax(M[j] @ coef))]
         # Trust region: twice the last move (or the model's proposed one),
         # between SHRINK and 1 times the current size.
-        move = np.maximum(np.abs(U - center).max(axis=1), np.abs(cand - U).max(axis=1))
-        delta = np.clip(2.0 * move, SHRINK * delta, delta)
+        move = np.maximum(np.abs(U - center) / half, np.abs(cand - U) / half).max(axis=1)
+        s = np.clip(2.0 * move, SHRINK * s, s)
     return U, F
 
 
 def _extremes(R: ReachableSet, events: BumpEvents, outputs: Sequence[RoadOutput],
-              n_grid: tuple[int, ...]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+              n_grid: tuple[int, ...], previous: FloatArray | None = None
+              ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
     """Smallest and largest output values over the events at R's time.
 
-    Returns ``(lower, upper, argmin, argmax)``: shapes (m,), (m,), (m, k), (m, k) for
-    k event coordinates.
+    Each objective is searched from the N_STARTS best local maxima of the
+    start grid and, when given, from its optimum at the previous time
+    (`previous`, search coordinates (2m, d)): extremes move continuously in
+    time between events, and a narrow ridge the grid straddles (the rear
+    impact of a half car) is followed from where it was found.
+
+    Returns ``(lower, upper, argmin, argmax, optima)``: shapes (m,), (m,),
+    (m, k), (m, k) for k event coordinates, and the optima's search
+    coordinates (2m, d) for the next time.
     """
     free = _free(events)
     d = int(free.sum())
@@ -605,21 +617,26 @@ def _extremes(R: ReachableSet, events: BumpEvents, outputs: Sequence[RoadOutput]
         raise RuntimeError(f"the flow map of {R!r} failed on every event of the start grid")
     J = 2 * m
     starts = _grid_maxima(F, shape)  # (J, N_STARTS) grid indices
-    U0 = grid[starts].reshape(J * N_STARTS, d)
-    F0 = np.take_along_axis(F, starts, axis=1).reshape(-1)
+    U0 = grid[starts]  # (J, N_STARTS, d)
+    F0 = np.take_along_axis(F, starts, axis=1)
+    if previous is not None:
+        U0 = np.concatenate([U0, previous[:, None, :]], axis=1)
+        F0 = np.concatenate([F0, evaluate(previous[:, None, :])], axis=1)
+    n_starts = U0.shape[1]
 
     def evaluate_starts(U: FloatArray) -> FloatArray:
-        """`evaluate` for N_STARTS searches per objective (rows grouped by objective)."""
+        """`evaluate` for n_starts searches per objective (rows grouped by objective)."""
         P = U.shape[1]
-        V = evaluate(U.reshape(J, N_STARTS * P, d))
-        return V.reshape(J * N_STARTS, P)
+        V = evaluate(U.reshape(J, n_starts * P, d))
+        return V.reshape(J * n_starts, P)
 
-    U, F = _maximize(evaluate_starts, U0, F0)
-    best = np.argmax(F.reshape(J, N_STARTS), axis=1)
-    U = U.reshape(J, N_STARTS, d)[np.arange(J), best]
-    F = F.reshape(J, N_STARTS)[np.arange(J), best]
+    U, F = _maximize(evaluate_starts, U0.reshape(-1, d), F0.reshape(-1),
+                     1.0 / (np.array(shape) - 1.0))
+    best = np.argmax(F.reshape(J, n_starts), axis=1)
+    U = U.reshape(J, n_starts, d)[np.arange(J), best]
+    F = F.reshape(J, n_starts)[np.arange(J), best]
     Q = coords(U)
-    return -F[m:], F[:m], Q[m:], Q[:m]
+    return -F[m:], F[:m], Q[m:], Q[:m], U
 
 
 def _grid_shape(events: BumpEvents, n_grid: int | Sequence[int] | None) -> tuple[int, ...]:
@@ -713,7 +730,7 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
     n_grid : int or sequence of int, optional
         Events per coordinate of the start grid (``>= 3``), one number or
         one per coordinate (`BumpEvents.coordinates`); default 13 each, or
-        `N_GRID_DELAYED` (3, 9, 97) in (h, L, v) for a car with a rear wheel.
+        `N_GRID_DELAYED` (3, 5, 193) in (h, L, v) for a car with a rear wheel.
     n_check : int
         Events of the region estimate and the forward check (default 32).
     check_tol : float
@@ -772,12 +789,16 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
             "degree or n_trajectories, or narrow the event box (see docs/limitations.md)",
             AccuracyWarning, stacklevel=2)
     # (4) extremes at each time
-    rows = [_extremes(R, events, outs, grid_shape) for R in sets]
+    rows, optima = [], None
+    for R in sets:  # each time's search also starts from the previous time's optima
+        *row, optima = _extremes(R, events, outs, grid_shape, optima)
+        rows.append(row)
     lower, upper, amin, amax = (np.array(a) for a in zip(*rows, strict=True))
     free = _free(events)
     d = int(free.sum())
     n_start = math.prod(k for k, f in zip(grid_shape, free, strict=True) if f)
-    n_eval = n_start + (N_ROUNDS + 1) * (3**d + 1) * 2 * len(outs) * N_STARTS if d else 1
+    n_eval = n_start + (N_ROUNDS + 1) * (3**d + 1) * 2 * len(outs) * (N_STARTS + 1) if d \
+        else 1
     return Envelope(ts, tuple(o.name for o in outs), tuple(o.unit for o in outs), lower, upper,
                     amin, amax, n_eval, check)
 
