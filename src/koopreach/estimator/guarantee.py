@@ -70,10 +70,12 @@ __all__ = ["CalibratedSet", "LevelShift", "TrueReach", "apply_guarantee", "calib
 RTOL = 1e-10
 ATOL = 1e-12
 #: State components per DOP853 solve: the draws are flowed in batches of
-#: ``CHUNK // n`` states, whose stage arrays stay in cache (13 809 quarter-car
-#: states in one solve took 9.7 s; in batches of 2048 states 1.0 s, of 4096
-#: states 0.8 s).
-CHUNK = 16384
+#: ``CHUNK // n`` states.  Fewer, larger solves spend less in the solver's
+#: per-step Python work: the 13 809 quarter-car draws of ε = 1e-3, δ = 1e-6
+#: calibrated in 0.67-0.86 s in one solve, against 1.0-1.2 s in batches of
+#: 4096 states and 1.4-1.5 s of 2048 (best of 3, same process; the stage
+#: arrays are 0.4 MB each).
+CHUNK = 65536
 #: Ways of drawing the base-set states.
 SAMPLES = ("boundary", "uniform")
 #: Second entry of the seed sequence of calibration draws (the fit uses the seed alone).

@@ -98,9 +98,10 @@ def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float])
     uf, ur = (u[2], u[3]) if u.shape[0] > 2 else (0.0, 0.0)
     df = z + p["a"] * th - zf
     dr = z - p["b"] * th - zr
-    # Net suspension forces pulling body and wheel together (actuator subtracted).
-    ff = p["Cf"] * (vz + p["a"] * vth - vf) + p["Kf"] * df + p["Kf3"] * df**3 - uf
-    fr = p["Cr"] * (vz - p["b"] * vth - vr) + p["Kr"] * dr + p["Kr3"] * dr**3 - ur
+    # Net suspension forces pulling body and wheel together (actuator subtracted);
+    # cubes as products, as in the quarter car (numpy's power is much slower).
+    ff = p["Cf"] * (vz + p["a"] * vth - vf) + p["Kf"] * df + p["Kf3"] * (df * df * df) - uf
+    fr = p["Cr"] * (vz - p["b"] * vth - vr) + p["Kr"] * dr + p["Kr3"] * (dr * dr * dr) - ur
     az = -(ff + fr) / p["M"]
     ath = (-p["a"] * ff + p["b"] * fr) / p["I"]
     af = (ff - p["Ktf"] * (zf - rf)) / p["mf"]

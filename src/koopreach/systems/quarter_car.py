@@ -115,7 +115,9 @@ def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float])
     force = u[1] if u.shape[0] > 1 else 0.0
     d = x1 - x3
     # Suspension force pulling the chassis down and the wheel up when d > 0.
-    f_susp = params["C"] * (x2 - x4) + params["Ks1"] * d + params["Ks2"] * d**3
+    # (d * d * d, not d**3: numpy's power is ~15x slower, and this is on every
+    # field evaluation of the fits, flows and calibrations.)
+    f_susp = params["C"] * (x2 - x4) + params["Ks1"] * d + params["Ks2"] * (d * d * d)
     a_s = (force - f_susp) / params["Ms"]
     a_u = (f_susp - params["Kt"] * (x3 - r) - force) / params["Mus"]
     return np.stack(np.broadcast_arrays(x2, a_s, x4, a_u))
