@@ -114,6 +114,11 @@ SHELL_WIDTH = 0.05
 DOT_SIZE = 4.0
 #: Grid nodes per axis of the sets' curves (`koopreach.ProjectedSet.contour`).
 CONTOUR_RESOLUTION = 60
+#: Tube trajectories drawn in gray per figure, evenly spaced in index (all of
+#: them are simulated and give the dots and the checks): Agg drew the 10 000
+#: trajectories of 201 points of Figures 4-7 (2·10⁶ translucent segments) in
+#: about 2 s a figure, 30 of the job's CPU-s, and 2000 look the same.
+TUBE_DRAWN = 2000
 #: What the reproduction takes where the paper is ambiguous or inconsistent.
 NOTES: tuple[str, ...] = (
     "Section 6.2 compares Mus = 60 kg with 20 kg and 100 kg, Table 3 gives the range "
@@ -462,14 +467,17 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
     timing: dict[str, float] = {}
     with _timed(timing, "koopman_curves"):
         cplt = reachable_set_plot(sets, dims=spec.dims, ax=ax,
-                                  tube=np.concatenate([c.tube for c in cases], axis=1),
+                                  tube=np.concatenate([_drawn(c.tube, len(cases))
+                                                       for c in cases], axis=1),
                                   labels=labels, title=False, state_labels=QUARTER_CAR_LABELS,
                                   slices=False, base_set=False, resolution=CONTOUR_RESOLUTION,
                                   show_legend=False)
-    cplt.lines[2][0].set_antialiased(False)  # the gray tube: ~10⁶ segments, drawn faster
+    cplt.lines[2][0].set_antialiased(False)  # the gray tube: ~10⁵ segments, drawn faster
+    drawn = _drawn(cases[0].tube, len(cases)).shape[1]
     tube_handles = [Line2D([], [], color="0.65", linewidth=3, alpha=0.6,
                            label=f"time-domain tube ({n} trajectories"
-                                 + (" per value)" if spec.parameter else ")")),
+                                 + (" per value" if spec.parameter else "")
+                                 + (f", {drawn} drawn)" if drawn < n else ")")),
                     Line2D([], [], color="c", linewidth=0.8, label="sample trajectories")]
     set_handles = _dots(ax, cplt.lines[0], ends, dims)
     # The projection of the ball on any plane is the disc of its radius.
@@ -496,6 +504,14 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
             "plane": [f"x{d + 1}" for d in dims], "parameter": spec.parameter,
             "trajectories_per_tube": n, "sets": rows,
             "timing": timing}
+
+
+def _drawn(tube: np.ndarray, n_cases: int) -> np.ndarray:
+    """The tube trajectories (states (n, N, T)) drawn for one of `n_cases` cases."""
+    k = max(1, math.ceil(TUBE_DRAWN / n_cases))
+    if tube.shape[1] <= k:
+        return tube
+    return tube[:, np.linspace(0, tube.shape[1] - 1, k).astype(int)]
 
 
 def _dots(ax: Any, lines: list[Line2D], ends: list[np.ndarray], dims: list[int]
