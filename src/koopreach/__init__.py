@@ -8,12 +8,12 @@ estimator, analyses, plots, and the paper job with its command line.
 from . import config
 from ._warnings import AccuracyWarning
 from .analysis.envelope import (
-    BumpEvents,
     Envelope,
     monte_carlo_envelope,
     reach_envelope,
     smallest_design,
 )
+from .analysis.events import BumpEvents
 from .analysis.safety import (
     Bound,
     BoundCheck,
