@@ -367,6 +367,11 @@ def test_half_car_event_arguments(road, half_events):
         with pytest.raises(ValueError, match="wheelbase"):
             kr.BumpEvents(road, H, L, V, car_states=8, wheelbase=bad)
     assert half_events.coordinates == ("h", "L", "v") and half_events.ndim == 14
+    # the fit set holds the events' initial states (rear generator at rest) and resets
+    ev = kr.BumpEvents(road, kr.Interval(0.03, 0.08), L, V, car_states=8, wheelbase=2.6)
+    Q = ev.sample(200, seed=2)
+    assert ev.fit_set().contains(ev.states(Q)).all()
+    assert ev.fit_set().contains(ev.reset(ev.states(Q), Q)).all()
     np.testing.assert_allclose(half_events.box, [[H.lo, H.hi], [L.lo, L.hi], [V.lo, V.hi]])
     with pytest.raises(ValueError, match=r"coords must be events \('h', 'L', 'v'\)"):
         half_events.check_coordinates([[0.05, 0.07]])

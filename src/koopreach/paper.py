@@ -465,19 +465,19 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
     top, bottom = fig.subfigures(2, 1, height_ratios=(2.3, 1.0)) if row else (fig, None)
     ax = top.add_subplot()
     timing: dict[str, float] = {}
+    drawn = [_drawn(c.tube, len(cases)) for c in cases]
     with _timed(timing, "koopman_curves"):
         cplt = reachable_set_plot(sets, dims=spec.dims, ax=ax,
-                                  tube=np.concatenate([_drawn(c.tube, len(cases))
-                                                       for c in cases], axis=1),
+                                  tube=np.concatenate(drawn, axis=1),
                                   labels=labels, title=False, state_labels=QUARTER_CAR_LABELS,
                                   slices=False, base_set=False, resolution=CONTOUR_RESOLUTION,
                                   show_legend=False)
     cplt.lines[2][0].set_antialiased(False)  # the gray tube: ~10⁵ segments, drawn faster
-    drawn = _drawn(cases[0].tube, len(cases)).shape[1]
     tube_handles = [Line2D([], [], color="0.65", linewidth=3, alpha=0.6,
                            label=f"time-domain tube ({n} trajectories"
                                  + (" per value" if spec.parameter else "")
-                                 + (f", {drawn} drawn)" if drawn < n else ")")),
+                                 + (f", {drawn[0].shape[1]} drawn)"
+                                    if drawn[0].shape[1] < n else ")")),
                     Line2D([], [], color="c", linewidth=0.8, label="sample trajectories")]
     set_handles = _dots(ax, cplt.lines[0], ends, dims)
     # The projection of the ball on any plane is the disc of its radius.

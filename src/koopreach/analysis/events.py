@@ -316,11 +316,12 @@ class BumpEvents:
         The base set of `reach_envelope`'s Koopman query (the events
         themselves are not full-dimensional).
 
-        Generator coordinates (front and rear alike): the events' range,
-        padded by `road_margin` of it; car coordinates: ``±car_margin`` times
-        the largest height (m) and, for the velocities, that height over the
-        shortest duration (m/s) (the quarter car's states alternate position
-        and velocity; with a wheelbase the car's positions come first).
+        Generator coordinates: the events' range (for the rear generator,
+        with its rest state 0 too), padded by `road_margin` of it; car
+        coordinates: ``±car_margin`` times the largest height (m) and, for
+        the velocities, that height over the shortest duration (m/s) (the
+        quarter car's states alternate position and velocity; with a
+        wheelbase the car's positions come first).
 
         Parameters
         ----------
@@ -340,12 +341,16 @@ class BumpEvents:
             raise ValueError("h: the events are all flat road (largest height 0 m)")
         Ts = np.linspace(T0, T1, 201)
         C = np.vstack([self.road.coefficients(np.full(Ts.size, hh), Ts) for hh in (h0, h1)])
-        lo, hi = C.min(axis=0), C.max(axis=0)
-        pad = road_margin * np.maximum(hi - lo, 1e-3 * h1)
+        ranges = [(C.min(axis=0), C.max(axis=0))]
+        if self.wheelbase is not None:  # the rear generator: at rest, then reset to c
+            ranges.append((np.minimum(ranges[0][0], 0.0), np.maximum(ranges[0][1], 0.0)))
         scales = [h1, h1 / T0]
         car = np.resize(scales, self.car_states) if self.wheelbase is None \
             else np.repeat(scales, [self.car_states - self.car_states // 2,
                                     self.car_states // 2])
-        gens = 1 if self.wheelbase is None else 2
-        return Box(np.concatenate([-car_margin * car] + [lo - pad] * gens),
-                   np.concatenate([car_margin * car] + [hi + pad] * gens))
+        lower, upper = [-car_margin * car], [car_margin * car]
+        for lo, hi in ranges:
+            pad = road_margin * np.maximum(hi - lo, 1e-3 * h1)
+            lower.append(lo - pad)
+            upper.append(hi + pad)
+        return Box(np.concatenate(lower), np.concatenate(upper))
