@@ -167,3 +167,57 @@ def test_per_row_times_are_the_scalar_pushforward(paper):
                                    rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="one finite elapsed time"):
         conj.pushforward(X0, -t)
+
+
+def test_guess_error_bounds_the_inverse_guess_on_fresh_states(paper):
+    """`Segment.guess_error`, measured on held-out states, bounds the guess on others.
+
+    Measured on 2000 boundary states of the tube (independent of the data),
+    it bounds the distance of the unpolished guess from the polished
+    pre-image of 3000 fresh shell states at t = 0.5 s within a factor 3
+    (`query.guess_safety` is 10; measured: 1.2).
+    """
+    conj, Y, pre = paper
+    seg = conj.segments[0]
+    check = accurate_flow(vector_field(kr.quarter_car()), PAPER_BALL.sample_boundary(
+        400, seed=8), np.linspace(0.0, T, 5)).reshape(-1, 4)
+    seg = seg.with_guess_error(check)
+    assert 0 < seg.guess_error < 1e-4
+    P = seg.ef(Y) @ seg.ef.evolution(-T).T
+    guess = seg.inverse(P)[0]
+    polished, ok, _ = conj.pullback(Y, T)
+    assert ok.all()
+    assert np.max(np.linalg.norm(guess - polished, axis=1)) <= 3 * seg.guess_error
+    with pytest.raises(ValueError, match="settle"):
+        conj.trace(Y, T, jacobian=True, settle=lambda Y, r: np.ones(len(Y), bool))
+
+
+def test_settled_rows_keep_the_guess_and_the_rest_are_polished(paper):
+    """`trace(settle=)`: settled rows are the inverse guess, the others bitwise the polished map.
+
+    A settle that accepts every other row; the accepted rows are within the
+    guess error of the polished ones and keep ``ok``; a segment without a
+    guess error polishes every row.
+    """
+    conj, Y, _ = paper
+    seg = conj.segments[0]
+    check = accurate_flow(vector_field(kr.quarter_car()), PAPER_BALL.sample_boundary(
+        400, seed=8), np.linspace(0.0, T, 5)).reshape(-1, 4)
+    guessed = Conjugacy(conj.sign, (seg.with_guess_error(check),))
+    seen = []
+
+    def every_other(states: np.ndarray, radius: float) -> np.ndarray:
+        seen.append(radius)
+        return np.arange(len(states)) % 2 == 0
+
+    full = conj.trace(Y, T)
+    part = guessed.trace(Y, T, settle=every_other)
+    assert seen and all(r == guessed.segments[0].guess_error for r in seen)
+    odd = np.arange(len(Y)) % 2 == 1
+    np.testing.assert_array_equal(part.states[odd], full.states[odd])
+    np.testing.assert_array_equal(part.ok, full.ok)
+    gap = np.linalg.norm(part.states[~odd] - full.states[~odd], axis=1)
+    assert 0 < gap.max() <= 3 * guessed.segments[0].guess_error
+    seen.clear()
+    np.testing.assert_array_equal(conj.trace(Y, T, settle=every_other).states, full.states)
+    assert not seen  # no guess error: nothing is settled

@@ -41,6 +41,10 @@ def test_saved_set_answers_bitwise_identically_in_a_fresh_process(tmp_path, dire
     np.testing.assert_array_equal(np.load(tmp_path / "inside.npy"), R.contains(X))
     loaded = kr.load(path)
     assert loaded.diagnostics.to_dict() == R.diagnostics.to_dict()
+    # contains decides most states from the inverse guess: its error bound is kept.
+    errors = [seg.guess_error for seg in R.fit.conjugacy.segments]
+    assert None not in errors
+    assert [seg.guess_error for seg in loaded.fit.conjugacy.segments] == errors
     assert loaded.state_labels == R.state_labels and loaded.base_set == PAPER_BALL
 
 
@@ -73,3 +77,22 @@ def test_another_basis_family_round_trips(tmp_path):
     np.testing.assert_array_equal(kr.load(tmp_path / "m.npz").level(X), R.level(X))
     with pytest.raises(TypeError, match="basis must be"):
         kr.KoopmanReach(kr.quarter_car(), basis="legendre")
+
+
+def test_a_segment_start_box_round_trips():
+    """A segment's start box (cheap rejection) survives `fit_record` / `fit_from_record`."""
+    import dataclasses
+
+    from koopreach.estimator.records import fit_from_record, fit_record
+    from koopreach.koopman.conjugacy import Conjugacy
+
+    fit = kr.KoopmanReach(kr.quarter_car()).forward(PAPER_BALL, 0.1).fit
+    first, *rest = fit.conjugacy.segments
+    boxed = first.with_start_states(PAPER_BALL.sample(200, seed=1))
+    fit = dataclasses.replace(fit, conjugacy=Conjugacy(fit.sign, (boxed, *rest)))
+    arrays: dict = {}
+    back = fit_from_record(json.loads(json.dumps(fit_record(fit, "f", arrays))), "f", arrays,
+                           PAPER_BALL).conjugacy.segments[0]
+    np.testing.assert_array_equal(back.start_box.lower, boxed.start_box.lower)
+    np.testing.assert_array_equal(back.start_box.upper, boxed.start_box.upper)
+    assert back.guess_error == boxed.guess_error

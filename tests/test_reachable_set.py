@@ -68,3 +68,73 @@ def test_modes_route_is_right_away_from_the_set():
     truth = ball.contains(X0)
     # Tolerance: 0.2 % of the states (the route's own error near the boundary).
     assert np.mean(R.contains(X) == truth) >= 0.998
+
+
+def _polished_rows(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the rows Newton's method polishes (calls of `Eigenfunctions.inverse`)."""
+    from koopreach.koopman.eigenfunctions import Eigenfunctions
+
+    rows: list[int] = []
+    original = Eigenfunctions.inverse
+
+    def counting(self, P, *args, **kwargs):
+        rows.append(P.shape[0])
+        return original(self, P, *args, **kwargs)
+
+    monkeypatch.setattr(Eigenfunctions, "inverse", counting)
+    return rows
+
+
+@pytest.mark.parametrize(("direction", "base"), [
+    ("forward", kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)),
+    ("backward", kr.Box([0.3, 0.3, -0.2, -0.2], [0.7, 0.7, 0.2, 0.2]))])
+def test_contains_decides_from_the_guess_as_the_polished_level_does(
+        monkeypatch, direction, base):
+    """`contains` skips Newton's method for most states and gives ``level <= 0`` on each.
+
+    2·10⁴ states in a ±5 % shell around the set (its base set's boundary
+    samples pushed to t, moved radially), where a wrong decision would show:
+    the answers equal ``level(X) <= 0`` state by state and agree with DOP853
+    (rtol 1e-10) on ≥ 99.9 %; fewer than 2 % of the states are polished
+    (measured: 0.04 % forward, 0.1 % backward).  With ``query.guess_safety``
+    0 every state is polished, with the same answers.
+    """
+    from koopreach.koopman.flow import flow
+    from koopreach.systems.dynamics import vector_field
+
+    t = 0.4
+    R = getattr(kr.KoopmanReach(kr.quarter_car()), direction)(base, t)
+    rng = np.random.default_rng(3)
+    edge = base.sample_boundary(20_000, seed=rng)
+    mid = 0.5 * np.add(*base.bounds())
+    X0 = mid + (edge - mid) * rng.uniform(0.95, 1.05, (20_000, 1))
+    X, ok = R.pushforward(X0)
+    X = X[ok]
+    field = vector_field(kr.quarter_car())
+    sign = -1.0 if direction == "forward" else 1.0
+    truth = base.contains(flow(field, X.T, np.array([0.0, sign * t]), rtol=1e-10,
+                               atol=1e-12)[:, :, -1].T)
+    polished = _polished_rows(monkeypatch)
+    inside = R.contains(X)
+    assert sum(polished) < 0.02 * len(X)
+    np.testing.assert_array_equal(inside, R.level(X) <= 0)
+    assert np.mean(inside == truth) >= 0.999
+    monkeypatch.setitem(kr.config.defaults, "query.guess_safety", 0.0)
+    polished.clear()
+    np.testing.assert_array_equal(R.contains(X), inside)
+    assert sum(polished) == len(X)
+
+
+def test_contains_of_a_linear_system_is_exact():
+    """A linear system's forward set of a ball is an exact ellipsoid; contains agrees off ±1e-9."""
+    A = np.array([[0.0, 1.0], [-2.0, -0.5]])
+    sys = ct.ss(A, np.zeros((2, 1)), np.eye(2), 0)
+    S = kr.Ball([1.0, 0.5], 0.4)
+    t = 0.7
+    R = kr.KoopmanReach(ct.nlsys(sys)).forward(S, t)
+    lo, hi = R.bounds()
+    X = lo + np.random.default_rng(4).random((20_000, 2)) * (hi - lo)
+    from scipy.linalg import expm
+    g = S.level(X @ expm(-A * t).T)
+    sure = np.abs(g) > 1e-9
+    np.testing.assert_array_equal(R.contains(X)[sure], (g <= 0)[sure])

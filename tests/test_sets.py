@@ -445,3 +445,37 @@ def test_repr() -> None:
     assert repr(LevelSet(square_sum, 2, BOX2)) == (
         "LevelSet(g=square_sum, ndim=2, bounds=([-1.0, -1.0], [1.0, 1.0]), "
         "gradient=finite differences)")
+
+
+
+@pytest.mark.parametrize("S", [
+    Ball([0.5, -1.0, 2.0], 0.7),
+    Ellipsoid([0.0, 1.0], [[2.0, 0.3], [0.3, 1.0]]),
+    Box([0.0, -1.0, 0.5], [1.0, 1.0, 0.6])])
+def test_level_slack_bounds_the_level_change_within_the_radius(S):
+    """``|g(x') − g(x)| <= level_slack(x, ρ)`` for |x' − x| = ρ; nearly attained for a quadratic.
+
+    10 radii from 1e-6 to the set's size, 400 states in twice the bounds
+    each, random displacements of length ρ (rounding allowance 1e-12
+    relative); along the gradient a quadratic level changes by ≥ 90 % of
+    the bound at ρ = 1e-4.
+    """
+    rng = np.random.default_rng(0)
+    lo, hi = S.bounds()
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    for r in np.geomspace(1e-6, half.min(), 10):
+        X = mid + half * rng.uniform(-2, 2, (400, S.ndim))
+        d = rng.normal(size=X.shape)
+        d *= r / np.linalg.norm(d, axis=1, keepdims=True)
+        change = np.abs(S.level(X + d) - S.level(X))
+        assert np.all(change <= S.level_slack(X, r) * (1 + 1e-12) + 1e-15)
+    if S.quadratic_form() is not None:
+        G = S.gradient(X)
+        u = G / np.linalg.norm(G, axis=1, keepdims=True)
+        change = np.abs(S.level(X + 1e-4 * u) - S.level(X))
+        assert np.all(change >= 0.9 * S.level_slack(X, 1e-4))
+
+
+def test_level_slack_is_unknown_for_a_level_function():
+    S = LevelSet(lambda X: np.sum(X**4, axis=1) - 1.0, 2, ([-1.0, -1.0], [1.0, 1.0]))
+    assert S.level_slack(np.zeros((3, 2)), 0.1) is None

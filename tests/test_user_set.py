@@ -38,6 +38,9 @@ def test_forward_and_backward_sets_are_exact(example):
         X = lo + rng.random((4000, 2)) * (hi - lo)
         exact = tri.level(X @ scipy.linalg.expm(sign * A * 0.8).T)
         np.testing.assert_allclose(R.level(X), exact, atol=1e-7)
+        # contains decides through the example's level_slack (no Newton) alike.
+        sure = np.abs(exact) > 1e-7
+        np.testing.assert_array_equal(R.contains(X)[sure], (exact <= 0)[sure])
 
 
 def test_support_is_the_best_vertex_image(example):

@@ -66,9 +66,11 @@ Fit (`koopreach.KoopmanReach`)
         the boundary error below this fraction of its value before them.
     ``fit.warn_factor`` (4.0)
         `AccuracyWarning` when the boundary error exceeds this times ``tol``.
-    ``fit.flow_tolerances`` ((1e-10, 1e-12))
-        DOP853 (rtol, atol) of the validation trajectories, which measure the
-        fitted flow map's error.
+    ``fit.flow_tolerances`` ((1e-8, 1e-10))
+        Loosest DOP853 (rtol, atol) of the validation trajectories, which
+        measure the fitted flow map's error: a fit with ``tol`` uses at most
+        ``1e-4·tol`` (atol in the same ratio), so the flow's own error stays
+        far below the error it measures.
     ``fit.data_tolerances`` ((1e-6, 1e-9))
         DOP853 (rtol, atol) of the data trajectories: the fit needs the field
         only at the states they visit, not accurate trajectories.
@@ -80,6 +82,12 @@ Queries (`koopreach.ReachableSet`, `koopreach.ProjectedSet`)
         the sign is not in doubt.
     ``query.bounds_pad`` (0.05)
         Padding of a reachable set's bounds, relative to the data's extent.
+    ``query.guess_safety`` (10)
+        `ReachableSet.contains` decides a state from the flow map's inverse
+        guess, without Newton's method, when its level is farther from 0 than
+        the base set's `Set.level_slack` over this many times the guess's
+        largest error on held-out states (`Segment.guess_error`); 0 polishes
+        every state.
     ``projection.trust_level`` (0.1)
         Minima of a projection up to this level are evaluated once more with
         warnings enabled; it must not exceed ``query.trust_level``.
@@ -124,10 +132,11 @@ _DEFAULTS: dict[str, Any] = {
     "fit.route": "ridge",
     "fit.bisection_gain": 0.8,
     "fit.warn_factor": 4.0,
-    "fit.flow_tolerances": (1e-10, 1e-12),
+    "fit.flow_tolerances": (1e-8, 1e-10),
     "fit.data_tolerances": (1e-6, 1e-9),
     "query.trust_level": 0.25,
     "query.bounds_pad": 0.05,
+    "query.guess_safety": 10.0,
     "projection.trust_level": 0.1,
     "union.tol": 1e-3,
     "union.support_tol": 0.01,

@@ -184,8 +184,9 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     # error and must be.
     data = _trajectories(model, X0, sign * times, defaults["fit.data_tolerances"], S,
                          horizon)
-    valid = _trajectories(model, Xv, sign * times, defaults["fit.flow_tolerances"], S,
-                          horizon)
+    rtol, atol = defaults["fit.flow_tolerances"]
+    scale = min(1.0, 1e-4 * options.tol / rtol)  # the flow's error far below tol
+    valid = _trajectories(model, Xv, sign * times, (rtol * scale, atol * scale), S, horizon)
     # Probe states only see t at a few values: check the states the fit uses.
     model.field.require_autonomous(data[::max(1, times.size // 4), ::8].reshape(-1, n).T)
     slices = np.stack([data.min(axis=1), data.max(axis=1)], axis=1)
@@ -285,6 +286,9 @@ def _fit_segment(tube: _Tube, a: int, b: int, degree: int, options: FitOptions,
                                     route=defaults["fit.route"], solver=options.solver)
     cond = report.condition
     seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)
+    # The inverse guess's error on held-out states (validation states at five
+    # of the segment's times) bounds how far an unpolished pre-image can be.
+    seg = seg.with_guess_error(tube.valid[a:b + 1:max(1, (b - a) // 4)].reshape(-1, n))
     # The segment's own error: validation states at its end mapped back over
     # its length, against their true states at its start, in units of the
     # spread of those states (≈ relative radial error on a ball).

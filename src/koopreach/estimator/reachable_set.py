@@ -15,7 +15,7 @@ from typing import Any
 
 import control as ct
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
 from .._typing import FloatArray, SeedLike, check_count
@@ -151,6 +151,43 @@ class ReachableSet(Set):
         g = self.base_set.level(X0)
         self._check_trust(X, g, ok)
         return g
+
+    def contains(self, X: ArrayLike) -> NDArray[np.bool_]:
+        """Test membership, ``level(x) <= 0``, deciding most states without Newton's method.
+
+        The pre-image's inverse guess lies within the segment's
+        `Segment.guess_error` of the polished pre-image, as measured on
+        held-out states.  A state whose guess has a base-set level farther
+        from 0 than `Set.level_slack` over ``query.guess_safety`` (10) times
+        that error has the sign of the polished level, and is decided without
+        polishing; only the others are polished.  So the answer is
+        ``level(X) <= 0`` wherever the guess error stays within ten times the
+        held-out one.  Base sets without a `level_slack` (and
+        ``method='modes'``) evaluate `level` on every state.
+
+        Parameters
+        ----------
+        X : array_like, shape (N, ndim) or (ndim,)
+            States, one per row.
+
+        Returns
+        -------
+        ndarray of bool, shape (N,)
+        """
+        X = self._check_points(X)
+        safety = float(defaults["query.guess_safety"])
+        base = self.base_set
+        if self.method == "modes" or safety <= 0 or base.level_slack(X[:1], 0.0) is None:
+            return self.level(X) <= 0.0
+
+        def settle(Y: FloatArray, radius: float) -> NDArray[np.bool_]:
+            with np.errstate(invalid="ignore"):  # NaN guesses are polished
+                return np.abs(base.level(Y)) > base.level_slack(Y, safety * radius)
+
+        p = self._fit.conjugacy.trace(X, self.t, settle=settle)
+        g = base.level(p.states)
+        self._check_trust(X, g, p.ok)
+        return g <= 0.0
 
     def gradient(self, X: ArrayLike) -> FloatArray:
         """Gradient of `level` (N, n), by the chain rule through the flow map."""

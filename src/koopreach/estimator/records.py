@@ -54,7 +54,10 @@ def fit_record(fit: Fit, prefix: str, arrays: dict[str, np.ndarray]) -> dict:
         segments.append({"start": seg.start, "stop": seg.stop,
                          "ef": _ef_record(seg.ef, f"{p}.ef", arrays),
                          "inverse": _basis_record(seg.inverse.basis, f"{p}.inverse.basis",
-                                                  arrays)})
+                                                  arrays),
+                         "start_box": None if seg.start_box is None else _basis_record(
+                             seg.start_box, f"{p}.start_box", arrays),
+                         "guess_error": seg.guess_error})
     arrays[f"{prefix}.times"], arrays[f"{prefix}.slices"] = fit.times, fit.slices
     d = fit.diagnostics
     arrays[f"{prefix}.region.lower"], arrays[f"{prefix}.region.upper"] = d.region
@@ -74,8 +77,13 @@ def fit_from_record(meta: dict, prefix: str, arrays: Any, base_set: Any) -> Fit:
         p = f"{prefix}.seg{k}"
         inverse = _basis(sm["inverse"], f"{p}.inverse.basis", arrays).polynomial(
             arrays[f"{p}.inverse.coef"])
+        # Records written before these fields existed lack them: no start
+        # box, unknown guess error (every row is polished).
+        box = sm.get("start_box")
         segments.append(Segment(sm["start"], sm["stop"], _ef(sm["ef"], f"{p}.ef", arrays),
-                                inverse, arrays[f"{p}.chord"]))
+                                inverse, arrays[f"{p}.chord"],
+                                None if box is None else _basis(box, f"{p}.start_box", arrays),
+                                sm.get("guess_error")))
     d = meta["diagnostics"]
     diagnostics = FitDiagnostics(d["degree"], d["n_segments"], d["residual"],
                                  d["condition_number"], d["boundary_error"],

@@ -18,6 +18,7 @@ construction.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -34,6 +35,9 @@ __all__ = ["Conjugacy", "Pullback", "Segment"]
 REGION_LIMIT = 1.25
 #: Rows mapped at once by `Conjugacy.pullback` and `Conjugacy.pushforward`.
 CHUNK_ROWS = 1 << 15
+#: ``settle(Y, radius)``: the rows of pre-images Y (N, n), each known to within
+#: `radius` (state units), whose answer needs no polishing (see `Conjugacy.trace`).
+Settle = Callable[[np.ndarray, float], np.ndarray]
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +61,11 @@ class Segment:
         (padded 5 %), as a degree-1 basis for its scaled coordinates: where
         every pre-image at `start` must have its Φ (see `map`).  None: the
         box of Φ on all the segment's data (the inverse's basis box).
+    guess_error : float or None
+        Largest distance ``|inverse(Φ(x)) − x|`` (state units) of the inverse
+        guess on held-out states of the segment (`with_guess_error`): how far
+        an unpolished pre-image can be from the polished one.  None: unknown
+        (every row is polished).
     """
 
     start: float
@@ -65,6 +74,7 @@ class Segment:
     inverse: Polynomial
     chord: np.ndarray
     start_box: Basis | None = None
+    guess_error: float | None = None
 
     @classmethod
     def fit(cls, start: float, stop: float, ef: Eigenfunctions, X: np.ndarray, *,
@@ -104,6 +114,21 @@ class Segment:
         pad = 0.05 * (hi - lo) + 1e-12
         return dataclasses.replace(self, start_box=LegendreBasis(lo - pad, hi + pad, 1))
 
+    def with_guess_error(self, X: np.ndarray) -> Segment:
+        """This segment with `guess_error` measured on held-out states X (K, n).
+
+        Rows outside the fitted region are ignored (queries there are
+        polished, see `map`); with none left the error is unknown (None).
+        """
+        X = np.asarray(X, float)
+        X = X[self.in_region(X)]
+        if X.shape[0] == 0:
+            return dataclasses.replace(self, guess_error=None)
+        with np.errstate(all="ignore"):
+            err = np.linalg.norm(self.inverse(self.ef(X))[0] - X, axis=1)
+        worst = float(np.max(err))
+        return dataclasses.replace(self, guess_error=worst if np.isfinite(worst) else None)
+
     def flow(self, X: np.ndarray, tau: float, jacobian: bool = False
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Map states X (N, n) by the flow over signed time `tau`.
@@ -141,9 +166,15 @@ class Segment:
         """
         return self._map(X, self.ef.evolution(tau), jacobian, to_start)
 
-    def _map(self, X: np.ndarray, E: np.ndarray, jacobian: bool, to_start: bool
+    def _map(self, X: np.ndarray, E: np.ndarray, jacobian: bool, to_start: bool,
+             settle: Settle | None = None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-        """`map` with the evolution matrix E = E(τ) (n, n) given, or one per row (N, n, n)."""
+        """`map` with the evolution matrix E = E(τ) (n, n) given, or one per row (N, n, n).
+
+        With `settle` (and a known `guess_error`), the rows of the inverse
+        guess Y for which ``settle(Y, guess_error)`` is True keep the guess:
+        they are not polished by Newton's method (see `Conjugacy.trace`).
+        """
         with np.errstate(all="ignore"):  # far rows overflow; they are flagged
             if jacobian:
                 P, D = self.ef.values_and_jacobian(X)
@@ -164,6 +195,10 @@ class Segment:
         # in many dimensions misses states the region holds) decides trust.
         solve = reached if tight else np.ones(X.shape[0], bool)
         ok = np.zeros(X.shape[0], bool)
+        if settle is not None and self.guess_error is not None and not jacobian:
+            rows = np.flatnonzero(solve)
+            done = rows[np.asarray(settle(Y[rows], self.guess_error), bool)]
+            ok[done], solve[done] = True, False
         if solve.any():
             Y[solve], ok[solve] = self.ef.inverse(Pt[solve], Y[solve], chord=self.chord)
         ok &= (reached if tight else self.in_region(X)) & self.in_region(Y)
@@ -208,7 +243,7 @@ class Conjugacy:
         return p.states, p.ok, p.jacobian
 
     def trace(self, X: np.ndarray, t: float, jacobian: bool = False, *,
-              chunk: int = CHUNK_ROWS) -> Pullback:
+              chunk: int = CHUNK_ROWS, settle: Settle | None = None) -> Pullback:
         """`pullback` with the rows that were not reached from the base set.
 
         A row is not reached when, at a segment with a `Segment.start_box`,
@@ -221,10 +256,21 @@ class Conjugacy:
         Rows are mapped `chunk` at a time (the temporaries stay a few
         ``(chunk, n, n)`` arrays); each row's answer is independent of the
         others and of `chunk`.
+
+        `settle` lets a caller that only needs a yes/no answer about the
+        pre-image skip Newton's method: in the last map (onto the base set's
+        time), the rows of the inverse guess Y for which
+        ``settle(Y, guess_error)`` is True keep the guess, which lies within
+        the segment's `Segment.guess_error` of the polished pre-image (as
+        measured on held-out states; the caller adds its own safety factor).
+        Their ``states`` are then that accurate only, and their ``ok`` says
+        they stayed in the fitted region.  Not with `jacobian`.
         """
         self._check_time(t)
         if not isinstance(chunk, (int, np.integer)) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+        if settle is not None and jacobian:
+            raise ValueError("settle= needs jacobian=False: a settled row is not polished")
         X = np.asarray(X, float)
         N, n = X.shape
         out = Pullback(np.empty((N, n)), np.empty(N, bool),
@@ -233,7 +279,7 @@ class Conjugacy:
                  for seg in reversed(self.segments) if seg.start < t]
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            Y, ok, J, reached = self._pullback(X[sl], steps, jacobian)
+            Y, ok, J, reached = self._pullback(X[sl], steps, jacobian, settle)
             out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
             if jacobian:
                 out.jacobian[sl] = J
@@ -284,17 +330,23 @@ class Conjugacy:
             raise ValueError(f"t={t} exceeds the fitted horizon {self.horizon}")
 
     @staticmethod
-    def _pullback(X: np.ndarray, steps: list[tuple[Segment, np.ndarray]], jacobian: bool
+    def _pullback(X: np.ndarray, steps: list[tuple[Segment, np.ndarray]], jacobian: bool,
+                  settle: Settle | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
-        """Compose the segments' maps, latest first, over the (segment, E) `steps`."""
+        """Compose the segments' maps, latest first, over the (segment, E) `steps`.
+
+        `settle` applies to the last map only: the earlier ones feed the next
+        segment and are always polished.
+        """
         N, n = X.shape
         Y = X.copy()
         ok = np.ones(N, bool)
         reached = np.ones(N, bool)
         J = np.tile(np.eye(n), (N, 1, 1)) if jacobian else None
-        for seg, E in steps:
+        for i, (seg, E) in enumerate(steps):
             live = np.flatnonzero(reached)  # rows a start box rejected are settled: outside
-            Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, True)
+            Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, True,
+                                               settle if i + 1 == len(steps) else None)
             Y[live] = Yk
             if seg.start_box is not None:
                 reached[live] = reached_k

@@ -347,6 +347,36 @@ class Set(abc.ABC):
         """
         return np.asarray(self.sample(n, seed=seed), dtype=float)
 
+    def level_slack(self, X: ArrayLike, radius: float) -> FloatArray | None:
+        """A bound on how far the level can change within `radius` of each state.
+
+        ``|g(x') − g(x)| <= slack(x)`` for every ``x'`` with ``|x' − x| <= radius``
+        (Euclidean norm, state units).  A membership query that knows its
+        states only to within `radius` (the inverse guess of a flow map) then
+        decides the rows with ``|g(x)| > slack(x)`` without refining them.
+        The default is exact for a quadratic level (`quadratic_form`):
+        ``2 |M(x − c)| ρ + ‖M‖₂ ρ²``; None where no bound is known (every row
+        is refined).
+
+        Parameters
+        ----------
+        X : array_like, shape (N, ndim) or (ndim,)
+            Points, one per row.
+        radius : float
+            The uncertainty ρ >= 0 of each point (state units).
+
+        Returns
+        -------
+        ndarray, shape (N,), or None
+        """
+        form = self.quadratic_form()
+        if form is None:
+            return None
+        c, M = form
+        D = self._check_points(X) - c
+        return (2.0 * radius * np.linalg.norm(D @ M, axis=1)
+                + float(np.linalg.norm(M, 2)) * radius**2)
+
     def quadratic_form(self) -> tuple[FloatArray, FloatArray] | None:
         """``(c, M)`` when the level is exactly ``(x − c)ᵀM(x − c) − 1``, else None.
 

@@ -244,6 +244,11 @@ class Box(_ArrayFields, Set):
         """Return the box itself; see `Set.bounds`."""
         return self.lower, self.upper
 
+    def level_slack(self, X: ArrayLike, radius: float) -> FloatArray:
+        """``ρ / min_i h_i``: g is Lipschitz with that constant; see `Set.level_slack`."""
+        half = (self.upper - self.lower) / 2
+        return np.full(self._check_points(X).shape[0], radius / float(half.min()))
+
     def contains(self, X: ArrayLike) -> NDArray[np.bool_]:
         """Test ``lower <= x <= upper`` exactly; see `Set.contains`."""
         X = self._check_points(X)
