@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import control as ct
 import numpy as np
 import pytest
@@ -96,8 +98,9 @@ def test_contains_decides_from_the_guess_as_the_polished_level_does(
     samples pushed to t, moved radially), where a wrong decision would show:
     the answers equal ``level(X) <= 0`` state by state and agree with DOP853
     (rtol 1e-10) on ≥ 99.9 %; fewer than 2 % of the states are polished
-    (measured: 0.04 % forward, 0.1 % backward).  With ``query.guess_safety``
-    0 every state is polished, with the same answers.
+    (measured: 0.005 % forward, 0.2 % backward).  With ``query.guess_safety``
+    0 every state is polished, with the same answers.  4000 states anywhere
+    in twice the set's bounds agree with DOP853 on ≥ 99.9 %.
     """
     from koopreach.koopman.flow import flow
     from koopreach.systems.dynamics import vector_field
@@ -112,8 +115,20 @@ def test_contains_decides_from_the_guess_as_the_polished_level_does(
     X = X[ok]
     field = vector_field(kr.quarter_car())
     sign = -1.0 if direction == "forward" else 1.0
-    truth = base.contains(flow(field, X.T, np.array([0.0, sign * t]), rtol=1e-10,
-                               atol=1e-12)[:, :, -1].T)
+
+    def truth_of(Y: np.ndarray) -> np.ndarray:
+        return base.contains(flow(field, Y.T, np.array([0.0, sign * t]), rtol=1e-10,
+                                  atol=1e-12)[:, :, -1].T)
+
+    truth = truth_of(X)
+    # States anywhere in the set's bounds, widened 2x (most far from the set,
+    # where the guess extrapolates and start boxes reject): against DOP853.
+    lo, hi = R.bounds()
+    far = (lo + hi) / 2 + (hi - lo) * rng.uniform(-1.0, 1.0, (4000, 4))
+    with warnings.catch_warnings():  # some far states leave the fitted region
+        warnings.simplefilter("ignore", kr.AccuracyWarning)
+        answer = R.contains(far)
+    assert np.mean(answer == truth_of(far)) >= 0.999
     polished = _polished_rows(monkeypatch)
     inside = R.contains(X)
     assert sum(polished) < 0.02 * len(X)
@@ -125,8 +140,13 @@ def test_contains_decides_from_the_guess_as_the_polished_level_does(
     assert sum(polished) == len(X)
 
 
-def test_contains_of_a_linear_system_is_exact():
-    """A linear system's forward set of a ball is an exact ellipsoid; contains agrees off ±1e-9."""
+def test_contains_of_a_linear_system_is_exact(monkeypatch):
+    """A linear system's forward set of a ball is an exact ellipsoid; contains agrees off ±1e-9.
+
+    Uniform states in the set's bounds: fewer than 10 % are polished (measured
+    4.2 %: those whose target or guess lies outside the data's boxes, where the
+    guess error was not measured).
+    """
     A = np.array([[0.0, 1.0], [-2.0, -0.5]])
     sys = ct.ss(A, np.zeros((2, 1)), np.eye(2), 0)
     S = kr.Ball([1.0, 0.5], 0.4)
@@ -137,4 +157,6 @@ def test_contains_of_a_linear_system_is_exact():
     from scipy.linalg import expm
     g = S.level(X @ expm(-A * t).T)
     sure = np.abs(g) > 1e-9
+    polished = _polished_rows(monkeypatch)
     np.testing.assert_array_equal(R.contains(X)[sure], (g <= 0)[sure])
+    assert sum(polished) < 0.1 * len(X)

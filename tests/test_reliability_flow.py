@@ -78,6 +78,18 @@ def test_slow_blow_ups_are_named_too(power, t_blow):
     assert err.value.t == pytest.approx(t_blow, rel=1e-6)
 
 
+def test_escape_past_overflow_at_a_loose_tolerance_is_a_blow_up():
+    """At rtol 1e-3 a step of x' = x³ lands where f overflows before the step size collapses.
+
+    Before: a ValueError about the update function's domain.
+    """
+    with pytest.raises(IntegrationError, match="1 of 2 trajectories escape to infinity") as err:
+        flow(lambda X: X * X * X, np.array([[1.023, 0.0]]), np.linspace(0.0, 5.0, 33),
+             rtol=1e-3, atol=1e-6)
+    assert err.value.trajectories == (0,)
+    assert 0.47 < err.value.t < 1.0  # blow-up at 1/(2·1.023²) = 0.478 s
+
+
 def test_non_finite_initial_state():
     with pytest.raises(ValueError, match=r"X0 must be finite; trajectories 1"):
         flow(square, np.array([[0.1, np.nan]]), [0.0, 1.0])

@@ -479,3 +479,21 @@ def test_level_slack_bounds_the_level_change_within_the_radius(S):
 def test_level_slack_is_unknown_for_a_level_function():
     S = LevelSet(lambda X: np.sum(X**4, axis=1) - 1.0, 2, ([-1.0, -1.0], [1.0, 1.0]))
     assert S.level_slack(np.zeros((3, 2)), 0.1) is None
+
+
+def test_level_slack_of_a_redefined_level_or_a_huge_ball():
+    """A subclass that rescales the level gets no inherited slack; r = 1e200 does not overflow."""
+
+    class Steep(Box):
+        def level(self, X):
+            return 100.0 * Box.level(self, X)
+
+    class SteepBall(Ball):
+        def level(self, X):
+            return 100.0 * Ball.level(self, X)
+
+    assert Steep([0.0], [1.0]).level_slack(np.zeros((2, 1)), 0.01) is None
+    assert SteepBall([0.0], 1.0).level_slack(np.zeros((2, 1)), 0.01) is None
+    huge = Ball([0.0, 0.0], 1e200)
+    np.testing.assert_allclose(huge.level_slack(np.array([[1e200, 0.0]]), 1e198),
+                               [2e-2 + 1e-4], rtol=1e-12)

@@ -38,8 +38,9 @@ Fit (`koopreach.KoopmanReach`)
     ``fit.n_validation`` (256)
         Trajectories from the set's boundary that validate a fit (never fitted).
     ``fit.trajectories`` ((300, 1500, 2))
-        Data trajectories per fit: ``clip(per_term · M, low, high)`` for a basis
-        of M terms (``n_trajectories`` overrides).
+        Data trajectories per fit: ``clip(per_term · M, low, high)`` for the
+        basis of the first degree of the ladder, M terms (``n_trajectories``
+        overrides).
     ``fit.timepts`` ((33, 16))
         Time grid of the data: at least the first number of points, and the
         second per period of the fastest eigenvalue.
@@ -71,7 +72,7 @@ Fit (`koopreach.KoopmanReach`)
         measure the fitted flow map's error: a fit with ``tol`` uses at most
         ``1e-4·tol`` (atol in the same ratio), so the flow's own error stays
         far below the error it measures.
-    ``fit.data_tolerances`` ((1e-6, 1e-9))
+    ``fit.data_tolerances`` ((1e-4, 1e-7))
         DOP853 (rtol, atol) of the data trajectories: the fit needs the field
         only at the states they visit, not accurate trajectories.
 
@@ -133,7 +134,7 @@ _DEFAULTS: dict[str, Any] = {
     "fit.bisection_gain": 0.8,
     "fit.warn_factor": 4.0,
     "fit.flow_tolerances": (1e-8, 1e-10),
-    "fit.data_tolerances": (1e-6, 1e-9),
+    "fit.data_tolerances": (1e-4, 1e-7),
     "query.trust_level": 0.25,
     "query.bounds_pad": 0.05,
     "query.guess_safety": 10.0,

@@ -175,7 +175,10 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     ladder = degrees(n, options.degree)
     low, high, per_term = defaults["fit.trajectories"]
     largest = basis_size(options.basis, n, max(ladder))
-    n_traj = options.n_trajectories or int(min(max(low, per_term * largest), high))
+    # Sized for the first degree, which most fits stop at; a higher one
+    # still finds ``fit.points_per_term`` rows per term on the grid.
+    first = basis_size(options.basis, n, ladder[0])
+    n_traj = options.n_trajectories or int(min(max(low, per_term * first), high))
     X0 = initial_states(S, n_traj, rng)
     Xv = S.sample_boundary(defaults["fit.n_validation"], seed=rng)
     times = time_grid(model, horizon)
@@ -285,10 +288,15 @@ def _fit_segment(tube: _Tube, a: int, b: int, degree: int, options: FitOptions,
                                     options.basis.on_data(X, degree),
                                     route=defaults["fit.route"], solver=options.solver)
     cond = report.condition
-    seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)
-    # The inverse guess's error on held-out states (validation states at five
-    # of the segment's times) bounds how far an unpolished pre-image can be.
-    seg = seg.with_guess_error(tube.valid[a:b + 1:max(1, (b - a) // 4)].reshape(-1, n))
+    # The start box (Φ-box of the trajectories' states at the segment's start,
+    # data and validation) lets `contains` reject far states after one Φ.
+    seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X,
+                      start_states=np.vstack([tube.data[a], tube.valid[a]]))
+    # The inverse guess's error on held-out states (validation states at every
+    # ((b − a) // 4)-th grid time of the segment, and at its end) estimates how
+    # far an unpolished pre-image can be.
+    picked = sorted({*range(a, b + 1, max(1, (b - a) // 4)), b})
+    seg = seg.with_guess_error(tube.valid[picked].reshape(-1, n))
     # The segment's own error: validation states at its end mapped back over
     # its length, against their true states at its start, in units of the
     # spread of those states (≈ relative radial error on a ball).
@@ -328,7 +336,7 @@ def _boundary_error(conj: Conjugacy, S: Any, valid: FloatArray, times: FloatArra
     """
     worst = 0.0
     for k in sorted({(times.size - 1) * j // 4 for j in range(1, 5)}):
-        X0, ok, _ = conj.pullback(valid[k], times[k])
+        X0, ok, _ = conj.pullback(valid[k], times[k], reject=False)
         dist = np.abs(S.level(X0)) / np.maximum(np.linalg.norm(S.gradient(X0), axis=1), 1e-300)
         dist = np.where(ok & np.isfinite(dist), dist, R)
         worst = max(worst, float(np.mean(dist)) / R)

@@ -63,9 +63,11 @@ class Segment:
         box of Φ on all the segment's data (the inverse's basis box).
     guess_error : float or None
         Largest distance ``|inverse(Φ(x)) − x|`` (state units) of the inverse
-        guess on held-out states of the segment (`with_guess_error`): how far
-        an unpolished pre-image can be from the polished one.  None: unknown
-        (every row is polished).
+        guess on held-out states of the segment (`with_guess_error`; the fit
+        uses its validation states, on trajectories from the base set's
+        boundary): an estimate of how far an unpolished pre-image inside the
+        data's boxes is from the polished one.  None: unknown (every row is
+        polished).
     """
 
     start: float
@@ -193,10 +195,17 @@ class Segment:
         # the eigenfunctions extrapolate to (exact for a linear system), flagged.
         # The state region (not the Φ-box of a few hundred trajectories, which
         # in many dimensions misses states the region holds) decides trust.
-        solve = reached if tight else np.ones(X.shape[0], bool)
+        solve = reached.copy() if tight else np.ones(X.shape[0], bool)
         ok = np.zeros(X.shape[0], bool)
         if settle is not None and self.guess_error is not None and not jacobian:
-            rows = np.flatnonzero(solve)
+            # Only where the guess error was measured: X in the fitted region
+            # (`reached` holds that), its target and the guess inside the
+            # data's boxes (no extrapolation allowance); others are polished.
+            with np.errstate(all="ignore"):
+                inside = (reached
+                          & (np.abs(self.inverse.basis.scale(Pt)).max(axis=1) <= 1.0)
+                          & (np.abs(self.ef.basis.scale(Y)).max(axis=1) <= 1.0))
+            rows = np.flatnonzero(solve & inside)
             done = rows[np.asarray(settle(Y[rows], self.guess_error), bool)]
             ok[done], solve[done] = True, False
         if solve.any():
@@ -232,18 +241,21 @@ class Conjugacy:
         return self.segments[-1].stop
 
     def pullback(self, X: np.ndarray, t: float, jacobian: bool = False, *,
-                 chunk: int = CHUNK_ROWS) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+                 chunk: int = CHUNK_ROWS, reject: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Map states at elapsed time `t` back to the base set's time.
 
         For a forward tube this is ``s_{−t}``; for a backward tube ``s_{+t}``.
         Returns ``(X0, ok, J)`` as `Segment.flow`, composed over segments;
-        `trace` also says which rows provably left the fitted region.
+        `trace` also says which rows provably left the fitted region (and
+        explains `reject`).
         """
-        p = self.trace(X, t, jacobian, chunk=chunk)
+        p = self.trace(X, t, jacobian, chunk=chunk, reject=reject)
         return p.states, p.ok, p.jacobian
 
     def trace(self, X: np.ndarray, t: float, jacobian: bool = False, *,
-              chunk: int = CHUNK_ROWS, settle: Settle | None = None) -> Pullback:
+              chunk: int = CHUNK_ROWS, settle: Settle | None = None,
+              reject: bool = True) -> Pullback:
         """`pullback` with the rows that were not reached from the base set.
 
         A row is not reached when, at a segment with a `Segment.start_box`,
@@ -251,7 +263,10 @@ class Conjugacy:
         the region the data trajectories start from, which contains the base
         set (the data start in and on a shell around it).  So an unreached
         row is outside the reachable set, whatever the extrapolated
-        ``states`` give.  Segments without a start box reach every row.
+        ``states`` give.  Segments without a start box reach every row, and
+        so does every segment with ``reject=False`` (every row is inverted,
+        as without start boxes: for callers that need the extrapolated
+        values, such as a level function that must stay finite).
 
         Rows are mapped `chunk` at a time (the temporaries stay a few
         ``(chunk, n, n)`` arrays); each row's answer is independent of the
@@ -279,7 +294,7 @@ class Conjugacy:
                  for seg in reversed(self.segments) if seg.start < t]
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            Y, ok, J, reached = self._pullback(X[sl], steps, jacobian, settle)
+            Y, ok, J, reached = self._pullback(X[sl], steps, jacobian, settle, reject)
             out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
             if jacobian:
                 out.jacobian[sl] = J
@@ -331,7 +346,7 @@ class Conjugacy:
 
     @staticmethod
     def _pullback(X: np.ndarray, steps: list[tuple[Segment, np.ndarray]], jacobian: bool,
-                  settle: Settle | None = None
+                  settle: Settle | None = None, reject: bool = True
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
         """Compose the segments' maps, latest first, over the (segment, E) `steps`.
 
@@ -345,10 +360,10 @@ class Conjugacy:
         J = np.tile(np.eye(n), (N, 1, 1)) if jacobian else None
         for i, (seg, E) in enumerate(steps):
             live = np.flatnonzero(reached)  # rows a start box rejected are settled: outside
-            Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, True,
+            Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, reject,
                                                settle if i + 1 == len(steps) else None)
             Y[live] = Yk
-            if seg.start_box is not None:
+            if reject and seg.start_box is not None:
                 reached[live] = reached_k
             ok[live] &= ok_k
             if jacobian:
@@ -376,7 +391,8 @@ class Pullback(NamedTuple):
     states : ndarray (N, n)
         The pre-images (state units); extrapolated where not ``ok``.
     ok : ndarray (N,) bool
-        Rows whose every Newton solve converged inside the fitted region.
+        Rows whose every Newton solve converged inside the fitted region
+        (for a row a `settle` accepted: whose guess lies inside it).
     jacobian : ndarray (N, n, n) or None
         ∂states/∂X when asked.
     reached : ndarray (N,) bool

@@ -87,6 +87,10 @@ def _listed(idx: np.ndarray) -> str:
     return shown + (f", ... ({idx.size} in all)" if idx.size > _MAX_LISTED else "")
 
 
+#: A state this large (any coordinate) has escaped: no model's domain reaches it.
+_ESCAPED = 1e100
+
+
 def _blow_up(t: float, X0: np.ndarray, Y: np.ndarray, cols: np.ndarray, rate: np.ndarray
              ) -> IntegrationError:
     """The error for trajectories `cols` (fastest first) that blow up near time t (s)."""
@@ -201,7 +205,17 @@ def _steps(field: Field | TimeField, X0: np.ndarray, t0: float, t1: float, rtol:
         Y = y.reshape(n, N)
         F = evaluate(t, Y)
         if not np.isfinite(F).all():
-            j = np.flatnonzero(~np.isfinite(F).all(axis=0))[0]
+            bad = np.flatnonzero(~np.isfinite(F).all(axis=0))
+            j = bad[0]
+            if np.all(np.abs(Y[:, bad]).max(axis=0) >= _ESCAPED):
+                # A large step of a loose tolerance can land an escaping
+                # trajectory where f overflows before the step size collapses.
+                raise IntegrationError(
+                    f"{bad.size} of {N} trajectories escape to infinity near t={t:.6g} s, "
+                    f"indices {_listed(bad)}: trajectory {j}, from x0={_fmt(X0[:, j])}, is at "
+                    f"x={_fmt(Y[:, j])}, where the field overflows. Use a horizon shorter than "
+                    f"{abs(t):.6g} s or a smaller set that excludes these initial states",
+                    float(t), tuple(int(c) for c in bad))
             raise ValueError(
                 f"the vector field is not finite on trajectory {j} (from x0={_fmt(X0[:, j])})"
                 f" at t={t:.6g} s: f({_fmt(Y[:, j])}) = {_fmt(F[:, j])}; the update function"

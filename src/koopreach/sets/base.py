@@ -354,9 +354,10 @@ class Set(abc.ABC):
         (Euclidean norm, state units).  A membership query that knows its
         states only to within `radius` (the inverse guess of a flow map) then
         decides the rows with ``|g(x)| > slack(x)`` without refining them.
-        The default is exact for a quadratic level (`quadratic_form`):
-        ``2 |M(x − c)| ρ + ‖M‖₂ ρ²``; None where no bound is known (every row
-        is refined).
+        The default holds for a quadratic level (`quadratic_form`):
+        ``2 |M(x − c)| ρ + ‖M‖₂ ρ²`` (tight for a ball); None where no bound
+        is known (every row is refined).  A set type that knows a bound (a
+        Lipschitz constant of its level) may override it.
 
         Parameters
         ----------

@@ -124,6 +124,17 @@ class Ball(_ArrayFields, Set):
         u = c / norm if norm > 0 else np.zeros_like(c)
         return float(c @ self.center) + self.radius * norm, self.center + self.radius * u
 
+    def level_slack(self, X: ArrayLike, radius: float) -> FloatArray | None:
+        """``2|D| s + s²`` with ``D = (x − c)/r``, ``s = ρ/r`` (tight); see `Set.level_slack`.
+
+        Scaled by r first, as `level` is, so that huge radii do not overflow.
+        """
+        if type(self).level is not Ball.level:
+            return super().level_slack(X, radius)
+        D = (self._check_points(X) - self.center) / self.radius
+        s = radius / self.radius
+        return 2.0 * s * np.linalg.norm(D, axis=1) + s * s
+
     def quadratic_form(self) -> tuple[FloatArray, FloatArray] | None:
         """``(c, I/r²)``; None for a subclass that redefines the level."""
         if type(self).level is not Ball.level:
@@ -244,8 +255,13 @@ class Box(_ArrayFields, Set):
         """Return the box itself; see `Set.bounds`."""
         return self.lower, self.upper
 
-    def level_slack(self, X: ArrayLike, radius: float) -> FloatArray:
-        """``ρ / min_i h_i``: g is Lipschitz with that constant; see `Set.level_slack`."""
+    def level_slack(self, X: ArrayLike, radius: float) -> FloatArray | None:
+        """``ρ / min_i h_i``: g is Lipschitz with that constant; see `Set.level_slack`.
+
+        None for a subclass that redefines the level.
+        """
+        if type(self).level is not Box.level:
+            return super().level_slack(X, radius)
         half = (self.upper - self.lower) / 2
         return np.full(self._check_points(X).shape[0], radius / float(half.min()))
 
