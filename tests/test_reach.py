@@ -274,3 +274,31 @@ def test_empty_batch():
     R = kr.KoopmanReach(kr.quarter_car()).forward(PAPER_BALL, 0.5)
     assert R.level(np.zeros((0, 4))).shape == (0,)
     assert R.gradient(np.zeros((0, 4))).shape == (0, 4)
+
+
+
+def test_a_higher_degree_gets_the_data_its_basis_asks_for(monkeypatch):
+    """The tube grows with the degree ladder: each degree fits on ``2·M`` trajectories.
+
+    The data trajectories are sized for the first degree (``fit.trajectories``:
+    max(300, 2·126) = 300 for the quarter car at degree 5); a tol no fit
+    meets climbs to degree 7 (330 terms), whose segments, bisected, must see
+    660.  Before, a fit sized for the largest degree held 660 from the start,
+    and sizing for the first alone left degree 7 with 300.
+    """
+    import koopreach.estimator.fitting as fitting
+
+    seen: list[tuple[int, int]] = []
+    original = fitting._fit_segment
+
+    def counting(tube, a, b, degree, options, rng):
+        seen.append((degree, tube.data.shape[1]))
+        return original(tube, a, b, degree, options, rng)
+
+    monkeypatch.setattr(fitting, "_fit_segment", counting)
+    reach = kr.KoopmanReach(kr.quarter_car(), tol=1e-12, max_segments=2)
+    with pytest.warns(kr.AccuracyWarning):
+        reach.forward(kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), 0.5)
+    assert seen[0] == (5, 300)
+    assert {d for d, _ in seen} == {5, 7} and len(seen) >= 3
+    assert all(count == 660 for d, count in seen if d == 7)

@@ -38,8 +38,9 @@ Fit (`koopreach.KoopmanReach`)
     ``fit.n_validation`` (256)
         Trajectories from the set's boundary that validate a fit (never fitted).
     ``fit.trajectories`` ((300, 1500, 2))
-        Data trajectories per fit: ``clip(per_term · M, low, high)`` for the
-        basis of the first degree of the ladder, M terms (``n_trajectories``
+        Data trajectories per fit: ``clip(per_term · M, low, high)`` for a
+        basis of M terms, first for the first degree of the ladder; more are
+        added when the fit climbs to a larger basis (``n_trajectories``
         overrides).
     ``fit.timepts`` ((33, 16))
         Time grid of the data: at least the first number of points, and the

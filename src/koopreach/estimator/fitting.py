@@ -10,6 +10,7 @@ The tunables are ``fit.*`` in `koopreach.config.defaults`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -173,13 +174,10 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     n = model.xeq.size
     rng = np.random.default_rng(options.seed)
     ladder = degrees(n, options.degree)
-    low, high, per_term = defaults["fit.trajectories"]
     largest = basis_size(options.basis, n, max(ladder))
-    # Sized for the first degree, which most fits stop at; a higher one
-    # still finds ``fit.points_per_term`` rows per term on the grid.
-    first = basis_size(options.basis, n, ladder[0])
-    n_traj = options.n_trajectories or int(min(max(low, per_term * first), high))
-    X0 = initial_states(S, n_traj, rng)
+    # Sized for the first degree, which most fits stop at: `_refine` adds
+    # trajectories when it climbs to a larger basis.
+    X0 = initial_states(S, _n_trajectories(options, n, ladder[0]), rng)
     Xv = S.sample_boundary(defaults["fit.n_validation"], seed=rng)
     times = time_grid(model, horizon)
     # The fit needs f only at the data states, so the data trajectories need
@@ -192,12 +190,13 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     valid = _trajectories(model, Xv, sign * times, (rtol * scale, atol * scale), S, horizon)
     # Probe states only see t at a few values: check the states the fit uses.
     model.field.require_autonomous(data[::max(1, times.size // 4), ::8].reshape(-1, n).T)
-    slices = np.stack([data.min(axis=1), data.max(axis=1)], axis=1)
     region = options.region
     fit_data = None if region is None else region.sample(
         defaults["fit.points_per_term"] * largest, seed=rng)
     tube = _Tube(model, data, valid, times, sign, fit_data)
-    conj, info = _refine(tube, S, ladder, options, rng)
+    conj, info, tube = _refine(tube, S, ladder, options, rng)
+    data = tube.data
+    slices = np.stack([data.min(axis=1), data.max(axis=1)], axis=1)
     allX = data.reshape(-1, n) if fit_data is None else fit_data
     diagnostics = FitDiagnostics(info["degree"], info["n_segments"], info["residual"],
                                  info["condition_number"], info["boundary_error"],
@@ -221,20 +220,43 @@ def _trajectories(model: Model, X0: FloatArray, timepts: FloatArray,
                                exc.t, exc.trajectories) from exc
 
 
+def _n_trajectories(options: FitOptions, n: int, degree: int) -> int:
+    """Data trajectories for a basis of `degree` (``fit.trajectories``, or the user's number)."""
+    if options.n_trajectories:
+        return options.n_trajectories
+    low, high, per_term = defaults["fit.trajectories"]
+    return int(min(max(low, per_term * basis_size(options.basis, n, degree)), high))
+
+
+def _grown(tube: _Tube, S: Any, count: int, rng: np.random.Generator) -> _Tube:
+    """The tube with data trajectories added from new initial states, up to `count`."""
+    have = tube.data.shape[1]
+    if tube.fit_data is not None or count <= have:
+        return tube
+    more = _trajectories(tube.model, initial_states(S, count - have, rng),
+                         tube.sign * tube.times, defaults["fit.data_tolerances"], S,
+                         float(tube.times[-1]))
+    return dataclasses.replace(tube, data=np.concatenate([tube.data, more], axis=1))
+
+
 def _refine(tube: _Tube, S: Any, ladder: tuple[int, ...], options: FitOptions,
-            rng: np.random.Generator) -> tuple[Conjugacy, dict[str, Any]]:
+            rng: np.random.Generator) -> tuple[Conjugacy, dict[str, Any], _Tube]:
     """Climb the degree ladder on one segment, bisecting the worst segments, until ``tol``.
 
     At each degree one segment is fitted first.  The horizon is bisected at
     that degree before the next is tried when the next degree's basis is
     more than ``fit.bisect_first_growth`` times larger (two segments cost
     about twice one; degree 3 → 5 at n = 8 costs 7.8× the terms), and always
-    at the last degree.  A fixed region admits one segment only.
+    at the last degree.  A fixed region admits one segment only.  Each degree
+    gets the data trajectories its basis asks for (``fit.trajectories``):
+    the tube grows as the ladder climbs.  Returns the best conjugacy, its
+    diagnostics and the tube as grown.
     """
     R = set_size(S)
     n = tube.model.xeq.size
     best = None
     for i, deg in enumerate(ladder):
+        tube = _grown(tube, S, _n_trajectories(options, n, deg), rng)
         segs = [_fit_segment(tube, 0, tube.times.size - 1, deg, options, rng)]
         here = _assess(tube, segs, S, R, deg)
         if here[1]["boundary_error"] > options.tol and (
@@ -244,7 +266,7 @@ def _refine(tube: _Tube, S: Any, ladder: tuple[int, ...], options: FitOptions,
         best = _better(best, here)
         if best[1]["boundary_error"] <= options.tol:
             break
-    return best
+    return (*best, tube)
 
 
 def _bisect(tube: _Tube, S: Any, R: float, segs: list[_Piece], deg: int, best: tuple,
@@ -288,10 +310,7 @@ def _fit_segment(tube: _Tube, a: int, b: int, degree: int, options: FitOptions,
                                     options.basis.on_data(X, degree),
                                     route=defaults["fit.route"], solver=options.solver)
     cond = report.condition
-    # The start box (Φ-box of the trajectories' states at the segment's start,
-    # data and validation) lets `contains` reject far states after one Φ.
-    seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X,
-                      start_states=np.vstack([tube.data[a], tube.valid[a]]))
+    seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)
     # The inverse guess's error on held-out states (validation states at every
     # ((b − a) // 4)-th grid time of the segment, and at its end) estimates how
     # far an unpolished pre-image can be.
@@ -336,7 +355,7 @@ def _boundary_error(conj: Conjugacy, S: Any, valid: FloatArray, times: FloatArra
     """
     worst = 0.0
     for k in sorted({(times.size - 1) * j // 4 for j in range(1, 5)}):
-        X0, ok, _ = conj.pullback(valid[k], times[k], reject=False)
+        X0, ok, _ = conj.pullback(valid[k], times[k])
         dist = np.abs(S.level(X0)) / np.maximum(np.linalg.norm(S.gradient(X0), axis=1), 1e-300)
         dist = np.where(ok & np.isfinite(dist), dist, R)
         worst = max(worst, float(np.mean(dist)) / R)

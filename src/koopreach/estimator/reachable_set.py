@@ -119,7 +119,7 @@ class ReachableSet(Set):
         ``(X0, ok, J)`` with J (N, n, n) the derivative ``∂X0/∂X``.
         """
         X = self._check_points(X)
-        X0, ok, J = self._fit.conjugacy.pullback(X, self.t, jacobian=jacobian, reject=False)
+        X0, ok, J = self._fit.conjugacy.pullback(X, self.t, jacobian=jacobian)
         return (X0, ok, J) if jacobian else (X0, ok)
 
     def pushforward(self, X0: ArrayLike) -> tuple[FloatArray, np.ndarray]:
@@ -147,7 +147,7 @@ class ReachableSet(Set):
             # it becomes NaN, outside; values saying "outside" are kept.
             g, trusted = self._fit.modes.evaluate(X, self.t)
             return np.where(trusted | (g > 0), g, np.nan)
-        X0, ok, _ = self._fit.conjugacy.pullback(X, self.t, reject=False)
+        X0, ok, _ = self._fit.conjugacy.pullback(X, self.t)
         g = self.base_set.level(X0)
         self._check_trust(X, g, ok)
         return g
@@ -162,9 +162,7 @@ class ReachableSet(Set):
         that error has the sign of the polished level, and is decided without
         polishing; only the others are polished.  So the answer is
         ``level(X) <= 0`` wherever the guess error stays within ten times the
-        held-out one.  States whose target leaves the Φ-box of the
-        trajectories' start states (`Conjugacy.trace`) are outside without
-        being inverted.  Base sets without a `level_slack` polish every
+        held-out one.  Base sets without a `level_slack` polish every
         state; ``method='modes'`` evaluates `level`.
 
         Parameters
@@ -187,10 +185,8 @@ class ReachableSet(Set):
                 with np.errstate(invalid="ignore"):  # NaN guesses are polished
                     return np.abs(base.level(Y)) > base.level_slack(Y, safety * radius)
 
-        p = self._fit.conjugacy.trace(X, self.t, settle=settle)  # start boxes reject
-        g = np.full(X.shape[0], np.nan)  # unreached rows: outside
-        if p.reached.any():
-            g[p.reached] = base.level(p.states[p.reached])
+        p = self._fit.conjugacy.trace(X, self.t, settle=settle)
+        g = base.level(p.states)
         self._check_trust(X, g, p.ok)
         return g <= 0.0
 
@@ -199,7 +195,7 @@ class ReachableSet(Set):
         X = self._check_points(X)
         if self.method == "modes":
             return self._fit.modes.gradient(X, self.t)
-        X0, _, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True, reject=False)
+        X0, _, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
         return np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
 
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
@@ -236,7 +232,7 @@ class ReachableSet(Set):
         def propose(m: int) -> tuple[FloatArray, FloatArray]:
             X, ok = self.pushforward(self.base_set.sample(m, seed=rng))
             X = X[ok]
-            _, ok2, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True, reject=False)
+            _, ok2, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
             with np.errstate(all="ignore"):
                 w = 1.0 / np.abs(np.linalg.det(J))
             keep = ok2 & np.isfinite(w)

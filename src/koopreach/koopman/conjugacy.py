@@ -241,21 +241,18 @@ class Conjugacy:
         return self.segments[-1].stop
 
     def pullback(self, X: np.ndarray, t: float, jacobian: bool = False, *,
-                 chunk: int = CHUNK_ROWS, reject: bool = True
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+                 chunk: int = CHUNK_ROWS) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Map states at elapsed time `t` back to the base set's time.
 
         For a forward tube this is ``s_{−t}``; for a backward tube ``s_{+t}``.
         Returns ``(X0, ok, J)`` as `Segment.flow`, composed over segments;
-        `trace` also says which rows provably left the fitted region (and
-        explains `reject`).
+        `trace` also says which rows provably left the fitted region.
         """
-        p = self.trace(X, t, jacobian, chunk=chunk, reject=reject)
+        p = self.trace(X, t, jacobian, chunk=chunk)
         return p.states, p.ok, p.jacobian
 
     def trace(self, X: np.ndarray, t: float, jacobian: bool = False, *,
-              chunk: int = CHUNK_ROWS, settle: Settle | None = None,
-              reject: bool = True) -> Pullback:
+              chunk: int = CHUNK_ROWS, settle: Settle | None = None) -> Pullback:
         """`pullback` with the rows that were not reached from the base set.
 
         A row is not reached when, at a segment with a `Segment.start_box`,
@@ -263,10 +260,7 @@ class Conjugacy:
         the region the data trajectories start from, which contains the base
         set (the data start in and on a shell around it).  So an unreached
         row is outside the reachable set, whatever the extrapolated
-        ``states`` give.  Segments without a start box reach every row, and
-        so does every segment with ``reject=False`` (every row is inverted,
-        as without start boxes: for callers that need the extrapolated
-        values, such as a level function that must stay finite).
+        ``states`` give.  Segments without a start box reach every row.
 
         Rows are mapped `chunk` at a time (the temporaries stay a few
         ``(chunk, n, n)`` arrays); each row's answer is independent of the
@@ -294,7 +288,7 @@ class Conjugacy:
                  for seg in reversed(self.segments) if seg.start < t]
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            Y, ok, J, reached = self._pullback(X[sl], steps, jacobian, settle, reject)
+            Y, ok, J, reached = self._pullback(X[sl], steps, jacobian, settle)
             out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
             if jacobian:
                 out.jacobian[sl] = J
@@ -346,7 +340,7 @@ class Conjugacy:
 
     @staticmethod
     def _pullback(X: np.ndarray, steps: list[tuple[Segment, np.ndarray]], jacobian: bool,
-                  settle: Settle | None = None, reject: bool = True
+                  settle: Settle | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
         """Compose the segments' maps, latest first, over the (segment, E) `steps`.
 
@@ -360,10 +354,10 @@ class Conjugacy:
         J = np.tile(np.eye(n), (N, 1, 1)) if jacobian else None
         for i, (seg, E) in enumerate(steps):
             live = np.flatnonzero(reached)  # rows a start box rejected are settled: outside
-            Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, reject,
+            Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, True,
                                                settle if i + 1 == len(steps) else None)
             Y[live] = Yk
-            if reject and seg.start_box is not None:
+            if seg.start_box is not None:
                 reached[live] = reached_k
             ok[live] &= ok_k
             if jacobian:

@@ -147,11 +147,13 @@ def flow(field: Field | TimeField, X0: np.ndarray, timepts: np.ndarray, *,
         If `X0` is not a finite (n, N) array, `timepts` is not finite and
         strictly monotone, the output would exceed ``flow.max_output_bytes``
         (`koopreach.config`), or the field returns a non-finite value at a
-        finite state (the message names the trajectory, state and time).
+        finite state below 1e100 in every coordinate (the message names the
+        trajectory, state and time).
     IntegrationError
         If trajectories blow up: the step size falls below the spacing of
-        floating-point times near a blow-up (the message names the fastest
-        trajectories, their states and the time).
+        floating-point times near a blow-up, or a step lands where a
+        coordinate reaches 1e100 and the field overflows (the message names
+        the trajectories, their states and the time).
     """
     X0 = np.asarray(X0, float)
     if X0.ndim != 2:
