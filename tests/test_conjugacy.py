@@ -193,31 +193,39 @@ def test_guess_error_bounds_the_inverse_guess_on_fresh_states(paper):
 
 
 def test_settled_rows_keep_the_guess_and_the_rest_are_polished(paper):
-    """`trace(settle=)`: settled rows are the inverse guess, the others bitwise the polished map.
+    """`trace(settle=)`: settled rows are the inverse guess, the others the polished map.
 
-    A settle that accepts every other row; the accepted rows are within the
-    guess error of the polished ones and keep ``ok``; a segment without a
-    guess error polishes every row.
+    A settle that accepts every other row from the guess and none after the
+    chord steps: the accepted rows are within the guess error of the
+    polished ones and keep ``ok``; the others, polished from their chord
+    steps instead of the guess, match the polished map to 1e-7 (both meet
+    Newton's relative residual 1e-9 in Φ; measured 2·10⁻⁸ apart in states);
+    the settle sees the guess error, then the chord errors; a
+    segment without a guess error polishes every row.
     """
     conj, Y, _ = paper
     seg = conj.segments[0]
     check = accurate_flow(vector_field(kr.quarter_car()), PAPER_BALL.sample_boundary(
         400, seed=8), np.linspace(0.0, T, 5)).reshape(-1, 4)
-    guessed = Conjugacy(conj.sign, (seg.with_guess_error(check),))
+    measured = seg.with_guess_error(check)
+    assert len(measured.chord_errors) == 2
+    assert measured.chord_errors[-1] < measured.guess_error
+    guessed = Conjugacy(conj.sign, (measured,))
     seen = []
 
     def every_other(states: np.ndarray, radius: float) -> np.ndarray:
         seen.append(radius)
-        return np.arange(len(states)) % 2 == 0
+        first = radius == measured.guess_error
+        return (np.arange(len(states)) % 2 == 0) & first
 
     full = conj.trace(Y, T)
     part = guessed.trace(Y, T, settle=every_other)
-    assert seen and all(r == guessed.segments[0].guess_error for r in seen)
+    assert seen == [measured.guess_error, *measured.chord_errors]
     odd = np.arange(len(Y)) % 2 == 1
-    np.testing.assert_array_equal(part.states[odd], full.states[odd])
+    np.testing.assert_allclose(part.states[odd], full.states[odd], rtol=0, atol=1e-7)
     np.testing.assert_array_equal(part.ok, full.ok)
     gap = np.linalg.norm(part.states[~odd] - full.states[~odd], axis=1)
-    assert 0 < gap.max() <= 3 * guessed.segments[0].guess_error
+    assert 0 < gap.max() <= 3 * measured.guess_error
     seen.clear()
     np.testing.assert_array_equal(conj.trace(Y, T, settle=every_other).states, full.states)
     assert not seen  # no guess error: nothing is settled

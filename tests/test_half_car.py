@@ -139,7 +139,7 @@ def test_bad_params(params, match):
 
 
 @pytest.mark.parametrize("direction", ["forward", "backward"])
-def test_reachable_sets_agree_with_accurate_flow(direction):
+def test_reachable_sets_agree_with_accurate_flow(monkeypatch, direction):
     """>= 99.5 % of 20 000 states in a ±5 % shell classified as the DOP853 truth."""
     sys = half_car()
     reach = kr.KoopmanReach(sys)
@@ -148,6 +148,21 @@ def test_reachable_sets_agree_with_accurate_flow(direction):
     agree = agreement(sets, vector_field(sys), BALL.center, 0.3, ts, direction)
     assert min(agree) >= 0.995, agree
     assert reach.boundary_error_ < reach.tol
+    # contains settles most states from the guess and its chord steps (measured:
+    # 2.7 % polished forward, 0.7 % backward, at 0.5 s), with the polished level's answers.
+    from koopreach.koopman.eigenfunctions import Eigenfunctions
+
+    R = sets[-1]
+    X = R.pushforward(BALL.center + (BALL.sample_boundary(5000, seed=2) - BALL.center)
+                      * np.random.default_rng(2).uniform(0.95, 1.05, (5000, 1)))[0]
+    polished: list[int] = []
+    inverse = Eigenfunctions.inverse
+    monkeypatch.setattr(Eigenfunctions, "inverse", lambda self, P, *a, **k: (
+        polished.append(len(P)), inverse(self, P, *a, **k))[1])
+    inside = R.contains(X)
+    monkeypatch.undo()
+    assert sum(polished) < 0.1 * len(X)
+    np.testing.assert_array_equal(inside, R.level(X) <= 0)
 
 
 def test_run_time_parameters_are_validated():

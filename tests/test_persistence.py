@@ -45,6 +45,8 @@ def test_saved_set_answers_bitwise_identically_in_a_fresh_process(tmp_path, dire
     errors = [seg.guess_error for seg in R.fit.conjugacy.segments]
     assert None not in errors
     assert [seg.guess_error for seg in loaded.fit.conjugacy.segments] == errors
+    assert ([seg.chord_errors for seg in loaded.fit.conjugacy.segments]
+            == [seg.chord_errors for seg in R.fit.conjugacy.segments])
     assert loaded.state_labels == R.state_labels and loaded.base_set == PAPER_BALL
 
 

@@ -57,7 +57,8 @@ def fit_record(fit: Fit, prefix: str, arrays: dict[str, np.ndarray]) -> dict:
                                                   arrays),
                          "start_box": None if seg.start_box is None else _basis_record(
                              seg.start_box, f"{p}.start_box", arrays),
-                         "guess_error": seg.guess_error})
+                         "guess_error": seg.guess_error,
+                         "chord_errors": list(seg.chord_errors)})
     arrays[f"{prefix}.times"], arrays[f"{prefix}.slices"] = fit.times, fit.slices
     d = fit.diagnostics
     arrays[f"{prefix}.region.lower"], arrays[f"{prefix}.region.upper"] = d.region
@@ -83,7 +84,7 @@ def fit_from_record(meta: dict, prefix: str, arrays: Any, base_set: Any) -> Fit:
         segments.append(Segment(sm["start"], sm["stop"], _ef(sm["ef"], f"{p}.ef", arrays),
                                 inverse, arrays[f"{p}.chord"],
                                 None if box is None else _basis(box, f"{p}.start_box", arrays),
-                                sm.get("guess_error")))
+                                sm.get("guess_error"), tuple(sm.get("chord_errors", ()))))
     d = meta["diagnostics"]
     diagnostics = FitDiagnostics(d["degree"], d["n_segments"], d["residual"],
                                  d["condition_number"], d["boundary_error"],

@@ -35,6 +35,8 @@ __all__ = ["Conjugacy", "Pullback", "Segment"]
 REGION_LIMIT = 1.25
 #: Rows mapped at once by `Conjugacy.pullback` and `Conjugacy.pushforward`.
 CHUNK_ROWS = 1 << 15
+#: Chord steps a settling map tries after the inverse guess (`Segment.chord_errors`).
+SETTLE_CHORDS = 2
 #: ``settle(Y, radius)``: the rows of pre-images Y (N, n), each known to within
 #: `radius` (state units), whose answer needs no polishing (see `Conjugacy.trace`).
 Settle = Callable[[np.ndarray, float], np.ndarray]
@@ -68,6 +70,11 @@ class Segment:
         boundary): an estimate of how far an unpolished pre-image inside the
         data's boxes is from the polished one.  None: unknown (every row is
         polished).
+    chord_errors : tuple of float
+        The same after each of up to `SETTLE_CHORDS` chord steps from the
+        guess (``y ← y − (Φ(y) − p) chordᵀ``), measured alike: rows a caller
+        cannot settle from the guess get these steps and a second (third)
+        chance before Newton's method.
     """
 
     start: float
@@ -77,6 +84,7 @@ class Segment:
     chord: np.ndarray
     start_box: Basis | None = None
     guess_error: float | None = None
+    chord_errors: tuple[float, ...] = ()
 
     @classmethod
     def fit(cls, start: float, stop: float, ef: Eigenfunctions, X: np.ndarray, *,
@@ -117,19 +125,30 @@ class Segment:
         return dataclasses.replace(self, start_box=LegendreBasis(lo - pad, hi + pad, 1))
 
     def with_guess_error(self, X: np.ndarray) -> Segment:
-        """This segment with `guess_error` measured on held-out states X (K, n).
+        """This segment with `guess_error` and `chord_errors` measured on held-out states X (K, n).
 
         Rows outside the fitted region are ignored (queries there are
-        polished, see `map`); with none left the error is unknown (None).
+        polished, see `map`); with none left the errors are unknown (None).
         """
         X = np.asarray(X, float)
         X = X[self.in_region(X)]
         if X.shape[0] == 0:
-            return dataclasses.replace(self, guess_error=None)
+            return dataclasses.replace(self, guess_error=None, chord_errors=())
+        worst = []
         with np.errstate(all="ignore"):
-            err = np.linalg.norm(self.inverse(self.ef(X))[0] - X, axis=1)
-        worst = float(np.max(err))
-        return dataclasses.replace(self, guess_error=worst if np.isfinite(worst) else None)
+            P = self.ef(X)
+            Y = self.inverse(P)[0]
+            for k in range(SETTLE_CHORDS + 1):
+                if k:
+                    Y = self._chord(Y, P)
+                worst.append(float(np.max(np.linalg.norm(Y - X, axis=1))))
+        if not all(np.isfinite(worst)):
+            return dataclasses.replace(self, guess_error=None, chord_errors=())
+        return dataclasses.replace(self, guess_error=worst[0], chord_errors=tuple(worst[1:]))
+
+    def _chord(self, Y: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """One chord step ``y ← y − (Φ(y) − p) chordᵀ`` towards Φ(y) = p, row by row."""
+        return Y - (self.ef(Y) - P) @ self.chord.T
 
     def flow(self, X: np.ndarray, tau: float, jacobian: bool = False
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -201,13 +220,19 @@ class Segment:
             # Only where the guess error was measured: X in the fitted region
             # (`reached` holds that), its target and the guess inside the
             # data's boxes (no extrapolation allowance); others are polished.
+            # Rows the guess does not settle get chord steps and another try.
             with np.errstate(all="ignore"):
-                inside = (reached
-                          & (np.abs(self.inverse.basis.scale(Pt)).max(axis=1) <= 1.0)
-                          & (np.abs(self.ef.basis.scale(Y)).max(axis=1) <= 1.0))
-            rows = np.flatnonzero(solve & inside)
-            done = rows[np.asarray(settle(Y[rows], self.guess_error), bool)]
-            ok[done], solve[done] = True, False
+                inside = reached & (np.abs(self.inverse.basis.scale(Pt)).max(axis=1) <= 1.0)
+                rows = np.flatnonzero(solve & inside)
+                for k, radius in enumerate((self.guess_error, *self.chord_errors)):
+                    if k:
+                        Y[rows] = self._chord(Y[rows], Pt[rows])
+                    boxed = np.abs(self.ef.basis.scale(Y[rows])).max(axis=1) <= 1.0
+                    done = boxed & np.asarray(settle(Y[rows], radius), bool)
+                    ok[rows[done]], solve[rows[done]] = True, False
+                    rows = rows[~done]
+                    if rows.size == 0:
+                        break
         if solve.any():
             Y[solve], ok[solve] = self.ef.inverse(Pt[solve], Y[solve], chord=self.chord)
         ok &= (reached if tight else self.in_region(X)) & self.in_region(Y)
@@ -271,9 +296,11 @@ class Conjugacy:
         time), the rows of the inverse guess Y for which
         ``settle(Y, guess_error)`` is True keep the guess, which lies within
         the segment's `Segment.guess_error` of the polished pre-image (as
-        measured on held-out states; the caller adds its own safety factor).
-        Their ``states`` are then that accurate only, and their ``ok`` says
-        they stayed in the fitted region.  Not with `jacobian`.
+        measured on held-out states; the caller adds its own safety factor);
+        the others get up to `SETTLE_CHORDS` chord steps, each followed by
+        ``settle(Y, chord_errors[k])``, before Newton's method.  Settled
+        ``states`` are only that accurate, and their ``ok`` says they stayed
+        in the fitted region.  Not with `jacobian`.
         """
         self._check_time(t)
         if not isinstance(chunk, (int, np.integer)) or chunk < 1:
