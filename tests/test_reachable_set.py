@@ -98,7 +98,7 @@ def test_contains_decides_from_the_guess_as_the_polished_level_does(
     samples pushed to t, moved radially), where a wrong decision would show:
     the answers equal ``level(X) <= 0`` state by state and agree with DOP853
     (rtol 1e-10) on ≥ 99.9 %; fewer than 2 % of the states are polished
-    (measured: 0.015 % forward, 0.27 % backward).  With ``query.guess_safety``
+    (measured: none, forward and backward).  With ``query.guess_safety``
     0 every state is polished, with the same answers.  4000 states anywhere
     in twice the set's bounds agree with DOP853 on ≥ 99.9 %.
     """
