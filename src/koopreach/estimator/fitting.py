@@ -195,6 +195,7 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
         defaults["fit.points_per_term"] * largest, seed=rng)
     tube = _Tube(model, data, valid, times, sign, fit_data)
     conj, info, tube = _refine(tube, S, ladder, options, rng)
+    conj = _with_guess_errors(conj, tube)
     data = tube.data
     slices = np.stack([data.min(axis=1), data.max(axis=1)], axis=1)
     allX = data.reshape(-1, n) if fit_data is None else fit_data
@@ -218,6 +219,22 @@ def _trajectories(model: Model, X0: FloatArray, timepts: FloatArray,
         raise IntegrationError(f"the data trajectories of the {direction} fit from "
                                f"{S!r} over t <= {horizon:g} s cannot be integrated: {exc}",
                                exc.t, exc.trajectories) from exc
+
+
+def _with_guess_errors(conj: Conjugacy, tube: _Tube) -> Conjugacy:
+    """The chosen conjugacy with each segment's inverse-guess errors measured.
+
+    On held-out states: the validation states at every ((b − a) // 4)-th grid
+    time of the segment ``[times[a], times[b]]``, and at its end.  Only the
+    segments the refinement kept are measured, not every candidate.
+    """
+    n = tube.model.xeq.size
+    segments = []
+    for seg in conj.segments:
+        a, b = (int(k) for k in np.searchsorted(tube.times, [seg.start, seg.stop]))
+        picked = sorted({*range(a, b + 1, max(1, (b - a) // 4)), b})
+        segments.append(seg.with_guess_error(tube.valid[picked].reshape(-1, n)))
+    return dataclasses.replace(conj, segments=tuple(segments))
 
 
 def _n_trajectories(options: FitOptions, n: int, degree: int) -> int:
@@ -311,11 +328,6 @@ def _fit_segment(tube: _Tube, a: int, b: int, degree: int, options: FitOptions,
                                     route=defaults["fit.route"], solver=options.solver)
     cond = report.condition
     seg = Segment.fit(float(tube.times[a]), float(tube.times[b]), ef, X)
-    # The inverse guess's error on held-out states (validation states at every
-    # ((b − a) // 4)-th grid time of the segment, and at its end) estimates how
-    # far an unpolished pre-image can be.
-    picked = sorted({*range(a, b + 1, max(1, (b - a) // 4)), b})
-    seg = seg.with_guess_error(tube.valid[picked].reshape(-1, n))
     # The segment's own error: validation states at its end mapped back over
     # its length, against their true states at its start, in units of the
     # spread of those states (≈ relative radial error on a ball).
