@@ -14,6 +14,7 @@ from koopreach.koopman.basis import (
     Basis,
     LegendreBasis,
     MonomialBasis,
+    gram_matrix,
     total_degree_exponents,
 )
 
@@ -153,3 +154,22 @@ def test_basis_is_abstract_and_validates():
         LegendreBasis(np.zeros(2), np.ones(2), 0)
     with pytest.raises(ValueError, match="equal-length"):
         LegendreBasis(np.zeros(2), np.ones(3), 2)
+
+
+def test_gram_matrix_is_the_full_symmetric_product():
+    Z = np.random.default_rng(7).normal(size=(50, 9))
+    for table in (Z, np.asfortranarray(Z), Z.T.copy().T):
+        np.testing.assert_allclose(gram_matrix(table), Z.T @ Z, rtol=1e-13, atol=1e-12)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_along_is_values_and_jacobian_times_f(family, monkeypatch):
+    monkeypatch.setattr(basis_mod, "CHUNK_ENTRIES", 40)  # several row chunks
+    lo, hi, X = _box(5, seed=8)
+    B = family(lo, hi, 3)
+    rng = np.random.default_rng(9)
+    coef, FX = rng.normal(size=(B.size, 2)), rng.normal(size=X.shape)
+    values, lie = B.along(X, FX, coef)
+    np.testing.assert_allclose(values, B(X) @ coef, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(lie, np.einsum("kmj,kj,mi->ki", B.jacobian(X), FX, coef),
+                               rtol=1e-11, atol=1e-11)

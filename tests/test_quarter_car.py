@@ -165,6 +165,33 @@ def test_bad_params(params, match):
         quarter_car(params=params)
 
 
+def test_run_time_params_are_checked_on_every_call():
+    """The update function's check remembers valid scalars, never a rejection.
+
+    Truth: eq. (4) by hand (`a_matrix` plus the cubic term) for per-state
+    array parameters, which bypass the memory.
+    """
+    sys = quarter_car()
+    x = np.array([0.2, 0.1, -0.1, 0.3])
+    for _ in range(2):  # the second call would hit a remembered answer
+        with pytest.raises(ValueError, match="Ms.*-1.0"):
+            sys.dynamics(0.0, x, [0.0], params={"Ms": -1.0})
+    np.testing.assert_allclose(sys.dynamics(0.0, x, [0.0], params={"C": 400.0}),
+                               sys.dynamics(0.0, x, [0.0], params={"C": 400}), rtol=0)
+    X = np.array([[0.2, 0.3], [0.1, 0.0], [-0.1, 0.05], [0.3, -0.2]])
+    Ks1 = np.array([4000.0, 7000.0])  # one stiffness per state of the batch
+    got = sys.updfcn(0.0, X, np.zeros((1, 2)), {**DEFAULT_PARAMS, "Ks1": Ks1})
+    for j in range(2):
+        d = X[0, j] - X[2, j]
+        want = a_matrix(Ks1=Ks1[j]) @ X[:, j]
+        cubic = DEFAULT_PARAMS["Ks2"] * d ** 3
+        want[1] -= cubic / DEFAULT_PARAMS["Ms"]
+        want[3] += cubic / DEFAULT_PARAMS["Mus"]
+        np.testing.assert_allclose(got[:, j], want, rtol=1e-12)
+    with pytest.raises(ValueError, match="Ks1 must be non-negative"):
+        sys.updfcn(0.0, X, np.zeros((1, 2)), {**DEFAULT_PARAMS, "Ks1": -Ks1})
+
+
 def test_zero_damping_and_cubic_allowed():
     sys = quarter_car(params={"C": 0.0, "Ks2": 0.0})
     x = np.array([0.2, 0.1, -0.1, 0.3])

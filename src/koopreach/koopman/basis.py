@@ -27,7 +27,8 @@ from math import comb
 import numpy as np
 import scipy.linalg
 
-__all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "total_degree_exponents"]
+__all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "gram_matrix",
+           "total_degree_exponents"]
 
 #: Rows of a batch processed at once by `Basis.derivative_along` and
 #: `Basis.gram`, as a number of (row, member) entries: bounds the temporaries
@@ -73,6 +74,25 @@ def total_degree_exponents(n: int, degree: int) -> np.ndarray:
     if not isinstance(degree, (int, np.integer)) or degree < 0:
         raise ValueError(f"degree must be a non-negative integer, got {degree!r}")
     return np.vstack([_compositions(int(n), k) for k in range(int(degree) + 1)])
+
+
+def _syrk(Z: np.ndarray, C: np.ndarray | None = None) -> np.ndarray:
+    """The upper triangle of ``ZᵀZ`` (+ C), by BLAS syrk: half the work of ``Z.T @ Z``.
+
+    Z in Fortran order (a transposed C-ordered table) is used without a copy.
+    """
+    C = np.zeros((Z.shape[1], Z.shape[1]), order="F") if C is None else C
+    return scipy.linalg.blas.dsyrk(1.0, Z, beta=1.0, c=C, trans=1, overwrite_c=1)
+
+
+def gram_matrix(Z: np.ndarray) -> np.ndarray:
+    """``ZᵀZ`` (M, M) of a table Z (N, M)."""
+    return _symmetric(_syrk(Z))
+
+
+def _symmetric(U: np.ndarray) -> np.ndarray:
+    """The symmetric matrix whose upper triangle U holds (syrk fills only that)."""
+    return np.triu(U) + np.triu(U, 1).T
 
 
 def _product(F: list[np.ndarray]) -> np.ndarray:
@@ -173,53 +193,80 @@ class Basis(ABC):
         return (X - self.center) / self.halfwidth
 
     # -- evaluation ----------------------------------------------------------
-    def _tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Univariate values and derivatives, (n, N, d+1) each (C order).
+    @cached_property
+    def _supports(self) -> tuple[tuple[int, np.ndarray, np.ndarray], ...]:
+        """Per coordinate j with members that depend on it: (j, members, their degrees in s_j).
 
-        ``T[j][:, α_j]`` is then a contiguous (N, M) gather of coordinate j's
-        factors.
+        A member of total degree <= d depends on at most d coordinates, so in
+        many dimensions each coordinate touches a small share of the basis
+        (15 % at n = 16, d = 3): products over these supports skip the
+        factors ``p_0 = 1``.
         """
-        P, dP = self.univariate(self.scale(X).T, self.degree)  # (d+1, n, N)
-        return np.ascontiguousarray(P.transpose(1, 2, 0)), \
-            np.ascontiguousarray(dP.transpose(1, 2, 0))
+        E = self.exponents
+        out = []
+        for j in range(E.shape[1]):
+            members = np.flatnonzero(E[:, j])
+            if members.size:
+                out.append((j, members, E[members, j]))
+        return tuple(out)
+
+    def _tables(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Univariate values and derivatives, (d+1, n, N) each (rows along the last axis)."""
+        return self.univariate(np.ascontiguousarray(self.scale(X).T), self.degree)
+
+    def _values_rows(self, X: np.ndarray) -> np.ndarray:
+        """Basis values, (M, N): members along the first axis, each a contiguous row."""
+        P, _ = self._tables(X)
+        V = np.ones((self.size, X.shape[0]))
+        for j, members, k in self._supports:
+            V[members] *= P[k, j]
+        return V
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
-        """Basis values Ψ(X), shape (N, M) (one factor table alive at a time)."""
-        P, _ = self._tables(X)
-        E = self.exponents
-        V = np.take(P[0], E[:, 0], axis=1)
-        for j in range(1, E.shape[1]):
-            V *= np.take(P[j], E[:, j], axis=1)
-        return V
+        """Basis values Ψ(X), shape (N, M) (a transposed view of a C-ordered (M, N) table)."""
+        return self._values_rows(X).T
 
     def derivative_along(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ψ(X) and the Lie derivative ``∂Ψ/∂x · f``, both (N, M), for FX = f(X) (N, n).
 
-        By the product rule one coordinate at a time, ``G ← G·p_j + V·f_j p'_j/h_j``,
-        ``V ← V·p_j``: two accumulators instead of the n partial derivatives.
+        By the product rule one coordinate at a time, on the members that
+        depend on it, ``G ← G·p_j + V·f_j p'_j/h_j``, ``V ← V·p_j``: two
+        accumulators instead of the n partial derivatives.
         """
         N, M = X.shape[0], self.size
         V, G = np.empty((N, M)), np.empty((N, M))
         rows = max(1, CHUNK_ENTRIES // M)
         for a in range(0, N, rows):
             sl = slice(a, a + rows)
-            V[sl], G[sl] = self._lie_chunk(X[sl], FX[sl])
+            Vt, Gt = self._lie_rows(X[sl], FX[sl])
+            V[sl], G[sl] = Vt.T, Gt.T
         return V, G
 
-    def _lie_chunk(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        P, dP = self._tables(X)  # (n, N, d+1)
-        E = self.exponents
-        V = np.take(P[0], E[:, 0], axis=1)
-        G = np.take(dP[0], E[:, 0], axis=1)
-        G *= FX[:, :1] / self.halfwidth[0]
-        for j in range(1, E.shape[1]):
-            Fj = np.take(P[j], E[:, j], axis=1)
-            dFj = np.take(dP[j], E[:, j], axis=1)
-            dFj *= FX[:, j:j + 1] / self.halfwidth[j]
-            dFj *= V
-            G *= Fj
-            G += dFj
-            V *= Fj
+    def along(self, X: np.ndarray, FX: np.ndarray, coef: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """``Ψ(X) coef`` and its Lie derivative ``(∂Ψ/∂x · f) coef``, (N, k) each.
+
+        For FX = f(X) (N, n) and coefficients (M, k), by row chunks (no
+        Jacobian: one pass of `derivative_along`'s product rule).
+        """
+        N, k = X.shape[0], coef.shape[1]
+        values, lie = np.empty((N, k)), np.empty((N, k))
+        rows = max(1, CHUNK_ENTRIES // self.size)
+        for a in range(0, N, rows):
+            sl = slice(a, a + rows)
+            V, G = self._lie_rows(X[sl], FX[sl])
+            values[sl], lie[sl] = V.T @ coef, G.T @ coef
+        return values, lie
+
+    def _lie_rows(self, X: np.ndarray, FX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Values and Lie derivatives along FX, (M, N) each (see `derivative_along`)."""
+        P, dP = self._tables(X)  # (d+1, n, N)
+        V = np.ones((self.size, X.shape[0]))
+        G = np.zeros_like(V)
+        for j, members, k in self._supports:
+            Vj = V[members]
+            G[members] = G[members] * P[k, j] + Vj * (dP[k, j] * (FX[:, j] / self.halfwidth[j]))
+            V[members] = Vj * P[k, j]
         return V, G
 
     def gram(self, X: np.ndarray, FX: np.ndarray, Y: np.ndarray, members: slice | None = None,
@@ -256,26 +303,25 @@ class Basis(ABC):
         rows = max(1, CHUNK_ENTRIES // self.size)
         for a in range(0, X.shape[0], rows):
             sl = slice(a, a + rows)
-            V, G = self._lie_chunk(X[sl], FX[sl])
-            V, G = V[:, members], G[:, members]
+            V, G = self._lie_rows(X[sl], FX[sl])  # (M, c): the transposes of U and G
+            V, G = V[members], G[members]
             if affine is not None:
                 x0, a0, B = affine
-                V = V - a0 - (X[sl] - x0) @ B.T
-                G = G - FX[sl] @ B.T
-            Z = np.asfortranarray(np.hstack([V, G]))
-            ZZ = scipy.linalg.blas.dsyrk(1.0, Z, beta=1.0, c=ZZ, trans=1, overwrite_c=1)
-            ZY += Z.T @ Y[sl]
-        return np.triu(ZZ) + np.triu(ZZ, 1).T, ZY  # dsyrk fills the upper triangle
+                V = V - a0[:, None] - B @ (X[sl] - x0).T
+                G = G - B @ FX[sl].T
+            Zt = np.concatenate([V, G])  # C-ordered Zᵀ: Z itself in Fortran order, no copy
+            ZZ = _syrk(Zt.T, ZZ)
+            ZY += Zt @ Y[sl]
+        return _symmetric(ZZ), ZY
 
     def jacobian(self, X: np.ndarray) -> np.ndarray:
         """∂Ψ/∂x (N, M, n) in state units (for small batches: n² products)."""
         P, dP = self._tables(X)
         E = self.exponents
-        F = [np.take(P[j], a, axis=1) for j, a in enumerate(E.T)]
+        F = [P[a, j] for j, a in enumerate(E.T)]  # (M, N) factors
         out = np.empty((X.shape[0], self.size, self.ndim))
         for j in range(self.ndim):
-            dFj = np.take(dP[j], E[:, j], axis=1)
-            out[:, :, j] = _product([dFj] + F[:j] + F[j + 1:]) / self.halfwidth[j]
+            out[:, :, j] = (_product([dP[E[:, j], j]] + F[:j] + F[j + 1:]) / self.halfwidth[j]).T
         return out
 
     # -- coefficients --------------------------------------------------------
@@ -457,25 +503,31 @@ class Polynomial:
             (A1, dA1), (A2, dA2) = [_half(P, dP, u, j0, jacobian)
                                     for u, j0 in zip(self._u, (0, self._split), strict=True)]
             A2, dA2 = A2[o2], [dA[o2] for dA in dA2]
-            out[sl] = _contract(blocks, A2, A1, k)
+            # The value and the first half's partials share the inner sums over A2.
+            first = _contract(blocks, A2, [A1, *dA1], k)
+            out[sl] = first[0]
             if jacobian:
-                for j, dA in enumerate(dA1):
-                    D[sl, :, j] = _contract(blocks, A2, dA, k)
+                D[sl, :, :self._split] = first[1:].transpose(1, 2, 0)
                 for j, dA in enumerate(dA2):
-                    D[sl, :, self._split + j] = _contract(blocks, dA, A1, k)
+                    D[sl, :, self._split + j] = _contract(blocks, dA, [A1], k)[0]
         if jacobian:
             D /= self.basis.halfwidth
         return out, D
 
 
 def _contract(blocks: list[tuple[np.ndarray, int, np.ndarray]], A2: np.ndarray,
-              A1: np.ndarray, k: int) -> np.ndarray:
-    """``Σ_u A1[u] Σ_v A2[v] C[v, :, u]`` (c, k) over the degree blocks of `Polynomial`."""
-    out = np.zeros((k, A1.shape[1]))
+              A1s: list[np.ndarray], k: int) -> np.ndarray:
+    """``Σ_u A1[u] Σ_v A2[v] C[v, :, u]`` for each A1 of `A1s`, shape (len(A1s), c, k).
+
+    Over the degree blocks of `Polynomial`; the inner sums over A2 are formed
+    once and serve every A1.
+    """
+    out = np.zeros((len(A1s), k, A2.shape[1]))
     for rows, L, T in blocks:
         B = np.einsum("mv,vc->mc", T, A2[:L]).reshape(k, rows.size, -1)
-        out += np.einsum("kuc,uc->kc", B, A1[rows])
-    return out.T
+        for q, A1 in enumerate(A1s):
+            out[q] += np.einsum("kuc,uc->kc", B, A1[rows])
+    return out.transpose(0, 2, 1)
 
 
 def _half(P: np.ndarray, dP: np.ndarray, u: np.ndarray, j0: int, derivative: bool

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..koopman.basis import Basis, LegendreBasis, Polynomial
+from ..koopman.basis import Basis, LegendreBasis, Polynomial, gram_matrix
 from ..koopman.eigenfunctions import Eigenfunctions
 
 __all__ = ["Conjugacy", "Pullback", "Segment"]
@@ -108,7 +108,7 @@ class Segment:
         P = ef(X)
         basis = ef.basis.on_data(P, ef.basis.degree)  # the same family, on Φ's box
         V = basis(P)
-        G = V.T @ V
+        G = gram_matrix(V)
         # Normal equations with a tiny ridge: LAPACK's SVD/QR least squares is
         # an order of magnitude slower here and the guess only needs ~1e-8.
         coef = np.linalg.solve(G + 1e-12 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]),

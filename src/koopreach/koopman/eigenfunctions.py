@@ -279,8 +279,7 @@ class Eigenfunctions:
 
     def residual(self, X: np.ndarray, FX: np.ndarray) -> np.ndarray:
         """Relative PDE residual per coordinate: RMS(∇φ·f − Λφ) / RMS(Λφ)."""
-        P, D = self.values_and_jacobian(X)
-        lhs = np.einsum("kij,kj->ki", D, FX)
+        P, lhs = self.basis.along(X, FX, self.coef)
         rhs = P @ self.generator().T
         return np.sqrt(np.mean((lhs - rhs) ** 2, axis=0) / np.mean(rhs ** 2, axis=0))
 

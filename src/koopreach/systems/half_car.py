@@ -50,7 +50,7 @@ from types import MappingProxyType
 import control as ct
 import numpy as np
 
-from .parameters import check_params, check_values
+from .parameters import check_params, check_values, stack_rows
 
 __all__ = ["DEFAULT_PARAMS", "STATE_NAMES", "half_car"]
 
@@ -106,7 +106,7 @@ def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float])
     ath = (-p["a"] * ff + p["b"] * fr) / p["I"]
     af = (ff - p["Ktf"] * (zf - rf)) / p["mf"]
     ar = (fr - p["Ktr"] * (zr - rr)) / p["mr"]
-    return np.stack(np.broadcast_arrays(vz, vth, vf, vr, az, ath, af, ar))
+    return stack_rows(vz, vth, vf, vr, az, ath, af, ar)
 
 
 def half_car(params: Mapping[str, float] | None = None, active: bool = False,

@@ -6,10 +6,11 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Mapping
+from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["check_params", "check_values"]
+__all__ = ["check_params", "check_values", "stack_rows"]
 
 
 def check_values(params: Mapping[str, object], names: Mapping[str, float],
@@ -36,11 +37,30 @@ def check_values(params: Mapping[str, object], names: Mapping[str, float],
     ValueError
         Naming the parameter and its value.
     """
-    merged: dict[str, object] = {}
-    for name in names:
-        value = params[name]
+    values = tuple(params[name] for name in names)
+    try:
+        # The usual case, on every call of an update function: the same
+        # scalar values again, checked once.
+        checked: tuple[object, ...] = _checked(values, tuple(names), tuple(positive.items()))
+    except TypeError:  # an array value is unhashable: check it afresh
+        checked = _check(values, tuple(names), tuple(positive.items()))
+    return dict(zip(names, checked, strict=True))
+
+
+@lru_cache(maxsize=256)
+def _checked(values: tuple[object, ...], names: tuple[str, ...],
+             positive: tuple[tuple[str, str], ...]) -> tuple[object, ...]:
+    """`_check`, remembered for hashable (scalar) values."""
+    return _check(values, names, positive)
+
+
+def _check(values: tuple[object, ...], names: tuple[str, ...],
+           positive: tuple[tuple[str, str], ...]) -> tuple[object, ...]:
+    """The values as floats (or float arrays), validated as `check_values` says."""
+    nouns = dict(positive)
+    out: list[object] = []
+    for name, value in zip(names, values, strict=True):
         if isinstance(value, numbers.Real) and not isinstance(value, bool):
-            # The usual case, on every call of an update function: no numpy.
             v: object = float(value)
             finite, is_positive, non_negative = math.isfinite(v), v > 0.0, v >= 0.0
         else:
@@ -54,12 +74,24 @@ def check_values(params: Mapping[str, object], names: Mapping[str, float],
             v = float(arr) if arr.ndim == 0 else arr
         if not finite:
             raise ValueError(f"parameter {name} must be finite, got {value}")
-        if name in positive and not is_positive:
-            raise ValueError(f"{positive[name]} {name} must be positive, got {value}")
+        if name in nouns and not is_positive:
+            raise ValueError(f"{nouns[name]} {name} must be positive, got {value}")
         if not non_negative:
             raise ValueError(f"parameter {name} must be non-negative, got {value}")
-        merged[name] = v
-    return merged
+        out.append(v)
+    return tuple(out)
+
+
+def stack_rows(*rows: object) -> np.ndarray:
+    """The rows (arrays or scalars) stacked into one array, broadcast to a common shape.
+
+    The update functions' return value: `numpy.array` when the rows already
+    share one shape (every batch call, ~1 µs), else broadcast first.
+    """
+    try:
+        return np.array(rows, dtype=float)
+    except ValueError:  # ragged: rows of different shapes
+        return np.stack(np.broadcast_arrays(*rows)).astype(float, copy=False)
 
 
 def check_params(params: Mapping[str, object] | None, defaults: Mapping[str, float],

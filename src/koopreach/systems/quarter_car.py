@@ -64,7 +64,7 @@ from types import MappingProxyType
 import control as ct
 import numpy as np
 
-from .parameters import check_params, check_values
+from .parameters import check_params, check_values, stack_rows
 
 __all__ = ["DEFAULT_PARAMS", "STATE_DESCRIPTIONS", "STATE_NAMES", "STATE_UNITS", "quarter_car"]
 
@@ -120,7 +120,7 @@ def _updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, float])
     f_susp = params["C"] * (x2 - x4) + params["Ks1"] * d + params["Ks2"] * (d * d * d)
     a_s = (force - f_susp) / params["Ms"]
     a_u = (f_susp - params["Kt"] * (x3 - r) - force) / params["Mus"]
-    return np.stack(np.broadcast_arrays(x2, a_s, x4, a_u))
+    return stack_rows(x2, a_s, x4, a_u)
 
 
 def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
