@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from koopreach.systems.dynamics import vector_field
+from koopreach.systems.parameters import check_values
 from koopreach.systems.quarter_car import DEFAULT_PARAMS, STATE_NAMES, quarter_car
 
 TABLE2 = {"Ms": 466.5, "C": 290.0, "Ks1": 5700.0, "Ks2": 100.0, "Mus": 60.0, "Kt": 135000.0}
@@ -190,6 +191,14 @@ def test_run_time_params_are_checked_on_every_call():
         np.testing.assert_allclose(got[:, j], want, rtol=1e-12)
     with pytest.raises(ValueError, match="Ks1 must be non-negative"):
         sys.updfcn(0.0, X, np.zeros((1, 2)), {**DEFAULT_PARAMS, "Ks1": -Ks1})
+    # A returned value is the caller's own: editing it cannot reach later calls.
+    given = {"C": (1.0, 2.0), "Ms": 2.0, "Mus": 60}
+    first = check_values(given, {"C": 0, "Ms": 0, "Mus": 0}, {"Ms": "mass", "Mus": "mass"})
+    first["C"][:] = -7.0
+    again = check_values(given, {"C": 0, "Ms": 0, "Mus": 0}, {"Ms": "mass", "Mus": "mass"})
+    np.testing.assert_array_equal(again["C"], [1.0, 2.0])
+    check_values({"C": 0.0}, {"C": 0}, {})
+    assert np.copysign(1.0, check_values({"C": -0.0}, {"C": 0}, {})["C"]) == -1.0  # not +0.0
 
 
 def test_zero_damping_and_cubic_allowed():

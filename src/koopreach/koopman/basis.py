@@ -30,8 +30,8 @@ import scipy.linalg
 __all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "gram_matrix",
            "total_degree_exponents"]
 
-#: Rows of a batch processed at once by `Basis.derivative_along` and
-#: `Basis.gram`, as a number of (row, member) entries: bounds the temporaries
+#: Rows of a batch processed at once by `Basis.derivative_along`,
+#: `Basis.along` and `Basis.gram`, as a number of (row, member) entries: bounds the temporaries
 #: to a few arrays of this many floats (8 MB each).
 CHUNK_ENTRIES = 1 << 20
 
@@ -82,6 +82,8 @@ def _syrk(Z: np.ndarray, C: np.ndarray | None = None) -> np.ndarray:
     Z in Fortran order (a transposed C-ordered table) is used without a copy.
     """
     C = np.zeros((Z.shape[1], Z.shape[1]), order="F") if C is None else C
+    if Z.shape[0] == 0:  # BLAS rejects an empty Z
+        return C
     return scipy.linalg.blas.dsyrk(1.0, Z, beta=1.0, c=C, trans=1, overwrite_c=1)
 
 

@@ -38,20 +38,20 @@ def check_values(params: Mapping[str, object], names: Mapping[str, float],
         Naming the parameter and its value.
     """
     values = tuple(params[name] for name in names)
-    try:
-        # The usual case, on every call of an update function: the same
-        # scalar values again, checked once.
-        checked: tuple[object, ...] = _checked(values, tuple(names), tuple(positive.items()))
-    except TypeError:  # an array value is unhashable: check it afresh
-        checked = _check(values, tuple(names), tuple(positive.items()))
-    return dict(zip(names, checked, strict=True))
+    if all(type(v) in (float, int) for v in values):
+        # The usual case, on every call of an update function: the same plain
+        # scalars again, validated once (the result is built afresh).
+        _valid_scalars(values, tuple(names), tuple(positive.items()))
+        return {name: float(v) for name, v in zip(names, values, strict=True)}
+    return dict(zip(names, _check(values, tuple(names), tuple(positive.items())),
+                    strict=True))
 
 
 @lru_cache(maxsize=256)
-def _checked(values: tuple[object, ...], names: tuple[str, ...],
-             positive: tuple[tuple[str, str], ...]) -> tuple[object, ...]:
-    """`_check`, remembered for hashable (scalar) values."""
-    return _check(values, names, positive)
+def _valid_scalars(values: tuple[float, ...], names: tuple[str, ...],
+                   positive: tuple[tuple[str, str], ...]) -> None:
+    """`_check` of plain floats and ints, remembered when they pass (a failure raises)."""
+    _check(values, names, positive)
 
 
 def _check(values: tuple[object, ...], names: tuple[str, ...],
