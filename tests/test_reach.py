@@ -289,16 +289,25 @@ def test_a_higher_degree_gets_the_data_its_basis_asks_for(monkeypatch):
     import koopreach.estimator.fitting as fitting
 
     seen: list[tuple[int, int]] = []
-    original = fitting._fit_segment
+    rows: list[tuple[int, int]] = []
+    original, segment_fit = fitting._fit_segment, fitting.Segment.fit
 
     def counting(tube, a, b, degree, options, rng):
         seen.append((degree, tube.data.shape[1]))
         return original(tube, a, b, degree, options, rng)
 
+    def recording(start, stop, ef, X, **kwargs):
+        rows.append((ef.basis.degree, X.shape[0]))
+        return segment_fit(start, stop, ef, X, **kwargs)
+
     monkeypatch.setattr(fitting, "_fit_segment", counting)
+    monkeypatch.setattr(fitting.Segment, "fit", recording)
     reach = kr.KoopmanReach(kr.quarter_car(), tol=1e-12, max_segments=2)
     with pytest.warns(kr.AccuracyWarning):
         reach.forward(kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), 0.5)
     assert seen[0] == (5, 300)
     assert {d for d, _ in seen} == {5, 7} and len(seen) >= 3
     assert all(count == 660 for d, count in seen if d == 7)
+    # ``fit.points_per_term`` (25, 12, 8000): 25 per term up to 8000 states.
+    assert {r for d, r in rows if d == 5} == {25 * 126}
+    assert {r for d, r in rows if d == 7} == {8000}

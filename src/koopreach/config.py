@@ -45,8 +45,13 @@ Fit (`koopreach.KoopmanReach`)
     ``fit.timepts`` ((33, 16))
         Time grid of the data: at least the first number of points, and the
         second per period of the fastest eigenvalue.
-    ``fit.points_per_term`` (25)
-        Data states per basis term used by one segment's least squares.
+    ``fit.points_per_term`` ((25, 12, 8000))
+        Data states of one segment's least squares for a basis of M terms:
+        ``max(few·M, min(many·M, cap))`` for ``(many, few, cap)``, so 25 per
+        term up to 8000 states and never fewer than 12 per term.  Large
+        bases need fewer per term, and their Gram matrix costs
+        ``states · (2M)²``: on the 16-state chain (M = 969), 12 per term fit
+        as well as 25 in half the time.
     ``fit.holdout`` (0.15)
         Fraction of a segment's data held out to measure the PDE residual.
     ``fit.degrees`` ({1: (9, 13), 2: (7, 11), 3: (5, 7), 4: (5, 7)})
@@ -126,7 +131,7 @@ _DEFAULTS: dict[str, Any] = {
     "fit.n_validation": 256,
     "fit.trajectories": (300, 1500, 2),
     "fit.timepts": (33, 16),
-    "fit.points_per_term": 25,
+    "fit.points_per_term": (25, 12, 8000),
     "fit.holdout": 0.15,
     "fit.degrees": {1: (9, 13), 2: (7, 11), 3: (5, 7), 4: (5, 7)},
     "fit.degrees_large": (3, 5),

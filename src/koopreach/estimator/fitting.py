@@ -191,8 +191,7 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     # Probe states only see t at a few values: check the states the fit uses.
     model.field.require_autonomous(data[::max(1, times.size // 4), ::8].reshape(-1, n).T)
     region = options.region
-    fit_data = None if region is None else region.sample(
-        defaults["fit.points_per_term"] * largest, seed=rng)
+    fit_data = None if region is None else region.sample(_n_points(largest), seed=rng)
     tube = _Tube(model, data, valid, times, sign, fit_data)
     conj, info, tube = _refine(tube, S, ladder, options, rng)
     conj = _with_guess_errors(conj, tube)
@@ -243,6 +242,12 @@ def _n_trajectories(options: FitOptions, n: int, degree: int) -> int:
         return options.n_trajectories
     low, high, per_term = defaults["fit.trajectories"]
     return int(min(max(low, per_term * basis_size(options.basis, n, degree)), high))
+
+
+def _n_points(terms: int) -> int:
+    """States of one segment's least squares for a basis of `terms` (``fit.points_per_term``)."""
+    many, few, cap = defaults["fit.points_per_term"]
+    return int(max(few * terms, min(many * terms, cap)))
 
 
 def _grown(tube: _Tube, S: Any, count: int, rng: np.random.Generator) -> _Tube:
@@ -318,7 +323,7 @@ def _fit_segment(tube: _Tube, a: int, b: int, degree: int, options: FitOptions,
         X = tube.fit_data
     else:
         X = tube.data[max(a - 1, 0):b + 2].reshape(-1, n)
-        most = defaults["fit.points_per_term"] * basis_size(options.basis, n, degree)
+        most = _n_points(basis_size(options.basis, n, degree))
         if X.shape[0] > most:
             X = X[rng.choice(X.shape[0], most, replace=False)]
     FX = tube.model.field(X.T).T
