@@ -5,6 +5,7 @@ from __future__ import annotations
 import control as ct
 import numpy as np
 import pytest
+import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from paper_fit import PAPER_BALL, T, paper_fit, start_states
@@ -163,8 +164,9 @@ def test_per_row_times_are_the_scalar_pushforward(paper):
         assert np.array_equal(ok[rows], okk)
     ef = conj.segments[0].ef
     for tk in (-0.3, 0.0, 0.2):
-        np.testing.assert_allclose(ef.evolution(np.array([tk]))[0], ef.evolution(tk),
-                                   rtol=0, atol=1e-12)
+        expm = scipy.linalg.expm(ef.generator() * tk)
+        np.testing.assert_allclose(ef.evolution(np.array([tk]))[0], expm, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ef.evolution(tk), expm, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="one finite elapsed time"):
         conj.pushforward(X0, -t)
 

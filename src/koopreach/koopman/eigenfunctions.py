@@ -246,12 +246,13 @@ class Eigenfunctions:
     def evolution(self, t: float | np.ndarray) -> np.ndarray:
         """E(t) (n, n) with ``Φ(s_t(x)) = E(t) Φ(x)`` in real coordinates.
 
-        For times t of shape (N,), the N matrices (N, n, n), in closed form:
-        Λ_r is block diagonal, ``e^{λt}`` for a real eigenvalue and
+        For times t of shape (N,), the N matrices (N, n, n).  In closed form
+        (``expm(Λ_r t)`` without its cost, which small queries felt): Λ_r is
+        block diagonal, ``e^{λt}`` for a real eigenvalue and
         ``e^{at} [[cos bt, −sin bt], [sin bt, cos bt]]`` for a pair a ± ib.
         """
         if np.ndim(t) == 0:
-            return scipy.linalg.expm(self.generator() * t)
+            return self.evolution(np.array([float(t)]))[0]
         t = np.asarray(t, float).reshape(-1)
         n = self.xeq.size
         E = np.zeros((t.size, n, n))
