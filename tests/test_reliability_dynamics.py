@@ -169,3 +169,26 @@ def test_fitted_koopman_reach_pickles(fit_counter):
     np.testing.assert_array_equal(R2.level(X), R.level(X))
     np.testing.assert_array_equal(copy.linearization_.A, reach.linearization_.A)
     np.testing.assert_array_equal(pickle.loads(pickle.dumps(R)).level(X), R.level(X))
+
+
+def test_data_trajectories_share_the_validation_solve_only_when_the_field_broadcasts(
+        monkeypatch):
+    """A broadcasting field: data and validation in one accurate DOP853 solve (its cost
+    is per step).  A field evaluated state by state: the data get their own solve at
+    ``fit.data_tolerances`` (its cost is per state evaluation)."""
+    import koopreach.estimator.fitting as fitting
+
+    original = fitting._trajectories
+    for model, solves in ((kr.quarter_car(), [(556, 1e-8)]),
+                          (ct.nlsys(_scalar_car, None, inputs=["r"], states=4,
+                                    params=dict(kr.quarter_car().params)),
+                           [(300, 1e-4), (256, 1e-8)])):
+        seen = []
+
+        def recording(m, X0, timepts, tolerances, S, horizon, seen=seen):
+            seen.append((X0.shape[0], tolerances[0]))
+            return original(m, X0, timepts, tolerances, S, horizon)
+
+        monkeypatch.setattr(fitting, "_trajectories", recording)
+        kr.KoopmanReach(model).forward(kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), 0.5)
+        assert seen == solves

@@ -77,13 +77,15 @@ Fit (`koopreach.KoopmanReach`)
         Loosest DOP853 (rtol, atol) of the validation trajectories, which
         measure the fitted flow map's error: a fit with ``tol`` uses at most
         ``1e-4·tol`` (atol in the same ratio), so the flow's own error stays
-        far below the error it measures.  The first data trajectories are
-        integrated in the same solve (at a few hundred states DOP853's cost
-        is per step, not per state).
+        far below the error it measures.  For a broadcasting update
+        function the first data trajectories are integrated in the same
+        solve (at a few hundred states DOP853's cost is per step, not per
+        state).
     ``fit.data_tolerances`` ((1e-4, 1e-7))
-        DOP853 (rtol, atol) of the data trajectories a fit adds when it
-        climbs to a larger basis: the fit needs the field only at the states
-        they visit, not accurate trajectories.
+        DOP853 (rtol, atol) of the other data trajectories (those of a field
+        evaluated state by state, whose cost is per state, and those a fit
+        adds when it climbs to a larger basis): the fit needs the field only
+        at the states they visit, not accurate trajectories.
 
 Queries (`koopreach.ReachableSet`, `koopreach.ProjectedSet`)
     ``query.trust_level`` (0.25)

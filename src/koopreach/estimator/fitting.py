@@ -182,14 +182,21 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     times = time_grid(model, horizon)
     # The validation trajectories measure the flow map's error and must be
     # accurate.  The fit needs f only at the data states, so the data
-    # trajectories need not be, but they ride along in the same solve: at a
-    # few hundred states DOP853's cost is per step, not per state (one solve
-    # at the validation's tolerance costs 80 % of two, on the quarter car).
+    # trajectories need not be.  For a broadcasting field they ride along in
+    # the validation's solve all the same: at a few hundred states DOP853's
+    # cost is per step, not per state (one solve costs 80 % of two on the
+    # quarter car).  A field evaluated state by state costs per state: its
+    # data get their own, looser solve.
     rtol, atol = defaults["fit.flow_tolerances"]
     scale = min(1.0, 1e-4 * options.tol / rtol)  # the flow's error far below tol
-    both = _trajectories(model, np.vstack([X0, Xv]), sign * times,
-                         (rtol * scale, atol * scale), S, horizon)
-    data, valid = both[:, :X0.shape[0]], both[:, X0.shape[0]:]
+    tight = (rtol * scale, atol * scale)
+    if model.field.broadcasts:
+        both = _trajectories(model, np.vstack([X0, Xv]), sign * times, tight, S, horizon)
+        data, valid = both[:, :X0.shape[0]], both[:, X0.shape[0]:]
+    else:
+        data = _trajectories(model, X0, sign * times, defaults["fit.data_tolerances"], S,
+                             horizon)
+        valid = _trajectories(model, Xv, sign * times, tight, S, horizon)
     # Probe states only see t at a few values: check the states the fit uses.
     model.field.require_autonomous(data[::max(1, times.size // 4), ::8].reshape(-1, n).T)
     region = options.region
