@@ -26,8 +26,12 @@ car, chain of 4 masses) or 5 (quarter car): members kept, training and
 held-out PDE residual, OSQP iterations, fit time, and the agreement of the
 resulting forward set on the same shell.
 
+``--stiff`` adds the half car with 50× stiffer cubic springs
+(``Kf3 = Kr3 = 5000`` N/m³), whose refinement climbs to degree 5 (1287
+terms, several segments): minutes.
+
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/bench_scaling.py [--chains 1 2 4 6 8]
-[--n 8000]``.  On a shared machine set ``OPENBLAS_NUM_THREADS=1``: OpenBLAS's
+[--n 8000] [--stiff]``.  On a shared machine set ``OPENBLAS_NUM_THREADS=1``: OpenBLAS's
 threads spin against other processes and make small factorizations 100×
 slower.
 """
@@ -76,6 +80,8 @@ def chain(k: int) -> ct.NonlinearIOSystem:
 def _system(name: str) -> ct.NonlinearIOSystem:
     if name == "half_car":
         return kr.half_car()
+    if name == "half_car_stiff":  # cubic springs 50× stiffer: the refinement climbs to degree 5
+        return kr.half_car(params={"Kf3": 5000.0, "Kr3": 5000.0})
     if name == "quarter_car":
         return kr.quarter_car()
     return chain(int(name[5:]))
@@ -180,6 +186,8 @@ def main() -> None:
                         help="numbers of masses k (n = 2k)")
     parser.add_argument("--n", type=int, default=8000, help="shell states")
     parser.add_argument("--t", type=float, default=0.5, help="time (s)")
+    parser.add_argument("--stiff", action="store_true",
+                        help="add the stiff half car (Kf3 = Kr3 = 5000 N/m³; minutes)")
     parser.add_argument("--routes", action="store_true",
                         help="compare the ridge and l1 routes of the fit instead")
     parser.add_argument("--case", help=argparse.SUPPRESS)  # child process: one case
@@ -196,7 +204,8 @@ def main() -> None:
           f"{'agree %':>8} {'DOP853 rtol':>11} {'DOP s':>6} {'RK4 steps':>9} {'RK4 s':>6} "
           f"{'(fit+q)/DOP':>11} {'q/DOP':>6} {'GB':>5}")
     rows = []
-    for case in [f"chain{k}" for k in args.chains] + ["half_car"]:
+    for case in [f"chain{k}" for k in args.chains] + ["half_car"] + (
+            ["half_car_stiff"] if args.stiff else []):
         out = subprocess.run([sys.executable, __file__, "--case", case, "--n", str(args.n),
                               "--t", str(args.t)], capture_output=True, text=True, check=True)
         r = json.loads(out.stdout.strip().splitlines()[-1])
