@@ -158,8 +158,9 @@ def test_basis_is_abstract_and_validates():
 
 def test_gram_matrix_is_the_full_symmetric_product():
     Z = np.random.default_rng(7).normal(size=(50, 9))
-    for table in (Z, np.asfortranarray(Z), Z.T.copy().T):
+    for table in (Z, np.asfortranarray(Z)):  # C order, and a transposed (M, N) table
         np.testing.assert_allclose(gram_matrix(table), Z.T @ Z, rtol=1e-13, atol=1e-12)
+    np.testing.assert_array_equal(gram_matrix(np.zeros((0, 3))), np.zeros((3, 3)))
 
 
 @pytest.mark.parametrize("family", FAMILIES)

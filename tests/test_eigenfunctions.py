@@ -80,6 +80,22 @@ def test_linear_system_gives_the_linear_eigenfunctions(route):
     assert report.terms == (0, 0, 0) if route == "l1" else True
 
 
+def test_evolution_is_the_linear_flow_in_eigenfunction_coordinates():
+    """E(t) in closed form, for a real eigenvalue, a pair and a real one (kinds 0, 1, 2, 0):
+    ``Φ(e^{At} x) = E(t) Φ(x)`` for the linear system (exact), and expm of the generator,
+    for scalar times and one time per row, negative ones included."""
+    X = _data(4)
+    ef, _ = fit_eigenfunctions(A4, np.zeros(4), X, X @ A4.T, LegendreBasis.on_data(X, 3))
+    assert ef.kinds.tolist() == [0, 1, 2, 0]
+    Xt = _data(4, seed=2, L=50)
+    ts = np.array([-0.4, 0.0, 0.3, 1.7])
+    for t, Et in zip(ts, ef.evolution(ts), strict=True):
+        for E in (ef.evolution(float(t)), Et):
+            np.testing.assert_allclose(E, scipy.linalg.expm(ef.generator() * t), atol=1e-13)
+            np.testing.assert_allclose(ef(Xt @ scipy.linalg.expm(A4 * t).T), ef(Xt) @ E.T,
+                                       atol=1e-11)
+
+
 @pytest.mark.parametrize("route", ROUTES)
 @pytest.mark.parametrize("family", [LegendreBasis, MonomialBasis])
 def test_conjugate_linear_system_gives_the_exact_eigenfunctions(route, family):

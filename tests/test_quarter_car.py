@@ -177,8 +177,7 @@ def test_run_time_params_are_checked_on_every_call():
     for _ in range(2):  # the second call would hit a remembered answer
         with pytest.raises(ValueError, match="Ms.*-1.0"):
             sys.dynamics(0.0, x, [0.0], params={"Ms": -1.0})
-    np.testing.assert_allclose(sys.dynamics(0.0, x, [0.0], params={"C": 400.0}),
-                               sys.dynamics(0.0, x, [0.0], params={"C": 400}), rtol=0)
+    assert type(check_values({"C": 400}, {"C": 0}, {})["C"]) is float  # ints come out float
     X = np.array([[0.2, 0.3], [0.1, 0.0], [-0.1, 0.05], [0.3, -0.2]])
     Ks1 = np.array([4000.0, 7000.0])  # one stiffness per state of the batch
     got = sys.updfcn(0.0, X, np.zeros((1, 2)), {**DEFAULT_PARAMS, "Ks1": Ks1})

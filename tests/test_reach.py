@@ -311,3 +311,13 @@ def test_a_higher_degree_gets_the_data_its_basis_asks_for(monkeypatch):
     # ``fit.points_per_term`` (25, 12, 8000): 25 per term up to 8000 states.
     assert {r for d, r in rows if d == 5} == {25 * 126}
     assert {r for d, r in rows if d == 7} == {8000}
+
+
+def test_data_states_per_term(monkeypatch):
+    """``fit.points_per_term``: 25 per term up to 8000 states, never fewer than 12 per
+    term (the 16-state chain's 969 terms: 11 628); the former single number still works."""
+    from koopreach.estimator.fitting import _n_points
+
+    assert [_n_points(m) for m in (126, 330, 495, 969)] == [3150, 8000, 8000, 11628]
+    monkeypatch.setitem(kr.config.defaults, "fit.points_per_term", 25)
+    assert _n_points(969) == 25 * 969

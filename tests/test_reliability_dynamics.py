@@ -185,9 +185,9 @@ def test_data_trajectories_share_the_validation_solve_only_when_the_field_broadc
                            [(300, 1e-4), (256, 1e-8)])):
         seen = []
 
-        def recording(m, X0, timepts, tolerances, S, horizon, seen=seen):
+        def recording(m, X0, timepts, tolerances, *args, seen=seen):
             seen.append((X0.shape[0], tolerances[0]))
-            return original(m, X0, timepts, tolerances, S, horizon)
+            return original(m, X0, timepts, tolerances, *args)
 
         monkeypatch.setattr(fitting, "_trajectories", recording)
         kr.KoopmanReach(model).forward(kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), 0.5)

@@ -172,6 +172,13 @@ def test_blow_up_during_the_fit_names_the_fit():
     sys = ct.nlsys(_escape, None, states=1, inputs=0, name="escape")
     with pytest.raises(kr.IntegrationError, match="forward fit"):
         kr.KoopmanReach(sys).forward(kr.Ball([0.8], 0.2), 5.0)
+    # Data and validation trajectories share one solve: the message says which
+    # indices are which (trajectory 162 is a data trajectory).
+    with pytest.raises(kr.IntegrationError, match=r"the data \(indices 0-299\) and "
+                       r"validation \(indices 300-555\) trajectories.*indices 162"):
+        kr.KoopmanReach(ct.nlsys(lambda t, x, u, p: np.stack([-x[0] + x[0] ** 3, -x[1]]),
+                                 None, states=2, inputs=0)).forward(kr.Ball([1.0, 0.0], 0.1),
+                                                                    3.0)
 
 
 def test_changed_equilibrium_is_not_served_from_the_cache():

@@ -51,7 +51,8 @@ Fit (`koopreach.KoopmanReach`)
         term up to 8000 states and never fewer than 12 per term.  Large
         bases need fewer per term, and their Gram matrix costs
         ``states · (2M)²``: on the 16-state chain (M = 969), 12 per term fit
-        as well as 25 in half the time.
+        as well as 25 in half the time.  A single integer (the former
+        setting, 25) means that many per term.
     ``fit.holdout`` (0.15)
         Fraction of a segment's data held out to measure the PDE residual.
     ``fit.degrees`` ({1: (9, 13), 2: (7, 11), 3: (5, 7), 4: (5, 7)})

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any
 
@@ -190,13 +191,17 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
     rtol, atol = defaults["fit.flow_tolerances"]
     scale = min(1.0, 1e-4 * options.tol / rtol)  # the flow's error far below tol
     tight = (rtol * scale, atol * scale)
+    L = X0.shape[0]
     if model.field.broadcasts:
-        both = _trajectories(model, np.vstack([X0, Xv]), sign * times, tight, S, horizon)
-        data, valid = both[:, :X0.shape[0]], both[:, X0.shape[0]:]
+        both = _trajectories(model, np.vstack([X0, Xv]), sign * times, tight, S, horizon,
+                             f"data (indices 0-{L - 1}) and validation (indices {L}-"
+                             f"{L + Xv.shape[0] - 1}) trajectories")
+        data, valid = both[:, :L], both[:, L:]
     else:
         data = _trajectories(model, X0, sign * times, defaults["fit.data_tolerances"], S,
                              horizon)
-        valid = _trajectories(model, Xv, sign * times, tight, S, horizon)
+        valid = _trajectories(model, Xv, sign * times, tight, S, horizon,
+                              "validation trajectories")
     # Probe states only see t at a few values: check the states the fit uses.
     model.field.require_autonomous(data[::max(1, times.size // 4), ::8].reshape(-1, n).T)
     region = options.region
@@ -217,14 +222,18 @@ def fit_tube(model: Model, S: Any, sign: int, horizon: float, options: FitOption
 
 
 def _trajectories(model: Model, X0: FloatArray, timepts: FloatArray,
-                  tolerances: tuple[float, float], S: Any, horizon: float) -> FloatArray:
-    """States (T, N, n) of the trajectories from X0 (N, n) at `timepts` (s)."""
+                  tolerances: tuple[float, float], S: Any, horizon: float,
+                  what: str = "data trajectories") -> FloatArray:
+    """States (T, N, n) of the trajectories from X0 (N, n) at `timepts` (s).
+
+    `what` names them in the error message (whose indices are rows of X0).
+    """
     rtol, atol = tolerances
     try:
         return flow(model.field, X0.T, timepts, rtol=rtol, atol=atol).transpose(2, 1, 0)
     except IntegrationError as exc:
         direction = _DIRECTION[1 if timepts[-1] >= timepts[0] else -1]
-        raise IntegrationError(f"the data trajectories of the {direction} fit from "
+        raise IntegrationError(f"the {what} of the {direction} fit from "
                                f"{S!r} over t <= {horizon:g} s cannot be integrated: {exc}",
                                exc.t, exc.trajectories) from exc
 
@@ -254,8 +263,14 @@ def _n_trajectories(options: FitOptions, n: int, degree: int) -> int:
 
 
 def _n_points(terms: int) -> int:
-    """States of one segment's least squares for a basis of `terms` (``fit.points_per_term``)."""
-    many, few, cap = defaults["fit.points_per_term"]
+    """States of one segment's least squares for a basis of `terms` (``fit.points_per_term``).
+
+    A single number (the setting's former form) is that many per term.
+    """
+    setting = defaults["fit.points_per_term"]
+    if isinstance(setting, numbers.Integral):
+        return int(setting) * terms
+    many, few, cap = setting
     return int(max(few * terms, min(many * terms, cap)))
 
 
