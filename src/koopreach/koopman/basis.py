@@ -27,6 +27,8 @@ from math import comb
 import numpy as np
 import scipy.linalg
 
+from .._blas import blas_threads_for
+
 __all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "gram_matrix",
            "total_degree_exponents"]
 
@@ -84,7 +86,8 @@ def _syrk(Z: np.ndarray, C: np.ndarray | None = None) -> np.ndarray:
     C = np.zeros((Z.shape[1], Z.shape[1]), order="F") if C is None else C
     if Z.shape[0] == 0:  # BLAS rejects an empty Z
         return C
-    return scipy.linalg.blas.dsyrk(1.0, Z, beta=1.0, c=C, trans=1, overwrite_c=1)
+    with blas_threads_for(float(Z.shape[0]) * Z.shape[1] ** 2):
+        return scipy.linalg.blas.dsyrk(1.0, Z, beta=1.0, c=C, trans=1, overwrite_c=1)
 
 
 def gram_matrix(Z: np.ndarray) -> np.ndarray:

@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .._blas import one_blas_thread
 from ..koopman.basis import Basis, LegendreBasis, Polynomial, gram_matrix
 from ..koopman.eigenfunctions import Eigenfunctions
 
@@ -313,12 +314,13 @@ class Conjugacy:
                        np.empty((N, n, n)) if jacobian else None, np.empty(N, bool))
         steps = [(seg, seg.ef.evolution(-self.sign * (min(t, seg.stop) - seg.start)))
                  for seg in reversed(self.segments) if seg.start < t]
-        for a in range(0, N, chunk):
-            sl = slice(a, a + chunk)
-            Y, ok, J, reached = self._pullback(X[sl], steps, jacobian, settle)
-            out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
-            if jacobian:
-                out.jacobian[sl] = J
+        with one_blas_thread():
+            for a in range(0, N, chunk):
+                sl = slice(a, a + chunk)
+                Y, ok, J, reached = self._pullback(X[sl], steps, jacobian, settle)
+                out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
+                if jacobian:
+                    out.jacobian[sl] = J
         return out
 
     def pushforward(self, X0: np.ndarray, t: float | np.ndarray, *, chunk: int = CHUNK_ROWS
@@ -332,16 +334,17 @@ class Conjugacy:
         if not isinstance(chunk, (int, np.integer)) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
         X0 = np.asarray(X0, float)
-        if np.ndim(t) != 0:
-            return self._pushforward_rows(X0, np.asarray(t, float), chunk)
-        self._check_time(t)
-        Y, ok = np.empty(X0.shape), np.empty(X0.shape[0], bool)
-        steps = [(seg, seg.ef.evolution(self.sign * (min(t, seg.stop) - seg.start)))
-                 for seg in self.segments if seg.start < t]
-        for a in range(0, X0.shape[0], chunk):
-            sl = slice(a, a + chunk)
-            Y[sl], ok[sl] = self._pushforward(X0[sl], steps)
-        return Y, ok
+        with one_blas_thread():
+            if np.ndim(t) != 0:
+                return self._pushforward_rows(X0, np.asarray(t, float), chunk)
+            self._check_time(t)
+            Y, ok = np.empty(X0.shape), np.empty(X0.shape[0], bool)
+            steps = [(seg, seg.ef.evolution(self.sign * (min(t, seg.stop) - seg.start)))
+                     for seg in self.segments if seg.start < t]
+            for a in range(0, X0.shape[0], chunk):
+                sl = slice(a, a + chunk)
+                Y[sl], ok[sl] = self._pushforward(X0[sl], steps)
+            return Y, ok
 
     def _pushforward_rows(self, X0: np.ndarray, t: np.ndarray, chunk: int
                           ) -> tuple[np.ndarray, np.ndarray]:

@@ -48,6 +48,7 @@ import qpsolvers
 import scipy.linalg
 import scipy.sparse
 
+from .._blas import blas_threads_for
 from ..koopman.basis import Basis, Polynomial
 from ..koopman.spectrum import real_rows, spectrum
 
@@ -124,13 +125,14 @@ def _ridge(Hn: np.ndarray, qn: np.ndarray, rho: float) -> tuple[np.ndarray, floa
     m = Hn.shape[0]
     if m == 0:
         return np.zeros(0), 1.0
-    while True:
-        try:
-            L = np.linalg.cholesky(Hn + rho * np.eye(m))
-            break
-        except np.linalg.LinAlgError:
-            rho *= 10.0
-    c = scipy.linalg.cho_solve((L, True), -qn)
+    with blas_threads_for(m ** 3 / 3):
+        while True:
+            try:
+                L = np.linalg.cholesky(Hn + rho * np.eye(m))
+                break
+            except np.linalg.LinAlgError:
+                rho *= 10.0
+        c = scipy.linalg.cho_solve((L, True), -qn)
     diag = np.abs(np.diag(L))
     return c, float(diag.max() / max(diag.min(), 1e-300))
 
