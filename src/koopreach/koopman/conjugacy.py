@@ -205,7 +205,9 @@ class Segment:
             Pt = P @ E.T if E.ndim == 2 else np.einsum("kij,kj->ki", E, P)
             tight = to_start and self.start_box is not None
             box = self.start_box if tight else self.inverse.basis
-            reached = self.in_region(X) & (np.abs(box.scale(Pt)).max(axis=1) <= REGION_LIMIT)
+            in_x = self.in_region(X)
+            spread = np.abs(box.scale(Pt)).max(axis=1)  # the target's scaled extent in box
+            reached = in_x & (spread <= REGION_LIMIT)
             if not tight:
                 Y = self.inverse(Pt)[0]
             else:
@@ -223,7 +225,9 @@ class Segment:
             # data's boxes (no extrapolation allowance); others are polished.
             # Rows the guess does not settle get chord steps and another try.
             with np.errstate(all="ignore"):
-                inside = reached & (np.abs(self.inverse.basis.scale(Pt)).max(axis=1) <= 1.0)
+                if tight:  # `spread` was measured in the start box
+                    spread = np.abs(self.inverse.basis.scale(Pt)).max(axis=1)
+                inside = reached & (spread <= 1.0)
                 rows = np.flatnonzero(solve & inside)
                 for k, radius in enumerate((self.guess_error, *self.chord_errors)):
                     if k:
@@ -236,7 +240,7 @@ class Segment:
                         break
         if solve.any():
             Y[solve], ok[solve] = self.ef.inverse(Pt[solve], Y[solve], chord=self.chord)
-        ok &= (reached if tight else self.in_region(X)) & self.in_region(Y)
+        ok &= (reached if tight else in_x) & self.in_region(Y)
         J = None
         if jacobian:
             with np.errstate(all="ignore"):
