@@ -274,3 +274,133 @@ def test_quarter_car_contour_lies_on_the_true_boundary(quarter_car_sets):
     truth = _true_projected_level(field, line, (0, 1), Z0, -T)
     # Grid interpolation error only: measured max |level| 1e-4.
     assert np.max(np.abs(truth)) < 1e-3
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_level_and_gradient_is_level_and_gradient(quarter_car_sets, direction):
+    """One pullback gives both; the values equal the separate calls' to 1e-12."""
+    R = quarter_car_sets[1][direction]
+    X = np.vstack([R.boundary_points(100, seed=3), R.anchor_points(100, seed=4)])
+    g, G = R.level_and_gradient(X)
+    np.testing.assert_allclose(g, R.level(X), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(G, R.gradient(X), rtol=1e-12, atol=1e-12)
+    E = random_ellipsoid(2)  # the default: the two methods
+    Y = np.random.default_rng(1).standard_normal((20, 4))
+    gE, GE = E.level_and_gradient(Y)
+    np.testing.assert_array_equal(gE, E.level(Y))
+    np.testing.assert_array_equal(GE, E.gradient(Y))
+
+
+def test_cell_counts_and_crossings_match_a_loop_over_cells():
+    from koopreach.sets.projection import _block_count, _crossed
+    rng = np.random.default_rng(0)
+    L = rng.standard_normal((17, 23))
+    L[rng.random(L.shape) < 0.1] = np.nan
+    known = rng.random(L.shape) < 0.6
+    iv, iu = np.array([0, 4, 8, 12, 16]), np.array([0, 4, 8, 12, 16, 20, 22])
+    filled = rng.random((iv.size - 1, iu.size - 1)) < 0.3
+    count = _block_count(known, iv, iu)
+    crossed = _crossed(L, known, filled, iv, iu)
+    for a in range(iv.size - 1):
+        for b in range(iu.size - 1):
+            block = (slice(iv[a], iv[a + 1] + 1), slice(iu[b], iu[b + 1] + 1))
+            values = L[block][known[block]]
+            assert count[a, b] == known[block].sum()
+            out, inside = np.any(values > 0), np.any(values <= 0)
+            assert crossed[a, b] == (out and (filled[a, b] or inside))
+
+
+class _Wavy(kr.Ball):
+    """A ball whose level has a ripple in x[1]: full Newton steps overshoot."""
+
+    def level(self, X):
+        X = self._check_points(X)
+        return super().level(X) + 0.3 * np.sin(25.0 * X[:, 1])
+
+    def gradient(self, X):
+        X = self._check_points(X)
+        G = super().gradient(X)
+        G[:, 1] += 7.5 * np.cos(25.0 * X[:, 1])
+        return G
+
+
+def test_line_search_takes_the_longest_step_with_sufficient_decrease():
+    """As halving from the full step would: checked against that loop, row by row."""
+    from koopreach.sets.projection import _ARMIJO, _MAX_HALVINGS
+    S = _Wavy([0.0, 0.0], 1.0)
+    proj = S.projection((0,))
+    rng = np.random.default_rng(3)
+    N = 40
+    P, Z = rng.uniform(-0.5, 0.5, (N, 1)), rng.uniform(-0.8, 0.8, (N, 1))
+    lo, hi = np.array([-1.0]), np.array([1.0])
+    X = np.hstack([P, Z])
+    g0, G = S.level(X), S.gradient(X)[:, 1:]
+    d = -G / 2.0  # the model's curvature of the ball alone: the ripple makes it too long
+    Zs, gs, Gz = Z.copy(), g0.copy(), np.full((N, 1), np.nan)
+    accept = proj._line_search(P, Zs, gs, Gz, np.arange(N), d, G, lo, hi)
+    assert 0 < np.sum(accept & np.isnan(Gz[:, 0])) < N  # some rows took a shorter step
+    for r in range(N):
+        alpha, want = 1.0, None
+        for _ in range(_MAX_HALVINGS):
+            zt = np.clip(Z[r] + alpha * d[r], lo, hi)
+            gt = S.level(np.r_[P[r], zt])[0]
+            if gt <= g0[r] + _ARMIJO * G[r] @ (zt - Z[r]):
+                want = (zt, gt, alpha)
+                break
+            alpha /= 2
+        assert accept[r] == (want is not None)
+        if want is None:
+            assert Zs[r] == Z[r] and gs[r] == g0[r]
+            continue
+        np.testing.assert_allclose(Zs[r], want[0], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(gs[r], want[1], rtol=0, atol=1e-15)
+        if want[2] == 1.0:  # the full step brings its gradient
+            np.testing.assert_allclose(Gz[r], S.gradient(np.r_[P[r], Zs[r]])[0, 1:], atol=1e-15)
+        else:
+            assert np.isnan(Gz[r, 0])
+
+
+class _CountingBall(kr.Ball):
+    """A ball that counts the states its level is evaluated at."""
+
+    evaluated = 0
+
+    def level(self, X):
+        X = self._check_points(X)
+        type(self).evaluated += X.shape[0]
+        return super().level(X)
+
+
+class _NarrowAnchors(kr.Ball):
+    """A ball whose anchors lie near its centre: the contour's grid cannot hold it."""
+
+    def anchor_points(self, n, seed=0):
+        return kr.Ball(self.center, 1e-3 * self.radius).sample(n, seed=seed)
+
+
+def test_contour_is_traced_once_and_returned_as_copies():
+    proj = _CountingBall([0.0, 0.0, 0.0], 1.0).projection((0, 2))
+    first = proj.contour(40)
+    count = _CountingBall.evaluated
+    first[0][:] = 99.0  # the caller's copy
+    second = proj.contour(40)
+    assert _CountingBall.evaluated == count  # no new evaluation
+    again = _CountingBall([0.0, 0.0, 0.0], 1.0).projection((0, 2)).contour(40)
+    assert len(second) == len(again) == 1
+    np.testing.assert_array_equal(second[0], again[0])
+    proj.contour(41)  # another grid: traced
+    assert _CountingBall.evaluated > count
+
+
+def test_a_cut_contour_warns_on_every_call():
+    proj = _NarrowAnchors([0.0, 0.0, 0.0], 1.0).projection((0, 1))
+    for _ in range(2):
+        with pytest.warns(UserWarning, match="reaches the edge of its grid"):
+            proj.contour(20)
+
+
+def test_a_reachable_set_keeps_its_projections(quarter_car_sets):
+    R = quarter_car_sets[1]["forward"]
+    P = R.projection((0, 1))
+    assert R.projection([0, 1]) is P and R.projection((1, 0)) is not P
+    assert R.projection(np.array([2, 3])) is R.projection((2, 3))

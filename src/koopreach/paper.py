@@ -587,13 +587,15 @@ def _save_png(fig: Figure, path: Path) -> None:
 
     The tube's thousands of translucent lines make a full-colour PNG four to
     five times larger, with no visible difference; the octree palette keeps
-    the pure colours of the curves (e.g. the blue target set).
+    the pure colours of the curves (e.g. the blue target set).  Pillow's
+    ``optimize`` is left off: it made the files 4 % smaller at 0.16 CPU-s a
+    figure, six times the default compression's time.
     """
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     rgb = np.asarray(canvas.buffer_rgba())[..., :3]
     image = Image.fromarray(rgb).quantize(colors=PNG_COLORS, method=Image.Quantize.FASTOCTREE)
-    image.save(path, optimize=True)
+    image.save(path)
 
 
 def _curve_checks(line: Line2D, points: np.ndarray, truth: np.ndarray) -> dict[str, float]:

@@ -29,7 +29,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
 
 from ._typing import check_count
-from .sets.base import ProjectedSet, Set
+from .sets.base import Set
 from .systems.quarter_car import STATE_DESCRIPTIONS, STATE_UNITS
 
 __all__ = ["QUARTER_CAR_LABELS", "reachable_set_plot", "state_axis_labels"]
@@ -171,7 +171,7 @@ def reachable_set_plot(sets: Set | Sequence[Set], dims: Sequence[int] = (0, 1),
     dims = tuple(dims)
     if len(dims) != 2:
         raise ValueError(f"dims must be two coordinates, got {dims!r}")
-    projections = [ProjectedSet(S, dims) for S in sets]  # validates dims
+    projections = [S.projection(dims) for S in sets]  # validates dims
     dims = projections[0].dims
     labels = _set_labels(sets, labels)
     states, times, names = _tube_states(tube, ndim)

@@ -10,7 +10,7 @@ truncated — or, with ``method="modes"``, the paper's Koopman-mode expansion.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import control as ct
@@ -21,7 +21,7 @@ from scipy.optimize import minimize
 from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
-from ..sets.base import Set
+from ..sets.base import ProjectedSet, Set
 from ..sets.shift import LevelShift
 from ..sets.support import Output, best_starts, size
 from .fitting import Fit
@@ -74,6 +74,7 @@ class ReachableSet(Set):
         self.diagnostics = fit.diagnostics
         self._labels = state_labels
         self._units = state_units
+        self._projections: dict[tuple[int, ...], ProjectedSet] = {}
 
     def __repr__(self) -> str:
         params = f", params={self.params!r}" if self.params else ""
@@ -109,6 +110,18 @@ class ReachableSet(Set):
         hi = slices[ks, 1].max(axis=0)
         pad = defaults["query.bounds_pad"] * (hi - lo)
         return lo - pad, hi + pad
+
+    def projection(self, dims: Sequence[int | str]) -> ProjectedSet:
+        """Project the set onto `dims`; see `Set.projection`.
+
+        A reachable set does not change, so its projection onto given
+        coordinates is made once and kept: its anchors and curves
+        (`ProjectedSet.contour`) serve every later plot of the set.
+        """
+        dims = self.dims_of(dims)
+        if dims not in self._projections:
+            self._projections[dims] = super().projection(dims)
+        return self._projections[dims]
 
     def pullback(self, X: ArrayLike, jacobian: bool = False) -> tuple[FloatArray, ...]:
         """States of the base set's time that flow to (or from) X.
@@ -197,6 +210,16 @@ class ReachableSet(Set):
             return self._fit.modes.gradient(X, self.t)
         X0, _, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
         return np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
+
+    def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """`level` and `gradient` from one pullback (the one `gradient` makes)."""
+        X = self._check_points(X)
+        if self.method == "modes":
+            return super().level_and_gradient(X)
+        X0, ok, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
+        g = self.base_set.level(X0)
+        self._check_trust(X, g, ok)
+        return g, np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
 
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states uniformly from the set, by rejection from the flow map's images.

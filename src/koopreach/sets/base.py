@@ -108,6 +108,26 @@ class Set(abc.ABC):
             ``∇g`` at the points, one per row.
         """
 
+    def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Evaluate the level function ``g`` and its gradient together.
+
+        The default calls `level` and `gradient`; a set whose two share their
+        costly part (a `koopreach.ReachableSet`'s flow map) overrides it.
+
+        Parameters
+        ----------
+        X : array_like, shape (N, ndim) or (ndim,)
+            Points, one per row.
+
+        Returns
+        -------
+        g : ndarray, shape (N,)
+            As `level`.
+        G : ndarray, shape (N, ndim)
+            As `gradient`.
+        """
+        return self.level(X), self.gradient(X)
+
     @abc.abstractmethod
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Return a box containing the set.

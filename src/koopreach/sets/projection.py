@@ -83,6 +83,9 @@ class HiddenMinimization:
         self._seed = seed
         lo, hi = (np.asarray(b, dtype=float) for b in set.bounds())
         self._lower, self._upper = lo, hi
+        # Curves by (resolution, margin), and whether they were cut at the
+        # grid's edge: `contour` traces each once.
+        self._curves: dict[tuple[int, int, float], tuple[list[FloatArray], bool]] = {}
 
     @property
     def set(self) -> Any:
@@ -210,7 +213,9 @@ class HiddenMinimization:
         -------
         list of ndarray, shape (K, 2)
             The curves as points (first coordinate ``dims[0]``); a closed
-            curve repeats its first point at its end.
+            curve repeats its first point at its end.  A projection traces
+            them once per `resolution` and `margin` (like its anchors, they
+            assume the set does not change); later calls return copies.
 
         Raises
         ------
@@ -225,6 +230,18 @@ class HiddenMinimization:
             raise ValueError(f"resolution must be at least 4, got {resolution!r}")
         if not margin >= 0:
             raise ValueError(f"margin must be non-negative, got {margin!r}")
+        key = (nu, nv, float(margin))
+        if key not in self._curves:
+            self._curves[key] = self._trace(nu, nv, float(margin))
+        curves, cut = self._curves[key]
+        if cut:
+            warnings.warn(f"the zero level of {self!r} reaches the edge of its grid; "
+                          "the curves are cut there", stacklevel=2)
+        return [c.copy() for c in curves]
+
+    # -- internals -------------------------------------------------------------
+    def _trace(self, nu: int, nv: int, margin: float) -> tuple[list[FloatArray], bool]:
+        """The curves of `contour` on an nu × nv grid, and whether the grid's edge cut them."""
         anchors = self._anchors[0].data * self._scale()  # kept coordinates
         origin = anchors.mean(axis=0)
         var, U = np.linalg.eigh(np.cov(anchors, rowvar=False))
@@ -232,20 +249,19 @@ class HiddenMinimization:
         W = np.linalg.solve(frame, (anchors - origin).T).T
         lo, hi = W.min(axis=0), W.max(axis=0)
         lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
+        cut = True
         for _ in range(_MAX_WIDEN + 1):
             us, vs = np.linspace(lo[0], hi[0], nu), np.linspace(lo[1], hi[1], nv)
             L = self._grid_level(us, vs, origin, frame, W)
             edge = np.concatenate([L[0], L[-1], L[:, 0], L[:, -1]])
             if not np.any(edge <= 0):
+                cut = False
                 break
             mid, half = (lo + hi) / 2, (hi - lo) / 2
             lo, hi = mid - 1.5 * half, mid + 1.5 * half
-        else:
-            warnings.warn(f"the zero level of {self!r} reaches the edge of its grid; "
-                          "the curves are cut there", stacklevel=2)
-        return [origin + c @ frame.T for c in contourpy.contour_generator(us, vs, L).lines(0.0)]
+        lines = contourpy.contour_generator(us, vs, L).lines(0.0)
+        return [origin + c @ frame.T for c in lines], cut
 
-    # -- internals -------------------------------------------------------------
     def _grid_level(self, us: FloatArray, vs: FloatArray, origin: FloatArray,
                     frame: FloatArray, anchors: FloatArray) -> FloatArray:
         """The level at ``origin + frame @ (u, v)`` on the grid ``us × vs``, shape (nv, nu).
@@ -301,20 +317,19 @@ class HiddenMinimization:
             on_level = np.zeros(L.shape, bool)
             on_level[np.ix_(fv, fu)] = True
             filled = _cells_with(anchors, vs[iv], us[iu])
-            cells = [(filled[a, b], (slice(iv[a], iv[a + 1] + 1), slice(iu[b], iu[b + 1] + 1)))
-                     for a in range(iv.size - 1) for b in range(iu.size - 1)]
+            alive = np.ones(filled.shape, bool)  # cells not evaluated throughout yet
             while True:
-                crossed = [c for f, c in cells if _crossed(L[c][known[c]], f)]
-                if not crossed:
+                crossed = alive & _crossed(L, known, filled, iv, iu)
+                if not crossed.any():
                     break
                 mask = np.zeros(L.shape, bool)
-                for c in crossed:
-                    mask[c] = True
+                for a, b in zip(*np.nonzero(crossed), strict=True):
+                    mask[iv[a]:iv[a + 1] + 1, iu[b]:iu[b + 1] + 1] = True
                 rows, cols = np.nonzero(mask & on_level & ~known)
                 if rows.size == 0:
                     break
                 evaluate(rows, cols)
-                cells = [(f, c) for f, c in cells if not mask[c].all()]
+                alive &= _block_count(~mask, iv, iu) > 0
             iv, iu = fv, fu
         return L
 
@@ -350,8 +365,8 @@ class HiddenMinimization:
         idx = tree.query(P / self._scale(), k=k)[1].reshape(P.shape[0], k)
         return Z[idx]
 
-    def _quiet(self, method: str, X: FloatArray) -> FloatArray:
-        """``set.level`` or ``set.gradient`` on trial states, warnings silenced."""
+    def _quiet(self, method: str, X: FloatArray) -> Any:
+        """``set.level``, ``set.gradient`` or both on trial states, warnings silenced."""
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", AccuracyWarning)
             with np.errstate(all="ignore"):
@@ -433,11 +448,15 @@ class HiddenMinimization:
         Z_prev, G_prev = np.full((N, m), np.nan), np.full((N, m), np.nan)
         active = np.isfinite(g) if target is None else np.isfinite(g) & (g > target)
         h = _HESSIAN_STEP * width
+        Gz = np.full((N, m), np.nan)  # ∇_z g at Z where known (from the line search)
         for _ in range(_MAX_ITER):
             i = np.flatnonzero(active)
             if i.size == 0:
                 break
-            Graw = self._quiet("gradient", self._assemble(P[i], Z[i]))[:, hid]
+            need = i[np.isnan(Gz[i, 0])]
+            if need.size:
+                Gz[need] = self._quiet("gradient", self._assemble(P[need], Z[need]))[:, hid]
+            Graw = Gz[i]
             stepped = np.isfinite(Z_prev[i, 0])  # rows with a previous step
             H[i[stepped]] = _bfgs(H[i[stepped]], Z[i[stepped]] - Z_prev[i[stepped]],
                                   Graw[stepped] - G_prev[i[stepped]])
@@ -467,7 +486,7 @@ class HiddenMinimization:
             # quadratic model means little).
             d *= np.minimum(1.0, np.min(width / np.maximum(np.abs(d), 1e-300), axis=1))[:, None]
             Z_prev[i], G_prev[i] = Z[i], Graw
-            accept = self._line_search(P[i], Z, g, i, d, G, lo, hi)
+            accept = self._line_search(P[i], Z, g, Gz, i, d, G, lo, hi)
             # Without sufficient decrease along the Newton direction the point
             # is at a minimum to the accuracy of g, unless a quasi-Newton H
             # misled the step: then it is differenced afresh next time.
@@ -484,27 +503,41 @@ class HiddenMinimization:
             g[near] = self._set.level(self._assemble(P[near], Z[near]))
         return g, Z, H
 
-    def _line_search(self, P: FloatArray, Z: FloatArray, g: FloatArray, i: NDArray[np.intp],
-                     d: FloatArray, G: FloatArray, lo: FloatArray, hi: FloatArray
-                     ) -> NDArray[np.bool_]:
-        """Armijo backtracking along ``d`` projected on the box; updates Z[i], g[i].
+    def _line_search(self, P: FloatArray, Z: FloatArray, g: FloatArray, Gz: FloatArray,
+                     i: NDArray[np.intp], d: FloatArray, G: FloatArray, lo: FloatArray,
+                     hi: FloatArray) -> NDArray[np.bool_]:
+        """Armijo backtracking along ``d`` projected on the box; updates Z[i], g[i], Gz[i].
 
-        Returns, per row of ``i``, whether a step was accepted.
+        The full step is tried with the gradient too (`Set.level_and_gradient`):
+        it is mostly accepted, and the next Newton step needs the gradient
+        there.  For the rows that reject it, the shorter steps ``2^-k d``
+        (k < 12) are tried on the level alone, all in one call (the rows are
+        few, and a call costs about the same for one row as for hundreds);
+        each row takes its longest step with sufficient decrease, as halving
+        would, and its Gz becomes unknown (NaN).  Returns, per row of ``i``,
+        whether a step was accepted.
         """
-        accept = np.zeros(i.size, bool)
-        alpha = np.ones(i.size)
-        trial = np.ones(i.size, bool)
-        for _ in range(_MAX_HALVINGS):
-            t = np.flatnonzero(trial)
-            if t.size == 0:
-                break
-            Zt = np.clip(Z[i[t]] + alpha[t, None] * d[t], lo, hi)
-            gt = self._quiet("level", self._assemble(P[t], Zt))
-            ok = gt <= g[i[t]] + _ARMIJO * np.sum(G[t] * (Zt - Z[i[t]]), axis=1)
-            Z[i[t[ok]]], g[i[t[ok]]] = Zt[ok], gt[ok]
-            accept[t[ok]] = True
-            trial[t[ok]] = False
-            alpha[t[~ok]] *= 0.5
+        if i.size == 0:
+            return np.zeros(0, bool)
+        hid = list(self._hidden)
+        Z0, g0 = Z[i], g[i]
+        Zt = np.clip(Z0 + d, lo, hi)
+        gt, Gt = self._quiet("level_and_gradient", self._assemble(P, Zt))
+        accept = gt <= g0 + _ARMIJO * np.sum(G * (Zt - Z0), axis=1)
+        rows = i[accept]
+        Z[rows], g[rows], Gz[rows] = Zt[accept], gt[accept], Gt[accept][:, hid]
+        t = np.flatnonzero(~accept)
+        if t.size:
+            k = _MAX_HALVINGS - 1
+            alpha = 0.5 ** np.arange(1, _MAX_HALVINGS)
+            Zs = np.clip(Z0[t, None] + alpha[:, None] * d[t, None], lo, hi)  # (T, k, m)
+            gs = self._quiet("level", self._assemble(np.repeat(P[t], k, axis=0),
+                                                      Zs.reshape(t.size * k, -1))).reshape(-1, k)
+            ok = gs <= g0[t, None] + _ARMIJO * np.sum(G[t, None] * (Zs - Z0[t, None]), axis=2)
+            found = ok.any(axis=1)
+            t, first = t[found], np.argmax(ok[found], axis=1)
+            Z[i[t]], g[i[t]], Gz[i[t]] = Zs[found, first], gs[found, first], np.nan
+            accept[t] = True
         return accept
 
 
@@ -552,15 +585,30 @@ def _newton_direction(H: FloatArray, G: FloatArray, held: NDArray[np.bool_]) -> 
     return np.where(held, 0.0, d)
 
 
-def _crossed(values: FloatArray, filled: bool) -> bool:
-    """Whether the zero level crosses a cell with these known node values.
+def _crossed(L: FloatArray, known: NDArray[np.bool_], filled: NDArray[np.bool_],
+             iv: NDArray[np.intp], iu: NDArray[np.intp]) -> NDArray[np.bool_]:
+    """Cells of the grid ``iv × iu`` (node indices of L) the zero level crosses.
 
-    True when some values are ``<= 0`` and others ``> 0`` (NaN ignored), or
-    when the cell holds a point of the set (`filled`) and its values are all
-    ``> 0``.
+    A cell is crossed when some of its known values (its nodes and those on
+    its edges and inside, at any level; NaN ignored) are ``<= 0`` and others
+    ``> 0``, or when it holds a point of the set (`filled`) and its known
+    values are all ``> 0``.
     """
-    outside = bool(np.any(values > 0))
-    return outside and (filled or bool(np.any(values <= 0)))
+    outside = _block_count(known & (L > 0), iv, iu) > 0
+    inside = _block_count(known & (L <= 0), iv, iu) > 0
+    return outside & (filled | inside)
+
+
+def _block_count(B: NDArray[np.bool_], iv: NDArray[np.intp], iu: NDArray[np.intp]
+                 ) -> NDArray[np.intp]:
+    """True entries of B in each cell ``[iv[a], iv[a+1]] × [iu[b], iu[b+1]]`` (bounds included).
+
+    By the summed-area table of B: one pass, whatever the number of cells.
+    """
+    S = np.zeros((B.shape[0] + 1, B.shape[1] + 1), np.intp)
+    np.cumsum(np.cumsum(B, axis=0), axis=1, out=S[1:, 1:])
+    r0, r1, c0, c1 = iv[:-1, None], iv[1:, None] + 1, iu[None, :-1], iu[None, 1:] + 1
+    return S[r1, c1] - S[r0, c1] - S[r1, c0] + S[r0, c0]
 
 
 def _cells_with(points: FloatArray, ys: FloatArray, xs: FloatArray) -> NDArray[np.bool_]:
