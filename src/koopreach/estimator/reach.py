@@ -19,13 +19,13 @@ from typing import Any
 
 import control as ct
 import numpy as np
-import qpsolvers
 from numpy.typing import ArrayLike
 
 from .._typing import FloatArray, check_sign, check_times
 from .._warnings import AccuracyWarning
 from ..config import fit_settings
 from ..koopman.basis import Basis, LegendreBasis
+from ..koopman.eigenfunctions import check_solver
 from ..sets.base import Set
 from .fitting import Fit, FitOptions, fit_tube, untrusted_message
 from .guarantee import apply_guarantee, check_guarantee
@@ -121,10 +121,7 @@ class KoopmanReach:
             raise ValueError(f"sys must be continuous time, got dt={sys.dt}")
         if method not in ("flow", "modes"):
             raise ValueError(f"method must be 'flow' or 'modes', got {method!r}")
-        if solver not in qpsolvers.available_solvers:
-            raise ValueError(
-                f"solver {solver!r} is not an installed qpsolvers backend; "
-                f"available: {qpsolvers.available_solvers}")
+        check_solver(solver)
         if not (isinstance(basis, type) and issubclass(basis, Basis)):
             raise TypeError(f"basis must be a koopreach.koopman.basis.Basis subclass, got "
                             f"{basis!r}")

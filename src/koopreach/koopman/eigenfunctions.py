@@ -44,7 +44,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-import qpsolvers
 import scipy.linalg
 import scipy.sparse
 
@@ -158,6 +157,8 @@ def _elastic_net(Hn: np.ndarray, qn: np.ndarray, mu: float, rho: float, solver: 
     P = scipy.sparse.block_diag([scipy.sparse.csc_matrix(Hn + rho * np.eye(m)),
                                  scipy.sparse.csc_matrix((m, m))], format="csc")
     G = scipy.sparse.bmat([[eye, -eye], [-eye, -eye]], format="csc")
+    import qpsolvers  # only for this route: see `check_solver`
+
     problem = qpsolvers.Problem(P, np.concatenate([qn, np.full(m, mu)]), G, np.zeros(2 * m))
     kwargs = {}
     if solver == "osqp":
@@ -395,6 +396,22 @@ def _solve(D: np.ndarray, r: np.ndarray) -> np.ndarray:
         return np.concatenate([_solve(D[:h], r[:h]), _solve(D[h:], r[h:])])
 
 
+def check_solver(solver: str) -> None:
+    """Raise ValueError unless `solver` names an installed qpsolvers backend.
+
+    OSQP, the default, is a core dependency and passes without importing
+    qpsolvers: that import (0.7 s, most of it its backends') would otherwise
+    be part of every ``import koopreach``, for the ℓ1 route alone.
+    """
+    if solver == "osqp":
+        return
+    import qpsolvers
+
+    if solver not in qpsolvers.available_solvers:
+        raise ValueError(f"solver {solver!r} is not an installed qpsolvers backend; "
+                         f"available: {qpsolvers.available_solvers}")
+
+
 def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.ndarray,
                        basis: Basis, *, route: str = "ridge", solver: str = "osqp",
                        regularization: float = 1e-12, sparsity_tol: float = 0.05
@@ -429,9 +446,8 @@ def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.nda
     """
     if route not in ("ridge", "l1"):
         raise ValueError(f"route must be 'ridge' or 'l1', got {route!r}")
-    if route == "l1" and solver not in qpsolvers.available_solvers:
-        raise ValueError(f"solver must be an installed qpsolvers backend "
-                         f"{qpsolvers.available_solvers}, got {solver!r}")
+    if route == "l1":
+        check_solver(solver)
     if not isinstance(basis, Basis):
         raise TypeError(f"basis must be a koopreach Basis, got {type(basis).__name__}")
     if basis.degree < 2:
