@@ -15,13 +15,27 @@ from matplotlib.colors import same_color
 from matplotlib.figure import Figure
 from matplotlib.path import Path as PolygonPath
 
+from koopreach import Ball, quarter_car, sensitivity
 from koopreach.cli import main
-from koopreach.paper import FIGURES, RANGES, Settings, _dots, _panels, run
+from koopreach.paper import (
+    CENTER,
+    FIGURES,
+    RADIUS,
+    RANGES,
+    T_PARAMETERS,
+    Settings,
+    _dots,
+    _panels,
+    run,
+    sensitivity_scale,
+)
 
 # Small samples: the job's logic, not its statistics.
 SMALL = Settings(n=300, n_parameter=100, n_shell=1000, n_shell_parameter=500,
                  n_sensitivity=400, n_times=101)
-FIGS = (4, 7, 9)
+# Every backward figure of Table 3's ranges (their sets give its backward half), one of
+# the fixed-parameter figures per plane.
+FIGS = (4, 7, 9, 11, 13, 15, 17)
 
 
 @pytest.fixture(scope="module")
@@ -101,24 +115,43 @@ def test_sensitivity(job):
         assert sorted(sens[direction]["ranking"]) == sorted(RANGES)
         assert sens[direction]["dominant"][0] == sens[direction]["ranking"][0]
         assert isinstance(sens[direction]["claim_holds"], bool)
-        assert sens[direction]["time_domain_ranking"] is None  # not all figures made
+        # Only the backward figures of the ranges were all made.
+        assert (sens[direction]["time_domain_ranking"] is None) == (direction == "forward")
         # Raw and scaled distances, each ranked: x2 divided by the body mode's |λ|.
         assert sorted(sens[direction]["ranking_scaled"]) == sorted(RANGES)
         for r in rows:
             assert r["scale"] == pytest.approx([1.0, abs(-0.2863 + 3.414j)], rel=1e-3)
             # x1 kept, x2 divided by 3.43: the scaled distance lies between d/3.43 and d.
             assert r["hausdorff"] / 3.43 <= r["hausdorff_scaled"] <= r["hausdorff"] * 1.0001
-        # Only the figures made (9: backward Ks1) give a time-domain cross-check.
+        # Only the figures made (backward) give a time-domain cross-check.
         for key in ("hausdorff", "hausdorff_scaled"):
             cross = {r["parameter"]: r["time_domain_" + key] for r in rows}
             if direction == "backward":
                 assert cross["Ks1"] == pytest.approx(rows[0][key], rel=0.5)
-            assert all(v is None for p, v in cross.items()
-                       if (direction, p) != ("backward", "Ks1"))
+                assert all(v is not None for v in cross.values())
+            else:
+                assert all(v is None for v in cross.values())
     for suffix in ("", "_scaled"):
         assert sens["claim_holds" + suffix] == (sens["forward"]["claim_holds" + suffix]
                                                 and sens["backward"]["claim_holds" + suffix])
     assert sens["conclusion"]
+
+
+def test_table3_from_the_figures_sets_is_sensitivity(job):
+    """The backward half came from the figures' sets, the forward half from `sensitivity`.
+
+    Both must give `koopreach.sensitivity`'s table: the same fits and samples,
+    equal up to the rounding of BLAS on other thread counts (measured 4e-9
+    relative; the workers run one BLAS thread).
+    """
+    rows = job[1]["sensitivity"]
+    for direction in ("forward", "backward"):
+        ref = sensitivity(quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES,
+                          direction=direction, n_samples=SMALL.n_sensitivity, progress=False,
+                          scale=sensitivity_scale())
+        for got, want in zip(rows[direction]["rows"], ref, strict=True):
+            for key in ("hausdorff_lower", "hausdorff_upper", "hausdorff_scaled"):
+                assert got[key] == pytest.approx(want[key], rel=1e-6), (direction, key)
 
 
 def _command() -> list[str]:

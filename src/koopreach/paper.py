@@ -68,7 +68,13 @@ from matplotlib.ticker import MaxNLocator
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from .analysis.sensitivity import hausdorff, sensitivity
+from .analysis.sensitivity import (
+    SensitivityTable,
+    base_samples,
+    hausdorff,
+    koopman_cloud,
+    sensitivity,
+)
 from .analysis.tube import simulate_tube
 from .estimator.reach import KoopmanReach
 from .estimator.reachable_set import ReachableSet
@@ -281,11 +287,8 @@ def run(out: str | Path, settings: Settings | None = None,
         results = run_tasks(_figure_group, tasks, executor, progress, desc="figures")
         figures_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        table3 = {d: [dict(row) for row in sensitivity(
-            quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES, direction=d,
-            n_samples=settings.n_sensitivity, executor=executor, progress=progress,
-            scale=sensitivity_scale())]
-            for d in _DIRECTIONS}
+        table3 = {d: [dict(row) for row in _table3(d, results, settings, executor, progress)]
+                  for d in _DIRECTIONS}
         sensitivity_s = time.perf_counter() - t0
 
     figs = sorted((f for group in results for f in group["figures"]),
@@ -305,6 +308,25 @@ def run(out: str | Path, settings: Settings | None = None,
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(_markdown(report))
     return report
+
+
+def _table3(direction: str, results: list[dict[str, Any]], settings: Settings,
+            executor: concurrent.futures.Executor | None, progress: bool) -> SensitivityTable:
+    """Table 3 in one direction: from the figure groups' sets where they hold every range end.
+
+    Figures 8-17 fit the quarter car at both ends of every range of Table 3,
+    as `koopreach.sensitivity` does (same options, samples and time); when
+    all five of a direction's figures were made, their sets give the table
+    (`SensitivityTable.from_clouds`), otherwise `sensitivity` fits them.
+    """
+    clouds = {key: cloud for g in results if g["direction"] == direction
+              for key, cloud in g["clouds"]}
+    needed = [()] + [(p, v) for p, ends in RANGES.items() for v in ends if v != DEFAULT_PARAMS[p]]
+    if all(key in clouds for key in needed):
+        return SensitivityTable.from_clouds(clouds, RANGES, DEFAULT_PARAMS, sensitivity_scale())
+    return sensitivity(quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES,
+                       direction=direction, n_samples=settings.n_sensitivity,
+                       executor=executor, progress=progress, scale=sensitivity_scale())
 
 
 @contextmanager
@@ -367,7 +389,14 @@ def _figure_group(specs: tuple[FigureSpec, ...], settings: Settings, out: str
     cases = [_case(direction, value, times, n, n_shell, settings.n_times, timing)
              for value in values]
     result: dict[str, Any] = {"direction": direction, "timing": timing, "figures": [],
-                              "time_domain_hausdorff": {}}  # [raw, scaled] per parameter
+                              "time_domain_hausdorff": {},  # [raw, scaled] per parameter
+                              "clouds": []}  # (key, cloud) pairs of `SensitivityTable.from_clouds`
+    if not fixed:
+        # Table 3 from these cases' sets: the fits `sensitivity` would make again.
+        with _timed(timing, "table3"):
+            X0 = base_samples(Ball(CENTER, RADIUS), settings.n_sensitivity)
+            result["clouds"] = [(tuple(c.value.items())[0] if c.value else (),
+                                 koopman_cloud(c.sets[0], X0)) for c in cases]
     for i, spec in enumerate(specs):
         if fixed:
             shown = cases
@@ -839,8 +868,10 @@ def _markdown(report: dict[str, Any]) -> str:
         "sampled states only, where the Koopman route gives each set's level function and "
         "its projected boundary.",
         "",
-        f"Wall time of the job: figures {tm['figures_wall_s']:.1f} s, sensitivity (its own "
-        f"fits included) {tm['sensitivity_wall_s']:.1f} s, total {tm['total_s']:.1f} s.",
+        f"Wall time of the job: figures {tm['figures_wall_s']:.1f} s, then Table 3 "
+        f"{tm['sensitivity_wall_s']:.1f} s (a direction whose five Figures 8-17 were all "
+        "made takes its Table 3 from their sets, within the figures' time; any other is "
+        f"computed by `koopreach.sensitivity`, with its own fits), total {tm['total_s']:.1f} s.",
         "",
         "## Sensitivity (Table 3)",
         "",

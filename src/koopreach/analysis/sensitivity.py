@@ -40,12 +40,13 @@ from .._typing import check_sign
 from .._warnings import AccuracyWarning
 from ..estimator.parameters import Interval
 from ..estimator.reach import KoopmanReach
+from ..estimator.reachable_set import ReachableSet
 from ..executors import run_tasks
 from ..koopman.flow import flow
 from ..sets.base import Set
 from ..systems.dynamics import vector_field
 
-__all__ = ["SensitivityTable", "hausdorff", "sensitivity"]
+__all__ = ["SensitivityTable", "base_samples", "hausdorff", "koopman_cloud", "sensitivity"]
 
 #: Largest fraction of base-set samples the fitted flow map may fail on
 #: before a cloud is reported as untrustworthy.
@@ -72,25 +73,66 @@ def hausdorff(A: ArrayLike, B: ArrayLike) -> float:
     return float(max(cKDTree(B).query(A)[0].max(), cKDTree(A).query(B)[0].max()))
 
 
+def base_samples(S: Set, n_samples: int, seed: int = 0) -> NDArray[np.float64]:
+    """The states whose images fill a projection: interior, then boundary samples of S.
+
+    Parameters
+    ----------
+    S : Set
+        The initial (forward) or target (backward) set.
+    n_samples : int
+        Interior and boundary samples, each.
+    seed : int
+        Seed of the interior samples; the boundary's is ``seed + 1``.
+
+    Returns
+    -------
+    ndarray, shape (2 n_samples, S.ndim)
+    """
+    return np.vstack([S.sample(n_samples, seed=seed), S.sample_boundary(n_samples, seed=seed + 1)])
+
+
+def koopman_cloud(R: ReachableSet, X0: ArrayLike, plane: tuple[int, int] = (0, 1)
+                  ) -> NDArray[np.float64]:
+    """The cloud of `sensitivity` from a fitted set: R's images of X0 on `plane`.
+
+    Rows the fitted flow map fails on are dropped; `AccuracyWarning` when
+    they exceed `MAX_LOST` of X0.
+
+    Parameters
+    ----------
+    R : ReachableSet
+        The set (its time and parameter values are the cloud's).
+    X0 : array_like, shape (N, n)
+        Base-set states, e.g. `base_samples`.
+    plane : tuple of int
+        The two state indices kept.
+
+    Returns
+    -------
+    ndarray, shape (M, 2)
+    """
+    X, ok = R.pushforward(X0)
+    lost = 1.0 - float(ok.mean())
+    if lost > MAX_LOST:
+        warnings.warn(f"the fitted flow map failed on {100 * lost:.1f} % of the samples of "
+                      f"the {R.direction} set at t={R.t:g} for {R.params}", AccuracyWarning,
+                      stacklevel=2)
+    return X[ok][:, list(plane)]
+
+
 def _cloud(sys: ct.NonlinearIOSystem, reach_options: dict[str, Any], S: Set, t: float,
            sign: int, value: dict[str, float], plane: tuple[int, int], n_samples: int,
            seed: int, method: str) -> NDArray[np.float64]:
     """The work unit of `sensitivity`: the projected filled cloud for one parameter value."""
-    X0 = np.vstack([S.sample(n_samples, seed=seed), S.sample_boundary(n_samples, seed=seed + 1)])
+    X0 = base_samples(S, n_samples, seed)
     if method == "koopman":
         reach = KoopmanReach(sys, **reach_options)
-        R = (reach.forward if sign > 0 else reach.backward)(S, t, params=value)
-        X, ok = R.pushforward(X0)
-        lost = 1.0 - float(ok.mean())
-        if lost > MAX_LOST:
-            warnings.warn(f"the fitted flow map failed on {100 * lost:.1f} % of the samples of "
-                          f"the {R.direction} set at t={t:g} for {value}", AccuracyWarning,
-                          stacklevel=2)
-        X = X[ok]
-    else:
-        params = {**reach_options.get("params", {}), **value}
-        field = vector_field(sys, reach_options.get("ueq"), params)
-        X = flow(field, X0.T, [0.0, sign * t])[:, :, -1].T
+        return koopman_cloud((reach.forward if sign > 0 else reach.backward)(S, t, params=value),
+                             X0, plane)
+    params = {**reach_options.get("params", {}), **value}
+    field = vector_field(sys, reach_options.get("ueq"), params)
+    X = flow(field, X0.T, [0.0, sign * t])[:, :, -1].T
     return X[:, list(plane)]
 
 
@@ -116,6 +158,54 @@ class SensitivityTable(list):
     ``scale`` and ``hausdorff_scaled_lower``, ``hausdorff_scaled_upper``,
     ``hausdorff_scaled`` (the same with each coordinate divided by its scale).
     """
+
+    @classmethod
+    def from_clouds(cls, clouds: Mapping[tuple, ArrayLike],
+                    ranges: Mapping[str, Interval | tuple[float, float]],
+                    base: Mapping[str, float], scale: ArrayLike | None = None
+                    ) -> SensitivityTable:
+        """The table from projected clouds, as `sensitivity` makes it.
+
+        Parameters
+        ----------
+        clouds : dict
+            ``()`` -> the base value's cloud (M, 2), and ``(name, value)`` ->
+            the cloud with parameter `name` at `value` (the others at base),
+            for each end of each range that differs from its base value;
+            other keys are ignored.  The clouds should be images of the
+            same base-set samples (`base_samples`, `koopman_cloud`).
+        ranges : dict
+            Parameter name -> `Interval` or ``(lower, upper)``.
+        base : dict
+            The base value of every parameter of `ranges`.
+        scale : (float, float), optional
+            As in `sensitivity`.
+
+        Returns
+        -------
+        SensitivityTable
+            One row per parameter, in the order of `ranges`.
+
+        Raises
+        ------
+        KeyError
+            If the base cloud or a range end's cloud is missing.
+        """
+        scale = None if scale is None else np.asarray(scale, dtype=float)
+        table = cls()
+        for name, rng in ranges.items():
+            iv = _interval(name, rng)
+            ends = [clouds[()] if v == base[name] else clouds[(name, v)] for v in (iv.lo, iv.hi)]
+            d = [hausdorff(end, clouds[()]) for end in ends]
+            row = {"parameter": name, "lower": iv.lo, "base": float(base[name]), "upper": iv.hi,
+                   "hausdorff_lower": d[0], "hausdorff_upper": d[1], "hausdorff": max(d)}
+            if scale is not None:
+                d = [hausdorff(np.asarray(end) / scale, np.asarray(clouds[()]) / scale)
+                     for end in ends]
+                row.update({"scale": scale.tolist(), "hausdorff_scaled_lower": d[0],
+                            "hausdorff_scaled_upper": d[1], "hausdorff_scaled": max(d)})
+            table.append(row)
+        return table
 
     def __str__(self) -> str:
         """The rows as a Markdown table, distances to four decimals."""
@@ -234,15 +324,4 @@ def sensitivity(sys: ct.NonlinearIOSystem, initial_set: Set, t: float,
               method) for value in values.values()]
     clouds = dict(zip(values, run_tasks(_cloud, tasks, executor, progress,
                                         desc=f"sensitivity ({method})"), strict=True))
-    table = SensitivityTable()
-    for name, iv in intervals.items():
-        d = [hausdorff(clouds.get((name, v), clouds[()]), clouds[()]) for v in (iv.lo, iv.hi)]
-        row = {"parameter": name, "lower": iv.lo, "base": float(base[name]), "upper": iv.hi,
-               "hausdorff_lower": d[0], "hausdorff_upper": d[1], "hausdorff": max(d)}
-        if scale is not None:
-            d = [hausdorff(clouds.get((name, v), clouds[()]) / scale, clouds[()] / scale)
-                 for v in (iv.lo, iv.hi)]
-            row.update({"scale": scale.tolist(), "hausdorff_scaled_lower": d[0],
-                        "hausdorff_scaled_upper": d[1], "hausdorff_scaled": max(d)})
-        table.append(row)
-    return table
+    return SensitivityTable.from_clouds(clouds, intervals, base, scale)
