@@ -145,6 +145,8 @@ def test_table3_from_the_figures_sets_is_sensitivity(job):
     relative; the workers run one BLAS thread).
     """
     rows = job[1]["sensitivity"]
+    assert rows["backward"]["source"] == "figures"  # all its figures 8-17 were made
+    assert rows["forward"]["source"] == "sensitivity"
     for direction in ("forward", "backward"):
         ref = sensitivity(quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES,
                           direction=direction, n_samples=SMALL.n_sensitivity, progress=False,
@@ -152,6 +154,25 @@ def test_table3_from_the_figures_sets_is_sensitivity(job):
         for got, want in zip(rows[direction]["rows"], ref, strict=True):
             for key in ("hausdorff_lower", "hausdorff_upper", "hausdorff_scaled"):
                 assert got[key] == pytest.approx(want[key], rel=1e-6), (direction, key)
+
+
+def test_table3_needs_every_range_end_from_the_figures(monkeypatch):
+    """A direction with some of its figures 8-17 falls back to `sensitivity` (stubbed here)."""
+    import koopreach.paper as paper
+
+    calls = []
+    monkeypatch.setattr(paper, "sensitivity", lambda *a, **k: calls.append(k["direction"]) or [])
+    cloud = np.random.default_rng(0).random((50, 2))
+    ends = [(p, v) for p, rng in RANGES.items() for v in rng]
+    full = [{"direction": "forward", "clouds": [((), cloud)] + [(e, cloud + 1) for e in ends]}]
+    table = paper._table3("forward", full, SMALL, None, False)
+    assert table["source"] == "figures" and [r["parameter"] for r in table["rows"]] == list(RANGES)
+    assert all(r["hausdorff"] == pytest.approx(np.sqrt(2)) for r in table["rows"])
+    assert calls == []
+    partial = [{"direction": "forward", "clouds": full[0]["clouds"][:-1]},
+               {"direction": "backward", "clouds": full[0]["clouds"]}]  # the other direction's
+    assert paper._table3("forward", partial, SMALL, None, False)["source"] == "sensitivity"
+    assert calls == ["forward"]
 
 
 def _command() -> list[str]:

@@ -284,6 +284,10 @@ def test_level_and_gradient_is_level_and_gradient(quarter_car_sets, direction):
     g, G = R.level_and_gradient(X)
     np.testing.assert_allclose(g, R.level(X), rtol=0, atol=1e-12)
     np.testing.assert_allclose(G, R.gradient(X), rtol=1e-12, atol=1e-12)
+    from koopreach.sets.shift import LevelShift
+    gs, Gs = LevelShift(R, 0.1).level_and_gradient(X)  # the inner set's one call, shifted
+    np.testing.assert_array_equal(gs, g - 0.1)
+    np.testing.assert_array_equal(Gs, G)
     E = random_ellipsoid(2)  # the default: the two methods
     Y = np.random.default_rng(1).standard_normal((20, 4))
     gE, GE = E.level_and_gradient(Y)
@@ -322,6 +326,9 @@ class _Wavy(kr.Ball):
         G = super().gradient(X)
         G[:, 1] += 7.5 * np.cos(25.0 * X[:, 1])
         return G
+
+    def quadratic_form(self):
+        return None  # not a ball's level: no closed-form minimizer
 
 
 def test_line_search_takes_the_longest_step_with_sufficient_decrease():
@@ -404,3 +411,32 @@ def test_a_reachable_set_keeps_its_projections(quarter_car_sets):
     P = R.projection((0, 1))
     assert R.projection([0, 1]) is P and R.projection((1, 0)) is not P
     assert R.projection(np.array([2, 3])) is R.projection((2, 3))
+
+
+def test_a_cached_contour_warns_as_the_first_did():
+    """Warnings of the tracing (here from the minimizers, x[1] = 0.8) come on every call."""
+    proj = _WarningBall([0.0, 0.8, 0.0], 1.0).projection((0, 2))
+    for _ in range(2):
+        with pytest.warns(kr.AccuracyWarning, match="untrusted"):
+            proj.contour(20)
+
+
+def test_kept_projections_follow_the_bounds_and_are_not_pickled(quarter_car_sets):
+    import pickle
+
+    from koopreach.config import defaults
+    R = quarter_car_sets[1]["forward"]
+    P = R.projection((0, 1))
+    P.contour(20)
+    pad = defaults["query.bounds_pad"]
+    try:
+        defaults["query.bounds_pad"] = 2 * pad
+        wider = R.projection((0, 1))
+        assert wider is not P
+        np.testing.assert_array_equal(wider.bounds()[0], R.bounds()[0][:2])
+    finally:
+        defaults["query.bounds_pad"] = pad
+    assert R.projection((0, 1)) is P
+    copy = pickle.loads(pickle.dumps(R))
+    assert copy._projections == {} and R._projections
+    np.testing.assert_array_equal(copy.projection((0, 1)).contour(20)[0], P.contour(20)[0])

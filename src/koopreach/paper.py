@@ -287,8 +287,7 @@ def run(out: str | Path, settings: Settings | None = None,
         results = run_tasks(_figure_group, tasks, executor, progress, desc="figures")
         figures_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        table3 = {d: [dict(row) for row in _table3(d, results, settings, executor, progress)]
-                  for d in _DIRECTIONS}
+        table3 = {d: _table3(d, results, settings, executor, progress) for d in _DIRECTIONS}
         sensitivity_s = time.perf_counter() - t0
 
     figs = sorted((f for group in results for f in group["figures"]),
@@ -311,22 +310,27 @@ def run(out: str | Path, settings: Settings | None = None,
 
 
 def _table3(direction: str, results: list[dict[str, Any]], settings: Settings,
-            executor: concurrent.futures.Executor | None, progress: bool) -> SensitivityTable:
+            executor: concurrent.futures.Executor | None, progress: bool) -> dict[str, Any]:
     """Table 3 in one direction: from the figure groups' sets where they hold every range end.
 
     Figures 8-17 fit the quarter car at both ends of every range of Table 3,
     as `koopreach.sensitivity` does (same options, samples and time); when
     all five of a direction's figures were made, their sets give the table
     (`SensitivityTable.from_clouds`), otherwise `sensitivity` fits them.
+    Returns ``{"rows": [...], "source": "figures" or "sensitivity"}``.
     """
     clouds = {key: cloud for g in results if g["direction"] == direction
               for key, cloud in g["clouds"]}
     needed = [()] + [(p, v) for p, ends in RANGES.items() for v in ends if v != DEFAULT_PARAMS[p]]
     if all(key in clouds for key in needed):
-        return SensitivityTable.from_clouds(clouds, RANGES, DEFAULT_PARAMS, sensitivity_scale())
-    return sensitivity(quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES,
-                       direction=direction, n_samples=settings.n_sensitivity,
-                       executor=executor, progress=progress, scale=sensitivity_scale())
+        table = SensitivityTable.from_clouds(clouds, RANGES, DEFAULT_PARAMS, sensitivity_scale())
+        source = "figures"
+    else:
+        table = sensitivity(quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES,
+                            direction=direction, n_samples=settings.n_sensitivity,
+                            executor=executor, progress=progress, scale=sensitivity_scale())
+        source = "sensitivity"
+    return {"rows": [dict(row) for row in table], "source": source}
 
 
 @contextmanager
@@ -391,7 +395,7 @@ def _figure_group(specs: tuple[FigureSpec, ...], settings: Settings, out: str
     result: dict[str, Any] = {"direction": direction, "timing": timing, "figures": [],
                               "time_domain_hausdorff": {},  # [raw, scaled] per parameter
                               "clouds": []}  # (key, cloud) pairs of `SensitivityTable.from_clouds`
-    if not fixed:
+    if {s.parameter for s in specs} == set(RANGES):
         # Table 3 from these cases' sets: the fits `sensitivity` would make again.
         with _timed(timing, "table3"):
             X0 = base_samples(Ball(CENTER, RADIUS), settings.n_sensitivity)
@@ -722,7 +726,7 @@ def _timing(results: list[dict[str, Any]], figures_s: float, sensitivity_s: floa
     return {**timing, "figures_wall_s": figures_s, "sensitivity_wall_s": sensitivity_s}
 
 
-def _sensitivity_report(table3: dict[str, list[dict[str, Any]]],
+def _sensitivity_report(table3: dict[str, dict[str, Any]],
                         results: list[dict[str, Any]]) -> dict[str, Any]:
     """Table 3 rows, the time-domain cross-check and the conclusions computed from them.
 
@@ -734,12 +738,13 @@ def _sensitivity_report(table3: dict[str, list[dict[str, Any]]],
              for p, d in g["time_domain_hausdorff"].items()}
     report: dict[str, Any] = {}
     sentences = []
-    for direction, rows in table3.items():
+    for direction, table in table3.items():
+        rows = table["rows"]
         for row in rows:
             d = cross.get((direction, row["parameter"]))
             row["time_domain_hausdorff"] = None if d is None else max(d[0])
             row["time_domain_hausdorff_scaled"] = None if d is None else max(d[1])
-        report[direction] = {"rows": rows}
+        report[direction] = {"rows": rows, "source": table["source"]}
         parts = []
         for kind, key in (("raw", "hausdorff"), ("scaled", "hausdorff_scaled")):
             d = {row["parameter"]: row[key] for row in rows}

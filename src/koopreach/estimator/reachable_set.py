@@ -74,7 +74,7 @@ class ReachableSet(Set):
         self.diagnostics = fit.diagnostics
         self._labels = state_labels
         self._units = state_units
-        self._projections: dict[tuple[int, ...], ProjectedSet] = {}
+        self._projections: dict[tuple, ProjectedSet] = {}
 
     def __repr__(self) -> str:
         params = f", params={self.params!r}" if self.params else ""
@@ -115,13 +115,22 @@ class ReachableSet(Set):
         """Project the set onto `dims`; see `Set.projection`.
 
         A reachable set does not change, so its projection onto given
-        coordinates is made once and kept: its anchors and curves
-        (`ProjectedSet.contour`) serve every later plot of the set.
+        coordinates is made once and kept (for its `bounds`, which follow
+        ``query.bounds_pad``): its anchors and curves
+        (`ProjectedSet.contour`) serve every later plot of the set.  The
+        kept projections are not pickled.
         """
         dims = self.dims_of(dims)
-        if dims not in self._projections:
-            self._projections[dims] = super().projection(dims)
-        return self._projections[dims]
+        key = (dims, *(b.tobytes() for b in self.bounds()))
+        if key not in self._projections:
+            self._projections[key] = super().projection(dims)
+        return self._projections[key]
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_projections": {}}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update({"_projections": {}, **state})  # older pickles have none
 
     def pullback(self, X: ArrayLike, jacobian: bool = False) -> tuple[FloatArray, ...]:
         """States of the base set's time that flow to (or from) X.

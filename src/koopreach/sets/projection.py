@@ -83,9 +83,10 @@ class HiddenMinimization:
         self._seed = seed
         lo, hi = (np.asarray(b, dtype=float) for b in set.bounds())
         self._lower, self._upper = lo, hi
-        # Curves by (resolution, margin), and whether they were cut at the
-        # grid's edge: `contour` traces each once.
-        self._curves: dict[tuple[int, int, float], tuple[list[FloatArray], bool]] = {}
+        # Curves by grid and trust level, with the warnings their tracing
+        # issued: `contour` traces each once and repeats its warnings.
+        self._curves: dict[tuple[int, int, float, float],
+                           tuple[list[FloatArray], list[tuple[type[Warning], str]]]] = {}
 
     @property
     def set(self) -> Any:
@@ -214,8 +215,10 @@ class HiddenMinimization:
         list of ndarray, shape (K, 2)
             The curves as points (first coordinate ``dims[0]``); a closed
             curve repeats its first point at its end.  A projection traces
-            them once per `resolution` and `margin` (like its anchors, they
-            assume the set does not change); later calls return copies.
+            them once per `resolution`, `margin` and
+            ``projection.trust_level`` (like its anchors, they assume the set
+            does not change); later calls return copies and issue the
+            warnings of the tracing again.
 
         Raises
         ------
@@ -230,18 +233,20 @@ class HiddenMinimization:
             raise ValueError(f"resolution must be at least 4, got {resolution!r}")
         if not margin >= 0:
             raise ValueError(f"margin must be non-negative, got {margin!r}")
-        key = (nu, nv, float(margin))
+        key = (nu, nv, float(margin), float(defaults["projection.trust_level"]))
         if key not in self._curves:
-            self._curves[key] = self._trace(nu, nv, float(margin))
-        curves, cut = self._curves[key]
-        if cut:
-            warnings.warn(f"the zero level of {self!r} reaches the edge of its grid; "
-                          "the curves are cut there", stacklevel=2)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                curves = self._trace(nu, nv, float(margin))
+            self._curves[key] = curves, [(w.category, str(w.message)) for w in caught]
+        curves, issued = self._curves[key]
+        for category, message in issued:
+            warnings.warn(message, category, stacklevel=2)
         return [c.copy() for c in curves]
 
     # -- internals -------------------------------------------------------------
-    def _trace(self, nu: int, nv: int, margin: float) -> tuple[list[FloatArray], bool]:
-        """The curves of `contour` on an nu × nv grid, and whether the grid's edge cut them."""
+    def _trace(self, nu: int, nv: int, margin: float) -> list[FloatArray]:
+        """The curves of `contour` on an nu × nv grid (warns where its edge cuts them)."""
         anchors = self._anchors[0].data * self._scale()  # kept coordinates
         origin = anchors.mean(axis=0)
         var, U = np.linalg.eigh(np.cov(anchors, rowvar=False))
@@ -249,18 +254,18 @@ class HiddenMinimization:
         W = np.linalg.solve(frame, (anchors - origin).T).T
         lo, hi = W.min(axis=0), W.max(axis=0)
         lo, hi = lo - margin * (hi - lo), hi + margin * (hi - lo)
-        cut = True
         for _ in range(_MAX_WIDEN + 1):
             us, vs = np.linspace(lo[0], hi[0], nu), np.linspace(lo[1], hi[1], nv)
             L = self._grid_level(us, vs, origin, frame, W)
             edge = np.concatenate([L[0], L[-1], L[:, 0], L[:, -1]])
             if not np.any(edge <= 0):
-                cut = False
                 break
             mid, half = (lo + hi) / 2, (hi - lo) / 2
             lo, hi = mid - 1.5 * half, mid + 1.5 * half
-        lines = contourpy.contour_generator(us, vs, L).lines(0.0)
-        return [origin + c @ frame.T for c in lines], cut
+        else:
+            warnings.warn(f"the zero level of {self!r} reaches the edge of its grid; "
+                          "the curves are cut there", stacklevel=2)
+        return [origin + c @ frame.T for c in contourpy.contour_generator(us, vs, L).lines(0.0)]
 
     def _grid_level(self, us: FloatArray, vs: FloatArray, origin: FloatArray,
                     frame: FloatArray, anchors: FloatArray) -> FloatArray:

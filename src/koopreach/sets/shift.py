@@ -53,6 +53,11 @@ class LevelShift(Set):
         """Evaluate the gradient, that of the inner set's level; see `Set.gradient`."""
         return self.inner.gradient(self._check_points(X))
 
+    def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Both from the inner set's `Set.level_and_gradient`."""
+        g, G = self.inner.level_and_gradient(self._check_points(X))
+        return g - self.margin, G
+
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Return the inner bounds, padded by twice the first-order distance to the shifted level.
 
