@@ -172,3 +172,16 @@ def test_a_failed_pre_image_spoils_only_its_stencils(reach, monkeypatch):
     after = U.level(X)
     assert far.sum() > 100
     np.testing.assert_allclose(after[far], before[far], rtol=0, atol=1e-12)
+
+
+def test_level_and_gradient_of_unions_is_level_and_gradient(reach):
+    """One evaluation of both, equal to the separate calls (parametric and member unions)."""
+    U = reach.forward(S0, T, params={"w": W})
+    X = _near_boundary(U, n=300)
+    for S in (U, kr.UnionSet(U.members)):
+        g, G = S.level_and_gradient(X)
+        np.testing.assert_allclose(g, S.level(X), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(G, S.gradient(X), rtol=1e-12, atol=1e-12)
+    B = U.sample_boundary(50, seed=4)  # the Newton projection, now on level_and_gradient
+    assert len(B) == 50
+    np.testing.assert_allclose(U.level(B), 0.0, atol=1e-12)  # its tolerance, levels of order 1

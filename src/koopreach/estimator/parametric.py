@@ -32,7 +32,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
@@ -386,15 +386,7 @@ class ParametricUnion(UnionSet):
         """
         X = self._check_points(X)
         g, trusted, _, _ = self._solve(X)
-        lo, hi = self.bounds()
-        near = (g <= defaults["query.trust_level"]) & np.all((X >= lo) & (X <= hi), axis=1)
-        bad = near & ~trusted
-        if bad.any():
-            warnings.warn(
-                f"{int(bad.sum())} of {X.shape[0]} query states at or near the {self.direction} "
-                f"union (t={self.t:g}) rest on a pre-image outside a member's fitted region; "
-                "their level values are extrapolated.  Narrow the interval or query closer to "
-                "the set (see docs/limitations.md)", AccuracyWarning, stacklevel=2)
+        self._check_trust(X, g, trusted)
         return g
 
     def gradient(self, X: ArrayLike) -> FloatArray:
@@ -405,6 +397,29 @@ class ParametricUnion(UnionSet):
         """
         X = self._check_points(X)
         _, _, idx, W = self._solve(X)
+        return self._gradient_at(X, idx, W)
+
+    def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Both from one search over the parameters; see `Set.level_and_gradient`."""
+        X = self._check_points(X)
+        g, trusted, idx, W = self._solve(X)
+        self._check_trust(X, g, trusted)
+        return g, self._gradient_at(X, idx, W)
+
+    def _check_trust(self, X: FloatArray, g: FloatArray, trusted: NDArray[np.bool_]) -> None:
+        """Warn for states at or near the set whose level rests on an untrusted pre-image."""
+        lo, hi = self.bounds()
+        near = (g <= defaults["query.trust_level"]) & np.all((X >= lo) & (X <= hi), axis=1)
+        bad = near & ~trusted
+        if bad.any():
+            warnings.warn(
+                f"{int(bad.sum())} of {X.shape[0]} query states at or near the {self.direction} "
+                f"union (t={self.t:g}) rest on a pre-image outside a member's fitted region; "
+                "their level values are extrapolated.  Narrow the interval or query closer to "
+                "the set (see docs/limitations.md)", AccuracyWarning, stacklevel=3)
+
+    def _gradient_at(self, X: FloatArray, idx: NDArray[np.intp], W: FloatArray) -> FloatArray:
+        """``∇g(P*)ᵀ Σ_j w_j ∂s^{θ_j}/∂x`` from the stencils (idx, W) of `_solve`."""
         N, n = X.shape
         P, J = np.zeros((N, n)), np.zeros((N, n, n))
         for j in np.unique(idx[W != 0]):

@@ -567,7 +567,7 @@ class Set(abc.ABC):
         """Newton-project the rows of ``X`` onto ``g = 0`` (at most `iterations` steps); drop
         the failures."""
         X = X.copy()
-        g = self.level(X)
+        g, G = self.level_and_gradient(X)  # each step's gradient comes with its level
         tol = _BOUNDARY_TOL * np.maximum(1.0, np.abs(g))
         # Written as "not converged" so that NaN values stay active; steps that
         # divide by a zero gradient give non-finite points, which never pass
@@ -578,9 +578,8 @@ class Set(abc.ABC):
                 idx = np.flatnonzero(active)
                 if idx.size == 0:
                     break
-                G = self.gradient(X[idx])
-                X[idx] -= (g[idx] / np.sum(G * G, axis=1))[:, None] * G
-                g[idx] = self.level(X[idx])
+                X[idx] -= (g[idx] / np.sum(G[idx] * G[idx], axis=1))[:, None] * G[idx]
+                g[idx], G[idx] = self.level_and_gradient(X[idx])
                 active[idx] = ~(np.abs(g[idx]) <= tol[idx])
         return X[~active & np.all(np.isfinite(X), axis=1)]
 

@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from .._typing import FloatArray, SeedLike, check_count
 from .base import Set
@@ -111,7 +111,16 @@ class UnionSet(Set):
         the (Clarke) subdifferential, as for `koopreach.Box`.
         """
         X = self._check_points(X)
-        active = np.argmin(self._levels(X), axis=0)
+        return self._active_gradient(X, np.argmin(self._levels(X), axis=0))
+
+    def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Both from one evaluation of the member levels; see `Set.level_and_gradient`."""
+        X = self._check_points(X)
+        levels = self._levels(X)
+        return levels.min(axis=0), self._active_gradient(X, np.argmin(levels, axis=0))
+
+    def _active_gradient(self, X: FloatArray, active: NDArray[np.intp]) -> FloatArray:
+        """The gradient of member ``active[k]`` at each row k of X."""
         G = np.empty_like(X)
         for i, member in enumerate(self.members):
             rows = active == i
