@@ -34,7 +34,9 @@ the Hausdorff distance between the tube states and shell images at a range
 end and at the base value (all images of the same samples).  Table 3's
 distances are reported raw (m and m/s as one plane) and scaled (x2 divided
 by the body mode's natural frequency, `sensitivity_scale`), each with its
-own ranking.
+own ranking.  They are `koopreach.sensitivity`'s table; a direction whose
+five Figures 8-17 were all made takes it from their sets, the same fits
+(``sensitivity.<direction>.source`` in the report says which).
 
 Figures: each set's curve and its tube states at its time (dots) share a
 colour, the legend below the axes.  Figures 8-17 add a row with each
