@@ -156,22 +156,19 @@ def test_table3_from_the_figures_sets_is_sensitivity(job):
                 assert got[key] == pytest.approx(want[key], rel=1e-6), (direction, key)
 
 
-def test_table3_needs_every_range_end_from_the_figures(monkeypatch):
-    """A direction with some of its figures 8-17 falls back to `sensitivity` (stubbed here)."""
+def test_table3_falls_back_to_sensitivity_without_a_complete_group(monkeypatch):
+    """A direction without the group of all its figures 8-17 calls `sensitivity` (stubbed)."""
     import koopreach.paper as paper
 
     calls = []
     monkeypatch.setattr(paper, "sensitivity", lambda *a, **k: calls.append(k["direction"]) or [])
-    cloud = np.random.default_rng(0).random((50, 2))
-    ends = [(p, v) for p, rng in RANGES.items() for v in rng]
-    full = [{"direction": "forward", "clouds": [((), cloud)] + [(e, cloud + 1) for e in ends]}]
-    table = paper._table3("forward", full, SMALL, None, False)
-    assert table["source"] == "figures" and [r["parameter"] for r in table["rows"]] == list(RANGES)
-    assert all(r["hausdorff"] == pytest.approx(np.sqrt(2)) for r in table["rows"])
+    rows = [{"parameter": p} for p in RANGES]
+    results = [{"direction": "forward", "table3": None},  # some of its figures: no table
+               {"direction": "backward", "table3": rows}]
+    assert paper._table3("backward", results, SMALL, None, False) == {"rows": rows,
+                                                                      "source": "figures"}
     assert calls == []
-    partial = [{"direction": "forward", "clouds": full[0]["clouds"][:-1]},
-               {"direction": "backward", "clouds": full[0]["clouds"]}]  # the other direction's
-    assert paper._table3("forward", partial, SMALL, None, False)["source"] == "sensitivity"
+    assert paper._table3("forward", results, SMALL, None, False)["source"] == "sensitivity"
     assert calls == ["forward"]
 
 

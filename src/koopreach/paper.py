@@ -313,26 +313,21 @@ def run(out: str | Path, settings: Settings | None = None,
 
 def _table3(direction: str, results: list[dict[str, Any]], settings: Settings,
             executor: concurrent.futures.Executor | None, progress: bool) -> dict[str, Any]:
-    """Table 3 in one direction: from the figure groups' sets where they hold every range end.
+    """Table 3 in one direction: from the figure group that made all its Figures 8-17.
 
-    Figures 8-17 fit the quarter car at both ends of every range of Table 3,
-    as `koopreach.sensitivity` does (same options, samples and time); when
-    all five of a direction's figures were made, their sets give the table
-    (`SensitivityTable.from_clouds`), otherwise `sensitivity` fits them.
-    Returns ``{"rows": [...], "source": "figures" or "sensitivity"}``.
+    Those figures fit the quarter car at both ends of every range of Table 3,
+    as `koopreach.sensitivity` does (same options, samples and time), and
+    their group builds the table from its sets (`SensitivityTable.from_clouds`,
+    in the worker); otherwise `sensitivity` fits them.  Returns
+    ``{"rows": [...], "source": "figures" or "sensitivity"}``.
     """
-    clouds = {key: cloud for g in results if g["direction"] == direction
-              for key, cloud in g["clouds"]}
-    needed = [()] + [(p, v) for p, ends in RANGES.items() for v in ends if v != DEFAULT_PARAMS[p]]
-    if all(key in clouds for key in needed):
-        table = SensitivityTable.from_clouds(clouds, RANGES, DEFAULT_PARAMS, sensitivity_scale())
-        source = "figures"
-    else:
-        table = sensitivity(quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES,
-                            direction=direction, n_samples=settings.n_sensitivity,
-                            executor=executor, progress=progress, scale=sensitivity_scale())
-        source = "sensitivity"
-    return {"rows": [dict(row) for row in table], "source": source}
+    for g in results:
+        if g["direction"] == direction and g["table3"] is not None:
+            return {"rows": g["table3"], "source": "figures"}
+    table = sensitivity(quarter_car(), Ball(CENTER, RADIUS), T_PARAMETERS, RANGES,
+                        direction=direction, n_samples=settings.n_sensitivity,
+                        executor=executor, progress=progress, scale=sensitivity_scale())
+    return {"rows": [dict(row) for row in table], "source": "sensitivity"}
 
 
 @contextmanager
@@ -396,13 +391,15 @@ def _figure_group(specs: tuple[FigureSpec, ...], settings: Settings, out: str
              for value in values]
     result: dict[str, Any] = {"direction": direction, "timing": timing, "figures": [],
                               "time_domain_hausdorff": {},  # [raw, scaled] per parameter
-                              "clouds": []}  # (key, cloud) pairs of `SensitivityTable.from_clouds`
+                              "table3": None}  # rows, when every range end is here
     if {s.parameter for s in specs} == set(RANGES):
         # Table 3 from these cases' sets: the fits `sensitivity` would make again.
         with _timed(timing, "table3"):
             X0 = base_samples(Ball(CENTER, RADIUS), settings.n_sensitivity)
-            result["clouds"] = [(tuple(c.value.items())[0] if c.value else (),
-                                 koopman_cloud(c.sets[0], X0)) for c in cases]
+            clouds = {tuple(c.value.items())[0] if c.value else (): koopman_cloud(c.sets[0], X0)
+                      for c in cases}
+            result["table3"] = [dict(row) for row in SensitivityTable.from_clouds(
+                clouds, RANGES, DEFAULT_PARAMS, sensitivity_scale())]
     for i, spec in enumerate(specs):
         if fixed:
             shown = cases
