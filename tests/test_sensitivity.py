@@ -124,3 +124,20 @@ def test_scaled_distances_of_a_decoupled_linear_system():
     with pytest.raises(ValueError, match="scale"):
         kr.sensitivity(sys, kr.Ball([0.0, 0.0], 1.0), 1.0, ranges, progress=False,
                        scale=(1.0, 0.0))
+
+
+def test_koopman_cloud_drops_and_reports_failed_samples(car):
+    """Rows the fitted flow map fails on are dropped; past MAX_LOST of them it warns."""
+    from koopreach.analysis.sensitivity import MAX_LOST, base_samples, koopman_cloud
+    S = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+    R = kr.KoopmanReach(car).forward(S, 0.5)
+    X0 = base_samples(S, 200, seed=2)
+    X, ok = R.pushforward(X0)
+    assert ok.all()
+    np.testing.assert_array_equal(koopman_cloud(R, X0, (2, 3)), X[:, [2, 3]])
+    far = np.vstack([X0, X0 + 50.0])  # half of them far outside the fitted region
+    _, ok_far = R.pushforward(far)
+    assert np.mean(~ok_far) > MAX_LOST
+    with pytest.warns(kr.AccuracyWarning, match=r"failed on \d+\.\d % of the samples"):
+        cloud = koopman_cloud(R, far)
+    assert cloud.shape == (int(ok_far.sum()), 2)
