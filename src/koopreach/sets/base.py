@@ -112,7 +112,9 @@ class Set(abc.ABC):
         """Evaluate the level function ``g`` and its gradient together.
 
         The default calls `level` and `gradient`; a set whose two share their
-        costly part (a `koopreach.ReachableSet`'s flow map) overrides it.
+        costly part (a `koopreach.ReachableSet`'s flow map) overrides it.  A
+        subclass that changes `level` or `gradient` of such a set type must
+        override this method too (or restore the default by calling both).
 
         Parameters
         ----------
