@@ -408,9 +408,7 @@ class ParametricUnion(UnionSet):
 
     def _check_trust(self, X: FloatArray, g: FloatArray, trusted: NDArray[np.bool_]) -> None:
         """Warn for states at or near the set whose level rests on an untrusted pre-image."""
-        lo, hi = self.bounds()
-        near = (g <= defaults["query.trust_level"]) & np.all((X >= lo) & (X <= hi), axis=1)
-        bad = near & ~trusted
+        bad = self._untrusted_near(X, g, trusted)
         if bad.any():
             warnings.warn(
                 f"{int(bad.sum())} of {X.shape[0]} query states at or near the {self.direction} "

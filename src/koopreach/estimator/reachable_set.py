@@ -380,9 +380,7 @@ class ReachableSet(Set):
         return reachable_set_plot(self, *args, **kwargs)
 
     def _check_trust(self, X: FloatArray, g: FloatArray, ok: np.ndarray) -> None:
-        lo, hi = self.bounds()
-        near = (g <= defaults["query.trust_level"]) & np.all((X >= lo) & (X <= hi), axis=1)
-        bad = near & ~ok
+        bad = self._untrusted_near(X, g, ok)
         if bad.any():
             warnings.warn(
                 f"{int(bad.sum())} of {X.shape[0]} query states at or near the "

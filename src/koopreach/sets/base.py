@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._typing import FloatArray, SeedLike, check_count
+from ..config import defaults
 from .projection import HiddenMinimization
 from .sampling import rejection
 from .support import Output, as_output, maximize_output
@@ -165,6 +166,17 @@ class Set(abc.ABC):
             raise ValueError(
                 f"X must have shape (N, {self.ndim}) or ({self.ndim},), got {X.shape}")
         return X
+
+    def _untrusted_near(self, X: FloatArray, g: FloatArray, ok: NDArray[np.bool_]
+                        ) -> NDArray[np.bool_]:
+        """Rows of X at or near the set (level <= ``query.trust_level``, inside `bounds`) not `ok`.
+
+        Where a fitted set's level decides membership but rests on an
+        untrusted evaluation: the states its `AccuracyWarning` counts.
+        """
+        lo, hi = self.bounds()
+        near = (g <= defaults["query.trust_level"]) & np.all((X >= lo) & (X <= hi), axis=1)
+        return near & ~ok
 
     def contains(self, X: ArrayLike) -> NDArray[np.bool_]:
         """Test membership, ``g(x) <= 0``.
