@@ -11,7 +11,7 @@ ROOT = Path(koopreach.__file__).parent
 #: Layer of each module or subpackage: a module may import only its own
 #: layer and lower ones.
 LAYERS = {
-    "_blas": 0, "_typing": 0, "_warnings": 0, "config": 0, "executors": 0,
+    "_blas": 0, "_rows": 0, "_typing": 0, "_warnings": 0, "config": 0, "executors": 0,
     "systems": 1, "koopman": 2, "sets": 3, "estimator": 4, "analysis": 5,
     "plot": 6, "paper": 7, "cli": 7, "__init__": 8,
 }

@@ -10,6 +10,7 @@ import pytest
 from numpy.polynomial import legendre
 
 import koopreach.koopman.basis as basis_mod
+from koopreach._rows import row_max
 from koopreach.koopman.basis import (
     Basis,
     LegendreBasis,
@@ -64,6 +65,30 @@ def test_legendre_values_are_products_of_numpy_legendre():
         expect = np.prod([legendre.legval(S[:, j], np.eye(5)[a]) for j, a in enumerate(alpha)],
                          axis=0)
         np.testing.assert_allclose(V[:, k], expect, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("degree", [1, 2, 5, 9])
+def test_legendre_recurrence_gives_numpy_values_and_derivatives(degree):
+    # On a strided view, as the polynomial evaluator passes it.
+    s = np.random.default_rng(4).uniform(-1.3, 1.3, (257, 3)).T
+    P, dP = basis_mod._legendre(s, degree)
+    for k in range(degree + 1):
+        e = np.eye(degree + 1)[k]
+        np.testing.assert_allclose(P[k], legendre.legval(s, e), rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(dP[k], legendre.legval(s, legendre.legder(e)),
+                                   rtol=1e-12, atol=1e-12)
+
+
+def test_row_max_is_numpy_max_along_rows():
+    rng = np.random.default_rng(5)
+    for shape in [(1000, 4), (7, 16), (5, 1), (0, 3)]:
+        A = rng.normal(size=shape)
+        if A.size:
+            A[0, -1] = np.nan  # propagates, as in max
+        out = row_max(A)
+        np.testing.assert_array_equal(out, A.max(axis=1, initial=-np.inf))
+        if A.size:
+            assert not np.shares_memory(out, A)
 
 
 def test_monomial_values_are_powers_of_scaled_states():

@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._blas import one_blas_thread
+from .._rows import row_max
 from ..koopman.basis import Basis, LegendreBasis, Polynomial, gram_matrix
 from ..koopman.eigenfunctions import Eigenfunctions
 
@@ -164,7 +165,7 @@ class Segment:
 
     def in_region(self, X: np.ndarray) -> np.ndarray:
         """Rows of X (N, n) inside the fitted region (scaled coordinates within REGION_LIMIT)."""
-        return np.abs(self.ef.basis.scale(X)).max(axis=1) <= REGION_LIMIT
+        return row_max(np.abs(self.ef.basis.scale(X))) <= REGION_LIMIT
 
     def map(self, X: np.ndarray, tau: float, jacobian: bool = False, *, to_start: bool = False
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -206,7 +207,7 @@ class Segment:
             tight = to_start and self.start_box is not None
             box = self.start_box if tight else self.inverse.basis
             in_x = self.in_region(X)
-            spread = np.abs(box.scale(Pt)).max(axis=1)  # the target's scaled extent in box
+            spread = row_max(np.abs(box.scale(Pt)))  # the target's scaled extent in box
             reached = in_x & (spread <= REGION_LIMIT)
             if not tight:
                 Y = self.inverse(Pt)[0]
@@ -226,13 +227,13 @@ class Segment:
             # Rows the guess does not settle get chord steps and another try.
             with np.errstate(all="ignore"):
                 if tight:  # `spread` was measured in the start box
-                    spread = np.abs(self.inverse.basis.scale(Pt)).max(axis=1)
+                    spread = row_max(np.abs(self.inverse.basis.scale(Pt)))
                 inside = reached & (spread <= 1.0)
                 rows = np.flatnonzero(solve & inside)
                 for k, radius in enumerate((self.guess_error, *self.chord_errors)):
                     if k:
                         Y[rows] = self._chord(Y[rows], Pt[rows])
-                    boxed = np.abs(self.ef.basis.scale(Y[rows])).max(axis=1) <= 1.0
+                    boxed = row_max(np.abs(self.ef.basis.scale(Y[rows]))) <= 1.0
                     done = boxed & np.asarray(settle(Y[rows], radius), bool)
                     ok[rows[done]], solve[rows[done]] = True, False
                     rows = rows[~done]

@@ -48,6 +48,7 @@ import scipy.linalg
 import scipy.sparse
 
 from .._blas import blas_threads_for
+from .._rows import row_max
 from ..koopman.basis import Basis, Polynomial
 from ..koopman.spectrum import real_rows, spectrum
 
@@ -333,16 +334,16 @@ class Eigenfunctions:
         # φ̄: rows 1..n of the coefficients are the linear members s_j, so
         # Σ_j |C[1+j, i]| is coordinate i's linear change over the unit box.
         floor = float(np.abs(self.coef[1:1 + n]).sum(axis=0).max()) + 1e-300
-        scale = np.maximum(np.abs(P).max(axis=1, initial=0.0), floor)
+        scale = np.maximum(row_max(np.abs(P)), floor)
         R = self(Y) - P
-        r = np.abs(R).max(axis=1) / scale
+        r = row_max(np.abs(R)) / scale
         idx = np.flatnonzero(~(r <= tol))  # NaN residuals are unsettled too
         for _ in range(4 if chord is not None else 0):
             if idx.size == 0:
                 break
             Yt = Y[idx] - R[idx] @ chord.T
             Rt = self(Yt) - P[idx]
-            rt = np.abs(Rt).max(axis=1) / scale[idx]
+            rt = row_max(np.abs(Rt)) / scale[idx]
             good = rt < 0.5 * r[idx]  # keep only clearly contracting steps
             g = idx[good]
             Y[g], R[g], r[g] = Yt[good], Rt[good], rt[good]
@@ -362,7 +363,7 @@ class Eigenfunctions:
             for _ in range(6):  # halve the step where the residual would grow
                 Yt = Y[idx[todo]] - damp[todo, None] * step[todo]
                 Pt, Dt = self.values_and_jacobian(Yt)
-                rt = np.abs(Pt - P[idx[todo]]).max(axis=1) / scale[idx[todo]]
+                rt = row_max(np.abs(Pt - P[idx[todo]])) / scale[idx[todo]]
                 good = rt < r[idx[todo]]
                 g = todo[good]
                 Yn[g], Pn[g], Dn[g], rn[g] = Yt[good], Pt[good], Dt[good], rt[good]

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from .._rows import row_max
 from ..koopman.basis import LegendreBasis, total_degree_exponents
 from ..koopman.conjugacy import REGION_LIMIT
 from ..koopman.eigenfunctions import Eigenfunctions
@@ -107,8 +108,8 @@ class ModeExpansion:
                 g[sl] = np.real(np.einsum("k,kc->c", w, _products(_complex(self.ef, P),
                                                                  self.exponents)))
                 trusted[sl] = (
-                    (np.abs(self.ef.basis.scale(X[sl])).max(axis=1) <= REGION_LIMIT)
-                    & (np.abs(self.phi_box.scale(P @ E.T)).max(axis=1) <= REGION_LIMIT))
+                    (row_max(np.abs(self.ef.basis.scale(X[sl]))) <= REGION_LIMIT)
+                    & (row_max(np.abs(self.phi_box.scale(P @ E.T))) <= REGION_LIMIT))
         return g, trusted
 
     def gradient(self, X: np.ndarray, t: float, *, chunk: int = CHUNK_ROWS) -> np.ndarray:
