@@ -123,10 +123,14 @@ DOT_SIZE = 4.0
 #: Grid nodes per axis of the sets' curves (`koopreach.ProjectedSet.contour`).
 CONTOUR_RESOLUTION = 60
 #: Tube trajectories drawn in gray per figure, evenly spaced in index (all of
-#: them are simulated and give the dots and the checks): Agg drew the 10 000
-#: trajectories of 201 points of Figures 4-7 (2·10⁶ translucent segments) in
-#: about 2 s a figure, 30 of the job's CPU-s, and 2000 look the same.
-TUBE_DRAWN = 2000
+#: them are simulated and give the dots and the checks).  Agg's cost is the
+#: stroked length: 10 000 trajectories of 201 points took about 2 s a figure,
+#: 2000 about 0.25-0.5 s, 1000 half that.
+TUBE_DRAWN = 1000
+#: Opacity of each drawn tube trajectory: a pixel crossed by k of them has
+#: opacity 1 − (1 − α)^k, so this α makes 1000 as dense as 2000 at the
+#: plots' 0.35.
+TUBE_ALPHA = 1.0 - (1.0 - 0.35) ** 2
 #: What the reproduction takes where the paper is ambiguous or inconsistent.
 NOTES: tuple[str, ...] = (
     "Section 6.2 compares Mus = 60 kg with 20 kg and 100 kg, Table 3 gives the range "
@@ -504,7 +508,9 @@ def _draw(spec: FigureSpec, cases: list[_Case], out: Path, n: int) -> dict[str, 
                                   labels=labels, title=False, state_labels=QUARTER_CAR_LABELS,
                                   slices=False, base_set=False, resolution=CONTOUR_RESOLUTION,
                                   show_legend=False)
-    cplt.lines[2][0].set_antialiased(False)  # the gray tube: ~10⁵ segments, drawn faster
+    gray = cplt.lines[2][0]
+    gray.set_antialiased(False)  # ~10⁵ segments, drawn faster
+    gray.set_alpha(TUBE_ALPHA)
     tube_handles = [Line2D([], [], color="0.65", linewidth=3, alpha=0.6,
                            label=f"time-domain tube ({n} trajectories"
                                  + (" per value" if spec.parameter else "")
