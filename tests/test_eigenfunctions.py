@@ -164,6 +164,31 @@ def test_l1_route_is_sparse_and_agrees_with_ridge():
     assert max(held) < 1e-3 and held[1] <= 1.5 * held[0], held
 
 
+def test_pair_ridge_as_hermitian_system_equals_the_real_block_solve():
+    # Two routes to one answer: the M × M Hermitian solve of a pair problem and
+    # the 2M × 2M real one it is the real form of ([[D1, D2], [D2ᵀ, D1]]).
+    from koopreach.koopman import eigenfunctions as ef_mod
+
+    rng = np.random.default_rng(7)
+    m = 30
+    R = rng.normal(size=(200, m)) + 1j * rng.normal(size=(200, m))
+    R[:, 3] *= 1e3  # unequal columns: the shared scaling matters
+    Rr = np.block([[R.real, -R.imag], [R.imag, R.real]])  # real form of R
+    sr = rng.normal(size=400)  # a target R c cannot reach: the residual is not 0
+    H = R.conj().T @ R
+    D1, D2 = H.real, -H.imag
+    np.testing.assert_allclose(np.block([[D1, D2], [D2.T, D1]]), Rr.T @ Rr, atol=1e-6)
+    q, ss = -Rr.T @ sr, float(sr @ sr)
+    pair = ef_mod._ridge_pair(D1, D2, q, ss, 1e-10)
+    real = ef_mod._solve_problem(np.block([[D1, D2], [D2.T, D1]]), q, ss, 1e-10, "ridge",
+                                 "osqp", 0.05)
+    np.testing.assert_allclose(pair.c, real.c, rtol=1e-9, atol=1e-12 * np.abs(real.c).max())
+    assert 0.5 < real.residual < 1.0  # 200 complex rows, 30 unknowns
+    assert pair.residual == pytest.approx(real.residual, rel=1e-8)
+    assert pair.terms == real.terms == 2 * m
+    assert np.isfinite(pair.condition) and pair.condition >= 1.0
+
+
 def test_fit_rejects_bad_arguments():
     X = _data(4, L=200)
     basis = LegendreBasis.on_data(X, 3)

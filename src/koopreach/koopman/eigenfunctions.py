@@ -21,7 +21,10 @@ fitted in real arithmetic: with c = c_r + i c_c and G = DΥ f,
     [G − aΥ,  bΥ] [c_r; c_c] = −Re(wᵀ n),   [−bΥ,  G − aΥ] [c_r; c_c] = −Im(wᵀ n),
 
 and the pair becomes two real coordinates (Re φ, Im φ) that evolve by the
-rotation-scaling block ``e^{at} [[cos bt, −sin bt], [sin bt, cos bt]]``.
+rotation-scaling block ``e^{at} [[cos bt, −sin bt], [sin bt, cos bt]]``.  The
+ridge route solves this 2M × 2M real system as the M × M complex Hermitian
+one it is the real form of (half the flops and memory); the ℓ1 route keeps
+the real form, whose QP penalizes the real and imaginary parts.
 
 Two routes solve each problem (columns scaled to unit norm, ``c̃ = D c``):
 
@@ -117,7 +120,9 @@ class _Solved:
 
 
 def _ridge(Hn: np.ndarray, qn: np.ndarray, rho: float) -> tuple[np.ndarray, float]:
-    """argmin ½c̃ᵀH̃c̃ + q̃ᵀc̃ + ½ρ‖c̃‖² by Cholesky (ρ raised tenfold until it factors).
+    """argmin ½c̃ᴴH̃c̃ + Re q̃ᴴc̃ + ½ρ‖c̃‖² by Cholesky (ρ raised tenfold until it factors).
+
+    H̃ is real symmetric or complex Hermitian (`_ridge_pair`).
 
     Returns the minimizer and a condition estimate of the scaled R (the spread
     of the Cholesky diagonal, a lower bound).
@@ -125,7 +130,7 @@ def _ridge(Hn: np.ndarray, qn: np.ndarray, rho: float) -> tuple[np.ndarray, floa
     m = Hn.shape[0]
     if m == 0:
         return np.zeros(0), 1.0
-    with blas_threads_for(m ** 3 / 3):
+    with blas_threads_for((4 if np.iscomplexobj(Hn) else 1) * m ** 3 / 3):
         while True:
             try:
                 L = np.linalg.cholesky(Hn + rho * np.eye(m))
@@ -138,9 +143,35 @@ def _ridge(Hn: np.ndarray, qn: np.ndarray, rho: float) -> tuple[np.ndarray, floa
 
 
 def _residual(Hn: np.ndarray, qn: np.ndarray, ss: float, c: np.ndarray) -> float:
-    """Relative residual ``‖R̃c̃ − s‖/‖s‖`` from the normal equations."""
-    r2 = float(c @ Hn @ c + 2.0 * qn @ c + ss)
+    """Relative residual ``‖R̃c̃ − s‖/‖s‖`` from the normal equations (real or Hermitian)."""
+    if np.iscomplexobj(Hn):
+        r2 = float(np.real(np.vdot(c, Hn @ c) + 2.0 * np.vdot(qn, c)) + ss)
+    else:
+        r2 = float(c @ Hn @ c + 2.0 * qn @ c + ss)
     return float(np.sqrt(max(r2, 0.0) / ss)) if ss > 0 else 0.0
+
+
+def _ridge_pair(D1: np.ndarray, D2: np.ndarray, q: np.ndarray, ss: float, rho: float
+                ) -> _Solved:
+    """The ridge solve of a pair problem as an M × M complex Hermitian system.
+
+    The pair's real normal matrix ``[[D1, D2], [D2ᵀ, D1]]`` (D1 symmetric, D2
+    antisymmetric) and right side ``[q_r; q_c]`` are the real form of
+    ``H = D1 − i D2`` and ``q = q_r + i q_c``: ``H c = −q`` with
+    ``c = c_r + i c_c`` is the same system, factored in half the flops and
+    memory of the 2M × 2M real one.  Both halves share the column scaling
+    (``diag D1``) and ρ, so the solution is the real route's up to rounding;
+    the condition estimate is the complex factor's diagonal spread.
+    """
+    d = np.sqrt(np.diag(D1)).copy()
+    d[d == 0.0] = 1.0
+    m = d.size
+    Hn = (D1 - 1j * D2) / np.outer(d, d)
+    qn = (q[:m] + 1j * q[m:]) / d
+    c, cond = _ridge(Hn, qn, rho)
+    r = _residual(Hn, qn, ss, c)
+    real = np.concatenate([c.real / d, c.imag / d])
+    return _Solved(real, int(np.count_nonzero(real)), r, r, 0.0, 0, cond)
 
 
 def _refit(Hn: np.ndarray, qn: np.ndarray, rho: float, keep: np.ndarray) -> np.ndarray:
@@ -484,11 +515,13 @@ def fit_eigenfunctions(A: np.ndarray, xeq: np.ndarray, X: np.ndarray, FX: np.nda
             KU = UG.T - a * UU  # KᵀU
             D1 = KK + b * b * UU
             D2 = b * (KU - KU.T)
-            H = np.block([[D1, D2], [D2.T, D1]])
             Us = -UN @ w
             q = -np.concatenate([Ks.real - b * Us.imag, b * Us.real + Ks.imag])
-            sol = _solve_problem(H, q, ss, regularization, route, solver,
-                                 sparsity_tol)
+            if route == "ridge":
+                sol = _ridge_pair(D1, D2, q, ss, regularization)
+            else:  # the ℓ1 QP penalizes the real and imaginary parts: real form
+                sol = _solve_problem(np.block([[D1, D2], [D2.T, D1]]), q, ss,
+                                     regularization, route, solver, sparsity_tol)
             C[:, i], C[:, i + 1] = sol.c[:M], sol.c[M:]
             i += 2
         solved.append(sol)
