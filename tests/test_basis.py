@@ -79,6 +79,17 @@ def test_legendre_recurrence_gives_numpy_values_and_derivatives(degree):
                                    rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("shape", [(), (5,), (3, 257)])
+def test_legendre_recurrence_keeps_the_expressions_bits(shape):
+    # The buffered recurrence performs the expressions' operations in order.
+    s = np.random.default_rng(6).uniform(-1.3, 1.3, shape)
+    s = s.T if s.ndim == 2 else s
+    P, dP = basis_mod._legendre(s, 9)
+    for k in range(1, 9):
+        np.testing.assert_array_equal(P[k + 1], ((2 * k + 1) * s * P[k] - k * P[k - 1]) / (k + 1))
+        np.testing.assert_array_equal(dP[k + 1], dP[k - 1] + (2 * k + 1) * P[k])
+
+
 def test_row_max_is_numpy_max_along_rows():
     rng = np.random.default_rng(5)
     for shape in [(1000, 4), (7, 16), (5, 1), (0, 3)]:

@@ -172,7 +172,7 @@ def test_pair_ridge_as_hermitian_system_equals_the_real_block_solve():
     rng = np.random.default_rng(7)
     m = 30
     R = rng.normal(size=(200, m)) + 1j * rng.normal(size=(200, m))
-    R[:, 3] *= 1e3  # unequal columns: the shared scaling matters
+    R[:, 3] *= 1e3  # unequal columns, so that the halves' scaling is exercised
     Rr = np.block([[R.real, -R.imag], [R.imag, R.real]])  # real form of R
     sr = rng.normal(size=400)  # a target R c cannot reach: the residual is not 0
     H = R.conj().T @ R

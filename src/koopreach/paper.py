@@ -128,8 +128,9 @@ CONTOUR_RESOLUTION = 60
 #: 2000 about 0.25-0.5 s, 1000 half that.
 TUBE_DRAWN = 1000
 #: Opacity of each drawn tube trajectory: a pixel crossed by k of them has
-#: opacity 1 − (1 − α)^k, so this α makes 1000 as dense as 2000 at the
-#: plots' 0.35.
+#: opacity 1 − (1 − α)^k, so this α makes 1000 about as dense as 2000 at the
+#: plots' 0.35 where the tube is dense (where few trajectories cross, a
+#: pixel is lighter on average).
 TUBE_ALPHA = 1.0 - (1.0 - 0.35) ** 2
 #: What the reproduction takes where the paper is ambiguous or inconsistent.
 NOTES: tuple[str, ...] = (

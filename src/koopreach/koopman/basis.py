@@ -380,9 +380,9 @@ def _legendre(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
         a *= P[k]
         np.multiply(P[k - 1], k, out=b)
         a -= b
-        np.divide(a, k + 1, out=P[k + 1])
+        np.divide(a, k + 1, out=P[k + 1, ...])  # a view also for 0-d s
         np.multiply(P[k], 2 * k + 1, out=a)
-        np.add(dP[k - 1], a, out=dP[k + 1])
+        np.add(dP[k - 1], a, out=dP[k + 1, ...])
     return P, dP
 
 
