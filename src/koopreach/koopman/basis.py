@@ -464,6 +464,11 @@ class Polynomial:
         h = (E.shape[1] + 1) // 2
         u1, p = np.unique(E[:, :h], axis=0, return_inverse=True)
         u2, q = np.unique(E[:, h:], axis=0, return_inverse=True)
+        # The second half's products in order of degree (see `_blocks`).
+        order = np.argsort(u2.sum(axis=1), kind="stable")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(order.size)
+        u2, q = u2[order], rank[q.reshape(-1)]
         k = self.coef.shape[1]
         C = np.zeros((u2.shape[0], k, u1.shape[0]))
         C[q.reshape(-1), :, p.reshape(-1)] = self.coef[keep]
@@ -472,28 +477,27 @@ class Polynomial:
         object.__setattr__(self, "_tensor", C.reshape(u2.shape[0], -1))
 
     @cached_property
-    def _blocks(self) -> tuple[np.ndarray, list[tuple[np.ndarray, int, np.ndarray]]]:
+    def _blocks(self) -> list[tuple[np.ndarray, int, np.ndarray]]:
         """The contraction grouped by the degree e of the first half's products.
 
         A member ``a_u · b_v`` exists only when ``|u| + |v| <= d``, so the
         products a_u of degree e meet only the b_v of degree ``<= d − e``:
-        with the b_v sorted by degree (order ``o2``) these are a prefix of
-        length L_e.  Returns ``(o2, [(rows_e, L_e, T_e)])`` with rows_e the
-        a_u of degree e and ``T_e`` (k·|rows_e|, L_e) the coefficients, so the
+        with the b_v sorted by degree (as ``_u[1]`` is) these are a prefix of
+        length L_e.  Returns ``[(rows_e, L_e, T_e)]`` with rows_e the a_u of
+        degree e and ``T_e`` (k·|rows_e|, L_e) the coefficients, so the
         contraction costs k·M multiply-adds per row instead of k·U₁·U₂.
         """
         u1, u2 = self._u
         k = self.coef.shape[1]
         d1, d2 = u1.sum(axis=1), u2.sum(axis=1)
-        o2 = np.argsort(d2, kind="stable")
-        C = self._tensor.reshape(u2.shape[0], k, u1.shape[0])[o2]  # (U2 sorted, k, U1)
+        C = self._tensor.reshape(u2.shape[0], k, u1.shape[0])  # (U2, k, U1)
         blocks = []
         for e in np.unique(d1):
             rows = np.flatnonzero(d1 == e)
             L = int(np.sum(d2 <= self.basis.degree - e))
             T = np.ascontiguousarray(C[:L][:, :, rows].transpose(1, 2, 0).reshape(-1, L))
             blocks.append((rows, L, T))
-        return o2, blocks
+        return blocks
 
     def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 2048
                  ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -509,16 +513,17 @@ class Polynomial:
         """
         N, n = X.shape
         k = self.coef.shape[1]
-        o2, blocks = self._blocks
+        blocks = self._blocks
         out = np.empty((N, k))
         D = np.empty((N, k, n)) if jacobian else None
         for a in range(0, N, chunk):
             sl = slice(a, a + chunk)
-            P, dP = self.basis.univariate(self.basis.scale(X[sl]).T,
-                                          self.basis.degree)  # (d+1, n, c): rows last
+            # (d+1, n, c): rows last; from contiguous s, which the recurrence
+            # walks faster than the transposed view.
+            P, dP = self.basis.univariate(np.ascontiguousarray(self.basis.scale(X[sl]).T),
+                                          self.basis.degree)
             (A1, dA1), (A2, dA2) = [_half(P, dP, u, j0, jacobian)
                                     for u, j0 in zip(self._u, (0, self._split), strict=True)]
-            A2, dA2 = A2[o2], [dA[o2] for dA in dA2]
             # The value and the first half's partials share the inner sums over A2.
             first = _contract(blocks, A2, [A1, *dA1], k)
             out[sl] = first[0]
