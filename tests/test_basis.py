@@ -69,7 +69,7 @@ def test_legendre_values_are_products_of_numpy_legendre():
 
 @pytest.mark.parametrize("degree", [1, 2, 5, 9])
 def test_legendre_recurrence_gives_numpy_values_and_derivatives(degree):
-    # On a strided view, as the polynomial evaluator passes it.
+    # On a strided view: the recurrence does not assume contiguous input.
     s = np.random.default_rng(4).uniform(-1.3, 1.3, (257, 3)).T
     P, dP = basis_mod._legendre(s, degree)
     for k in range(degree + 1):
