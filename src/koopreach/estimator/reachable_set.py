@@ -217,18 +217,22 @@ class ReachableSet(Set):
         X = self._check_points(X)
         if self.method == "modes":
             return self._fit.modes.gradient(X, self.t)
-        X0, _, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
-        return np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
+        return self._pulled_gradient(X)[2]
 
     def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """`level` and `gradient` from one pullback (the one `gradient` makes)."""
         X = self._check_points(X)
         if self.method == "modes":
             return super().level_and_gradient(X)
-        X0, ok, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
+        X0, ok, G = self._pulled_gradient(X)
         g = self.base_set.level(X0)
         self._check_trust(X, g, ok)
-        return g, np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
+        return g, G
+
+    def _pulled_gradient(self, X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Pre-images X0 of X, their ``ok``, and ∇g = ∇g_S(X0)ᵀ ∂X0/∂X (chain rule)."""
+        X0, ok, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
+        return X0, ok, np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
 
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states uniformly from the set, by rejection from the flow map's images.
