@@ -8,7 +8,9 @@ rtol 1e-10 (atol 1e-12): those images are the query states, and the truth is
 forward set?" for all N query states:
 
 * Koopman, **fit + query**: a fresh `KoopmanReach(sys).forward(S, t)` (the
-  fit) and ``contains`` on the N states (the query);
+  fit) and ``contains`` on the N states (the query: the set's first one,
+  which from 60 480 states on includes fitting its `PullbackGuess`; a second
+  query, with the guess kept, is printed beside it);
 * **DOP853** (the headline baseline): ONE `scipy.integrate.solve_ivp` call
   on the flattened batch of all N states, backward over t, at the loosest
   rtol of 1e-3, 1e-4, …, 1e-10 (atol = 1e-3·rtol, scipy's default ratio)
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pickle
 import time
 import tracemalloc
 from collections.abc import Callable
@@ -63,6 +66,24 @@ def best_of(repeat: int, run: Callable[[], Any]) -> tuple[float, float, Any]:
         out = run()
         wall = min(wall, time.perf_counter() - w)
         cpu = min(cpu, time.process_time() - c)
+    return wall, cpu, out
+
+
+def first_query(repeat: int, R: kr.ReachableSet, Y: np.ndarray) -> tuple[float, float, Any]:
+    """`best_of` ``R.contains(Y)``, each run on a fresh copy of R, the last one kept as R.
+
+    A reachable set fits and keeps a `PullbackGuess` at its first large
+    query; the copies (unpickled, so without it) time that first query with
+    the guess's fit, as a design loop that queries each new set once pays it.
+    """
+    wall, cpu, out = np.inf, np.inf, None
+    for _ in range(repeat):
+        fresh = pickle.loads(pickle.dumps(R))
+        w, c = time.perf_counter(), time.process_time()
+        out = fresh.contains(Y)
+        wall = min(wall, time.perf_counter() - w)
+        cpu = min(cpu, time.process_time() - c)
+    R.__dict__.update(fresh.__dict__)
     return wall, cpu, out
 
 
@@ -119,10 +140,14 @@ def membership(sys: Any, S: kr.Set, t: float, n: int, repeat: int,
         return kr.KoopmanReach(sys).forward(S, t)
 
     fit_w, fit_c, R = best_of(repeat, fit)
-    q_w, q_c, inside = best_of(repeat, lambda: R.contains(Y))
+    q_w, q_c, inside = first_query(repeat, R, Y)
     target = float(np.mean(inside == truth))
     print(f"\n{n} shell states: Koopman agreement {100 * target:.4f} %  "
           f"(fit {fit_w:.3f} s wall / {fit_c:.3f} s CPU, query {q_w:.3f} / {q_c:.3f})")
+    if "_guess" in R.__dict__:
+        again_w, again_c, _ = best_of(repeat, lambda: R.contains(Y))
+        print(f"  the set's PullbackGuess (error {R._guess.error:.2g}) was fitted in that query;"
+              f" a second query with it kept: {again_w:.3f} s wall / {again_c:.3f} s CPU")
 
     def dop(i: int) -> bool:
         w, c, Xb = best_of(1, lambda: pull_dop853(field, Y, t, RTOLS[i]))

@@ -87,11 +87,33 @@ def _polished_rows(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     return rows
 
 
+def _traced_rows(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the rows `Conjugacy.trace` maps (those a pull-back guess did not decide)."""
+    from koopreach.koopman.conjugacy import Conjugacy
+
+    rows: list[int] = []
+    original = Conjugacy.trace
+
+    def counting(self, X, *args, **kwargs):
+        rows.append(X.shape[0])
+        return original(self, X, *args, **kwargs)
+
+    monkeypatch.setattr(Conjugacy, "trace", counting)
+    return rows
+
+
+def _force_pullback_guess(monkeypatch: pytest.MonkeyPatch, guess: str) -> None:
+    """``guess="pullback"``: every `contains` may fit the set's `PullbackGuess`."""
+    if guess == "pullback":
+        monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 1e-9)
+
+
+@pytest.mark.parametrize("guess", ["inverse", "pullback"])
 @pytest.mark.parametrize(("direction", "base"), [
     ("forward", kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)),
     ("backward", kr.Box([0.3, 0.3, -0.2, -0.2], [0.7, 0.7, 0.2, 0.2]))])
 def test_contains_decides_from_the_guess_as_the_polished_level_does(
-        monkeypatch, direction, base):
+        monkeypatch, direction, base, guess):
     """`contains` skips Newton's method for most states and gives ``level <= 0`` on each.
 
     2·10⁴ states in a ±5 % shell around the set (its base set's boundary
@@ -100,11 +122,16 @@ def test_contains_decides_from_the_guess_as_the_polished_level_does(
     (rtol 1e-10) on ≥ 99.9 %; fewer than 2 % of the states are polished
     (measured: none, forward and backward).  With ``query.guess_safety``
     0 every state is polished, with the same answers.  4000 states anywhere
-    in twice the set's bounds agree with DOP853 on ≥ 99.9 %.
+    in twice the set's bounds agree with DOP853 on ≥ 99.9 %.  With
+    ``guess="pullback"`` the set's one-polynomial `PullbackGuess` (fitted at
+    the first query, of the far states) decides, and fewer than 2 % of the
+    shell states reach the conjugacy's own guess (measured: none forward,
+    none backward).
     """
     from koopreach.koopman.flow import flow
     from koopreach.systems.dynamics import vector_field
 
+    _force_pullback_guess(monkeypatch, guess)
     t = 0.4
     R = getattr(kr.KoopmanReach(kr.quarter_car()), direction)(base, t)
     rng = np.random.default_rng(3)
@@ -129,9 +156,12 @@ def test_contains_decides_from_the_guess_as_the_polished_level_does(
         warnings.simplefilter("ignore", kr.AccuracyWarning)
         answer = R.contains(far)
     assert np.mean(answer == truth_of(far)) >= 0.999
-    polished = _polished_rows(monkeypatch)
+    assert (R.__dict__.get("_guess") is not None) == (guess == "pullback")
+    polished, traced = _polished_rows(monkeypatch), _traced_rows(monkeypatch)
     inside = R.contains(X)
     assert sum(polished) < 0.02 * len(X)
+    if guess == "pullback":
+        assert sum(traced) < 0.02 * len(X)
     np.testing.assert_array_equal(inside, R.level(X) <= 0)
     assert np.mean(inside == truth) >= 0.999
     monkeypatch.setitem(kr.config.defaults, "query.guess_safety", 0.0)
@@ -140,14 +170,17 @@ def test_contains_decides_from_the_guess_as_the_polished_level_does(
     assert sum(polished) == len(X)
 
 
-def test_contains_of_a_linear_system_is_exact(monkeypatch):
+@pytest.mark.parametrize("guess", ["inverse", "pullback"])
+def test_contains_of_a_linear_system_is_exact(monkeypatch, guess):
     """A linear system's forward set of a ball is an exact ellipsoid; contains agrees off ±1e-9.
 
     Uniform states in the set's bounds (of which those whose target or guess
     lies outside the data's boxes, where the guess error was not measured,
     are polished: 14 %); of states in a ±5 % shell around the set fewer
-    than 1 % are polished (measured: none).
+    than 1 % are polished (measured: none).  With ``guess="pullback"`` the
+    set's `PullbackGuess` decides from the first query on.
     """
+    _force_pullback_guess(monkeypatch, guess)
     A = np.array([[0.0, 1.0], [-2.0, -0.5]])
     sys = ct.ss(A, np.zeros((2, 1)), np.eye(2), 0)
     S = kr.Ball([1.0, 0.5], 0.4)

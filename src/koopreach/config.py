@@ -101,6 +101,13 @@ Queries (`koopreach.ReachableSet`, `koopreach.ProjectedSet`)
         the base set's `Set.level_slack` over this many times the guess's
         largest error on held-out states (`Segment.guess_error`); 0 polishes
         every state.
+    ``query.pullback_guess`` (20)
+        A reachable set fits its pull-back at its time as one polynomial
+        (`koopreach.koopman.guess.PullbackGuess`, on 24 pairs per basis
+        term) at the first `ReachableSet.contains` of at least this many
+        states per pair, and keeps it: it then decides states from one
+        polynomial evaluation instead of two, under the same
+        ``query.guess_safety`` rule.  0 never fits it.
     ``projection.trust_level`` (0.1)
         Minima of a projection up to this level are evaluated once more with
         warnings enabled; it must not exceed ``query.trust_level``.
@@ -150,6 +157,7 @@ _DEFAULTS: dict[str, Any] = {
     "query.trust_level": 0.25,
     "query.bounds_pad": 0.05,
     "query.guess_safety": 10.0,
+    "query.pullback_guess": 20,
     "projection.trust_level": 0.1,
     "union.tol": 1e-3,
     "union.support_tol": 0.01,

@@ -21,16 +21,19 @@ from scipy.optimize import minimize
 from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
+from ..koopman.guess import PullbackGuess
 from ..sets.base import ProjectedSet, Set
 from ..sets.shift import LevelShift
 from ..sets.support import Output, best_starts, size
-from .fitting import Fit
+from .fitting import Fit, initial_states
 from .records import fit_from_record, fit_record
 
 __all__ = ["ReachableSet"]
 
 #: Largest batch of proposals of `ReachableSet.sample` (bounds its memory).
 _MAX_PROPOSALS = 2**17
+#: Pairs per basis term that a `PullbackGuess` is fitted on, and checked on.
+_GUESS_PAIRS = (16, 8)
 
 
 class ReachableSet(Set):
@@ -127,7 +130,9 @@ class ReachableSet(Set):
         return self._projections[key]
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_projections": {}}
+        state = {**self.__dict__, "_projections": {}}
+        state.pop("_guess", None)  # refitted by the next large query
+        return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update({"_projections": {}, **state})  # older pickles have none
@@ -187,6 +192,15 @@ class ReachableSet(Set):
         held-out one.  Base sets without a `level_slack` polish every
         state; ``method='modes'`` evaluates `level`.
 
+        From the first query of at least ``query.pullback_guess`` (20)
+        states per pair of a `PullbackGuess` (24 pairs per basis term: 60 480
+        states at degree 5 in four states) the set fits its pull-back at t as
+        one polynomial and keeps it: the states inside its box are decided
+        by the same rule from that one evaluation, with its own held-out
+        error, instead of from Φ and the inverse guess; only the others
+        take the route above (docs/method.md, "One polynomial for a large
+        query").
+
         Parameters
         ----------
         X : array_like, shape (N, ndim) or (ndim,)
@@ -201,16 +215,67 @@ class ReachableSet(Set):
             return self.level(X) <= 0.0
         safety = float(defaults["query.guess_safety"])
         base = self.base_set
-        settle = None
-        if safety > 0 and base.level_slack(X[:1], 0.0) is not None:
-            def settle(Y: FloatArray, radius: float) -> NDArray[np.bool_]:
-                with np.errstate(invalid="ignore"):  # NaN guesses are polished
-                    return np.abs(base.level(Y)) > base.level_slack(Y, safety * radius)
+        if not (safety > 0 and base.level_slack(X[:1], 0.0) is not None):
+            p = self._fit.conjugacy.trace(X, self.t)
+            g = base.level(p.states)
+            self._check_trust(X, g, p.ok)
+            return g <= 0.0
 
-        p = self._fit.conjugacy.trace(X, self.t, settle=settle)
-        g = base.level(p.states)
-        self._check_trust(X, g, p.ok)
+        def settle(Y: FloatArray, radius: float) -> NDArray[np.bool_]:
+            with np.errstate(invalid="ignore"):  # NaN guesses are polished
+                return np.abs(base.level(Y)) > base.level_slack(Y, safety * radius)
+
+        g, ok = np.empty(X.shape[0]), np.ones(X.shape[0], bool)
+        rest = np.ones(X.shape[0], bool)
+        guess = self._pullback_guess(X.shape[0])
+        if guess is not None:
+            X0, boxed = guess(X)
+            rows = np.flatnonzero(boxed)
+            done = rows[settle(X0[rows], guess.error)]
+            g[done], rest[done] = base.level(X0[done]), False
+        p = self._fit.conjugacy.trace(X[rest], self.t, settle=settle)
+        g[rest], ok[rest] = base.level(p.states), p.ok
+        self._check_trust(X, g, ok)
         return g <= 0.0
+
+    def _pullback_guess(self, rows: int) -> PullbackGuess | None:
+        """The set's `PullbackGuess`, fitted at the first query of enough `rows`, or None.
+
+        Enough: ``query.pullback_guess`` states per pair it is fitted and
+        checked on (`_GUESS_PAIRS` per basis term, each pushed forward by
+        Newton's method), so that it pays for itself in that query.  None
+        before then, and for good when its fit failed or it would decide
+        fewer than half of its held-out states.
+        """
+        if "_guess" in self.__dict__:
+            return self._guess
+        per_pair = defaults["query.pullback_guess"]
+        segments = [seg for seg in self._fit.conjugacy.segments if seg.start < self.t]
+        terms = max(seg.ef.basis.size for seg in segments)
+        n_fit, n_held = (k * terms for k in _GUESS_PAIRS)
+        if per_pair <= 0 or rows < per_pair * (n_fit + n_held):
+            return None
+        rng = np.random.default_rng(0)  # the same guess for the same set
+        pairs, held = (self._pairs(initial_states(self.base_set, k, rng)) for k in (n_fit, n_held))
+        guess = None
+        if min(len(pairs[0]) / n_fit, len(held[0]) / n_held) >= 0.5:
+            guess = PullbackGuess.fit(self.t, type(segments[0].ef.basis),
+                                      max(seg.ef.basis.degree for seg in segments), pairs, held)
+        if guess is not None:
+            G, boxed = guess(held[0])
+            safety = float(defaults["query.guess_safety"])
+            with np.errstate(invalid="ignore"):
+                decided = boxed & (np.abs(self.base_set.level(G)) >
+                                   self.base_set.level_slack(G, safety * guess.error))
+            if decided.mean() < 0.5:
+                guess = None
+        self._guess = guess
+        return guess
+
+    def _pairs(self, X0: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """States at t of base-set states X0 and their pre-images, rows that mapped only."""
+        X, ok = self._fit.conjugacy.pushforward(X0, self.t)
+        return X[ok], X0[ok]
 
     def gradient(self, X: ArrayLike) -> FloatArray:
         """Gradient of `level` (N, n), by the chain rule through the flow map."""

@@ -361,6 +361,20 @@ class Basis(ABC):
         """The vector polynomial ``x ↦ Ψ(x) @ coef`` (coef of shape (M, k))."""
         return Polynomial(self, np.asarray(coef, float))
 
+    def least_squares(self, X: np.ndarray, Y: np.ndarray) -> Polynomial:
+        """The polynomial ``Ψ(x) @ coef`` nearest to Y (N, k) at states X (N, n), in least squares.
+
+        By the normal equations with a ridge of 1e-12 of the Gram matrix's
+        mean diagonal: LAPACK's SVD or QR least squares is an order of
+        magnitude slower here, and the fits this serves (inverse guesses)
+        only need about 1e-8.
+        """
+        V = self(X)
+        G = gram_matrix(V)
+        coef = np.linalg.solve(G + 1e-12 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]),
+                               V.T @ Y)
+        return self.polynomial(coef)
+
 
 def _legendre(s: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
     """P_k(s) and P'_k(s), k = 0..degree, by the three-term recurrences.

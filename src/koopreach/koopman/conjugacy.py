@@ -26,7 +26,7 @@ import numpy as np
 
 from .._blas import one_blas_thread
 from .._rows import row_max
-from ..koopman.basis import Basis, LegendreBasis, Polynomial, gram_matrix
+from ..koopman.basis import Basis, LegendreBasis, Polynomial
 from ..koopman.eigenfunctions import Eigenfunctions
 
 __all__ = ["Conjugacy", "Pullback", "Segment"]
@@ -108,15 +108,9 @@ class Segment:
             evaluation of Φ; without it the box of Φ on X is used.
         """
         P = ef(X)
-        basis = ef.basis.on_data(P, ef.basis.degree)  # the same family, on Φ's box
-        V = basis(P)
-        G = gram_matrix(V)
-        # Normal equations with a tiny ridge: LAPACK's SVD/QR least squares is
-        # an order of magnitude slower here and the guess only needs ~1e-8.
-        coef = np.linalg.solve(G + 1e-12 * np.trace(G) / G.shape[0] * np.eye(G.shape[0]),
-                               V.T @ X)
+        inverse = ef.basis.on_data(P, ef.basis.degree).least_squares(P, X)  # on Φ's box
         chord = np.linalg.inv(ef.values_and_jacobian(X[::10])[1].mean(axis=0))
-        seg = cls(start, stop, ef, basis.polynomial(coef), chord)
+        seg = cls(start, stop, ef, inverse, chord)
         return seg if start_states is None else seg.with_start_states(start_states)
 
     def with_start_states(self, X0: np.ndarray) -> Segment:

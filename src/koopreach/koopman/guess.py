@@ -1,0 +1,80 @@
+r"""`PullbackGuess`: a conjugacy's pull-back at one time, as one polynomial.
+
+`Conjugacy.trace` decides most membership queries without Newton's method,
+from the inverse guess ``x₀ ≈ inverse(E(−t) Φ(x))``: two polynomial
+evaluations per state, Φ and the inverse guess, which are most of a large
+query's cost.  At a fixed elapsed time t the pull-back ``x ↦ x₀`` is one
+smooth map, and one polynomial of the conjugacy's degree approximates it
+about as well as that composition does (the quarter car's forward set at
+0.5 s, degree 5: 3e-7 against 8e-7 for the inverse guess), at half the
+cost per state.
+
+It is fitted on pairs ``(x, x₀)`` of states at t and their pre-images;
+`koopreach.ReachableSet` makes them by pushing base-set states forward by
+its conjugacy (`Conjugacy.pushforward`, whose Newton solves make x ↦ x₀
+the very map a polished pull-back computes), drawn as the fit draws its
+data: a shell around the base set's boundary, and its interior.  The
+error is the largest distance on held-out pairs of the same distribution;
+they cover the image of the base set, so a state of the reachable set has
+its guess within about that error of its pre-image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._rows import row_max
+from .basis import Basis, Polynomial
+
+__all__ = ["PullbackGuess"]
+
+
+@dataclass(frozen=True, eq=False)
+class PullbackGuess:
+    """``x₀ ≈ polynomial(x)``: pre-images at the base set's time of states at elapsed time t.
+
+    Attributes
+    ----------
+    t : float
+        Elapsed time from the base set (s).
+    polynomial : Polynomial
+        The guess, on the box of the fitted pairs' states at t (padded 5 %):
+        it is used inside that box only.
+    error : float
+        Largest distance ``|polynomial(x) − x₀|`` (state units) on the
+        held-out pairs inside the box.
+    """
+
+    t: float
+    polynomial: Polynomial
+    error: float
+
+    @classmethod
+    def fit(cls, t: float, family: type[Basis], degree: int,
+            pairs: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray, np.ndarray]
+            ) -> PullbackGuess | None:
+        """Fit on `pairs` ``(X, X0)`` (states at t and their pre-images, (K, n) each).
+
+        Least squares in the basis `family` of `degree` on the box of X;
+        the error is measured on the held-out pairs `held`.  Returns None
+        when no held-out state lies in the box or the error is not finite.
+        """
+        X, X0 = pairs
+        with np.errstate(all="ignore"):  # a failed fit shows as a non-finite error
+            guess = cls(float(t), family.on_data(X, degree).least_squares(X, X0), 0.0)
+            G, boxed = guess(held[0])
+            if not boxed.any():
+                return None
+            error = float(np.max(np.linalg.norm(G[boxed] - held[1][boxed], axis=1)))
+        if not np.isfinite(error):
+            return None
+        return cls(float(t), guess.polynomial, error)
+
+    def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Guesses (N, n) for states X (N, n), and the rows inside the box (others NaN)."""
+        boxed = row_max(np.abs(self.polynomial.basis.scale(X))) <= 1.0
+        G = np.full(X.shape, np.nan)
+        G[boxed] = self.polynomial(X[boxed])[0]
+        return G, boxed

@@ -1,0 +1,153 @@
+"""`PullbackGuess`: one polynomial for a reachable set's pull-back, and how `contains` uses it."""
+
+from __future__ import annotations
+
+import pickle
+
+import control as ct
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+import koopreach as kr
+from koopreach.estimator.fitting import initial_states
+from koopreach.koopman.guess import PullbackGuess
+
+A = np.array([[0.0, 1.0], [-2.0, -0.5]])
+
+
+@pytest.fixture(scope="module")
+def quarter_car_set() -> kr.ReachableSet:
+    return kr.KoopmanReach(kr.quarter_car()).forward(kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), 0.5)
+
+
+def _fit(R: kr.ReachableSet, n_fit: int, n_held: int, seed: int = 0) -> PullbackGuess:
+    rng = np.random.default_rng(seed)
+    pairs, held = (R._pairs(initial_states(R.base_set, k, rng)) for k in (n_fit, n_held))
+    basis = R.fit.conjugacy.segments[0].ef.basis
+    guess = PullbackGuess.fit(R.t, type(basis), basis.degree, pairs, held)
+    assert guess is not None
+    return guess
+
+
+def test_a_linear_pullback_is_fitted_exactly():
+    """x0 = e^{−At} x: the guess is that linear map to 1e-8 where the pairs lie, and says so.
+
+    Exact images of fresh states of the fit's distribution, against their
+    pre-images (degree 7 in two states, 36 terms: measured error 1e-9, the
+    least squares' rounding, which grows to 5e-6 in the corners of the box,
+    far from the pairs).
+    """
+    t = 0.7
+    R = kr.KoopmanReach(ct.nlsys(ct.ss(A, np.zeros((2, 1)), np.eye(2), 0))).forward(
+        kr.Ball([1.0, 0.5], 0.4), t)
+    guess = _fit(R, 800, 400)
+    assert guess.error < 1e-8
+    X0 = initial_states(R.base_set, 3000, np.random.default_rng(1))
+    X = X0 @ expm(A * t).T  # exact images, not the conjugacy's
+    G, boxed = guess(X)
+    assert boxed.mean() > 0.99
+    np.testing.assert_allclose(G[boxed], X0[boxed], atol=1e-8)
+    lo, hi = guess.polynomial.basis.lower, guess.polynomial.basis.upper
+    outside = np.array([hi + 0.01 * (hi - lo), lo - 1.0])
+    G, boxed = guess(outside)
+    assert not boxed.any() and np.isnan(G).all()
+
+
+def test_the_error_bounds_fresh_pairs(quarter_car_set):
+    """On 4000 fresh pairs of the fit's distribution the error stays within twice the held-out one.
+
+    The held-out error is a maximum over 1008 pairs, so fresh pairs may
+    exceed it a little (measured: 0.3-0.7 times it).  The guess is as
+    accurate as the conjugacy's own inverse guess (within a factor 4 of its
+    `Segment.guess_error`; measured 1.3 times).
+    """
+    guess = _fit(quarter_car_set, 2016, 1008)
+    X, X0 = quarter_car_set._pairs(initial_states(quarter_car_set.base_set, 4000,
+                                                  np.random.default_rng(7)))
+    G, boxed = guess(X)
+    assert boxed.mean() > 0.99
+    assert np.max(np.linalg.norm(G[boxed] - X0[boxed], axis=1)) <= 2 * guess.error
+    assert guess.error <= 4 * quarter_car_set.fit.conjugacy.segments[0].guess_error
+
+
+def test_contains_polishes_the_states_the_guess_cannot_decide(monkeypatch, quarter_car_set):
+    """States within 1e-7-1e-3 (relative) of the boundary get the polished level's sign.
+
+    Images of base-set boundary states moved radially by ±δ·r, δ log-uniform
+    in [1e-8, 1e-3]: many closer to the boundary than the guess's error
+    times ``query.guess_safety``, so the guess must hand them on.
+    The answers equal ``level(X) <= 0`` state by state where that level is
+    farther from 0 than Newton's own tolerance (1e-7); the guess decides
+    only the farther ones (some, not all); a guess that claimed no error
+    would misjudge some of them (checked with error 0).
+    """
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 1e-9)
+    R = kr.KoopmanReach(kr.quarter_car()).forward(quarter_car_set.base_set, 0.5)
+    S = R.base_set
+    rng = np.random.default_rng(2)
+    edge = S.sample_boundary(4000, seed=rng)
+    delta = 10.0 ** rng.uniform(-8, -3, (4000, 1)) * rng.choice([-1.0, 1.0], (4000, 1))
+    X, ok = R.pushforward(S.center + (edge - S.center) * (1 + delta))
+    X = X[ok]
+    level = R.level(X)
+    polished = level <= 0
+    # Newton's method stops at a relative residual of 1e-9: levels within 1e-7
+    # of 0 (δ below about 1e-7) have no reliable sign, polished or not.
+    sure = np.abs(level) > 1e-7
+    assert sure.mean() > 0.5
+    np.testing.assert_array_equal(R.contains(X)[sure], polished[sure])
+    guess = R._guess
+    assert guess is not None
+    G, boxed = guess(X)
+    decided = boxed & (np.abs(S.level(G)) > S.level_slack(G, 10 * guess.error))
+    assert 0.05 < decided.mean() < 0.95
+    assert np.all((S.level(G[decided]) <= 0) == polished[decided])
+    blind = sure & boxed & ((S.level(G) <= 0) != polished)
+    assert blind.any()  # an error-free guess would decide these wrongly
+
+
+def test_the_guess_is_fitted_once_at_a_large_query_and_not_pickled(monkeypatch):
+    """Below ``query.pullback_guess`` states per pair no guess; at it one, kept; 0 never."""
+    R = kr.KoopmanReach(kr.quarter_car()).forward(kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), 0.5)
+    X = R.boundary_points(2000)
+    pairs = 24 * R.fit.conjugacy.segments[0].ef.basis.size
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 0)
+    assert R._pullback_guess(10**9) is None and "_guess" not in R.__dict__
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", X.shape[0] / pairs)
+    assert R._pullback_guess(X.shape[0] - 1) is None and "_guess" not in R.__dict__
+    inside = R.contains(X)
+    guess = R._guess
+    assert isinstance(guess, PullbackGuess)
+    R.contains(X[:10])
+    assert R._guess is guess
+    clone = pickle.loads(pickle.dumps(R))
+    assert "_guess" not in clone.__dict__
+    np.testing.assert_array_equal(clone.contains(X), inside)
+
+
+def test_far_states_in_the_box_are_decided_as_the_flow_decides(quarter_car_set):
+    """20 000 states uniform in the guess's box, most far from the set: no wrong decision.
+
+    There the guess extrapolates (its distance to the polished pre-image
+    reaches several state units in the box's corners), so what is checked
+    is that it never lands a far state inside the base set, or a state of
+    the set outside it: every state it decides agrees with DOP853 (rtol
+    1e-10) flowing the state back.  Measured on 10⁵ states each for the
+    forward and backward sets, with Mus = 60 and 20 kg: none wrong.
+    """
+    from koopreach.koopman.flow import flow
+    from koopreach.systems.dynamics import vector_field
+
+    R = quarter_car_set
+    guess = _fit(R, 2016, 1008)
+    lo, hi = guess.polynomial.basis.lower, guess.polynomial.basis.upper
+    X = lo + np.random.default_rng(5).random((20_000, 4)) * (hi - lo)
+    G, boxed = guess(X)
+    S = R.base_set
+    decided = boxed & (np.abs(S.level(G)) > S.level_slack(G, 10 * guess.error))
+    assert decided.mean() > 0.99
+    truth = S.contains(flow(vector_field(kr.quarter_car()), X.T, np.array([0.0, -R.t]),
+                            rtol=1e-10, atol=1e-12)[:, :, -1].T)
+    assert 0 < truth.sum() < 0.1 * truth.size
+    np.testing.assert_array_equal((S.level(G) <= 0)[decided], truth[decided])
