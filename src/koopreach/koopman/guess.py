@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._blas import one_blas_thread
 from .._rows import row_max
 from .basis import Basis, Polynomial
 
@@ -62,7 +63,8 @@ class PullbackGuess:
         when no held-out state lies in the box or the error is not finite.
         """
         X, X0 = pairs
-        with np.errstate(all="ignore"):  # a failed fit shows as a non-finite error
+        # A few thousand pairs: a second BLAS thread would only spin.
+        with np.errstate(all="ignore"), one_blas_thread():  # failures: a non-finite error
             guess = cls(float(t), family.on_data(X, degree).least_squares(X, X0), 0.0)
             G, boxed = guess(held[0])
             if not boxed.any():
