@@ -107,23 +107,33 @@ def test_contains_polishes_the_states_the_guess_cannot_decide(monkeypatch, quart
     assert blind.any()  # an error-free guess would decide these wrongly
 
 
-def test_the_guess_is_fitted_once_at_a_large_query_and_not_pickled(monkeypatch):
-    """Below ``query.pullback_guess`` states per pair no guess; at it one, kept; 0 never."""
+def test_the_guess_is_fitted_once_queries_add_up_and_is_not_pickled(monkeypatch):
+    """Below ``query.pullback_guess`` states per pair (over all queries) no guess; then one.
+
+    It is kept; with the setting 0 never; an unpickled set starts counting afresh.
+    """
     R = kr.KoopmanReach(kr.quarter_car()).forward(kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), 0.5)
     X = R.boundary_points(2000)
     pairs = 24 * R.fit.conjugacy.segments[0].ef.basis.size
     monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 0)
     assert R._pullback_guess(10**9) is None and "_guess" not in R.__dict__
     monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", X.shape[0] / pairs)
-    assert R._pullback_guess(X.shape[0] - 1) is None and "_guess" not in R.__dict__
-    inside = R.contains(X)
+    R = kr.KoopmanReach(kr.quarter_car()).forward(R.base_set, 0.5)  # a fresh count
+    first = R.contains(X[:1500])
+    assert "_guess" not in R.__dict__
+    clone = pickle.loads(pickle.dumps(R))
+    rest = R.contains(X[1500:])  # 2000 states in all: fitted in this query
     guess = R._guess
     assert isinstance(guess, PullbackGuess)
     R.contains(X[:10])
     assert R._guess is guess
+    assert "_queried" not in clone.__dict__
+    np.testing.assert_array_equal(clone.contains(X[1500:]), rest)
+    assert "_guess" not in clone.__dict__  # 500 states since unpickling
     clone = pickle.loads(pickle.dumps(R))
     assert "_guess" not in clone.__dict__
-    np.testing.assert_array_equal(clone.contains(X), inside)
+    np.testing.assert_array_equal(clone.contains(X), np.concatenate([first, rest]))
+    assert isinstance(clone._guess, PullbackGuess)
 
 
 def test_far_states_in_the_box_are_decided_as_the_flow_decides(quarter_car_set):

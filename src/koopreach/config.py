@@ -104,10 +104,10 @@ Queries (`koopreach.ReachableSet`, `koopreach.ProjectedSet`)
     ``query.pullback_guess`` (20)
         A reachable set fits its pull-back at its time as one polynomial
         (`koopreach.koopman.guess.PullbackGuess`, on 24 pairs per basis
-        term) at the first `ReachableSet.contains` of at least this many
-        states per pair, and keeps it: it then decides states from one
-        polynomial evaluation instead of two, under the same
-        ``query.guess_safety`` rule.  0 never fits it.
+        term) once its `ReachableSet.contains` queries reach this many
+        states per pair (in one query or several), and keeps it: it then
+        decides states from one polynomial evaluation instead of two, under
+        the same ``query.guess_safety`` rule.  0 never fits it.
     ``projection.trust_level`` (0.1)
         Minima of a projection up to this level are evaluated once more with
         warnings enabled; it must not exceed ``query.trust_level``.

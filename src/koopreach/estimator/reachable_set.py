@@ -131,7 +131,8 @@ class ReachableSet(Set):
 
     def __getstate__(self) -> dict[str, Any]:
         state = {**self.__dict__, "_projections": {}}
-        state.pop("_guess", None)  # refitted by the next large query
+        for derived in ("_guess", "_queried"):  # refitted by later queries
+            state.pop(derived, None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -192,14 +193,14 @@ class ReachableSet(Set):
         held-out one.  Base sets without a `level_slack` polish every
         state; ``method='modes'`` evaluates `level`.
 
-        From the first query of at least ``query.pullback_guess`` (20)
-        states per pair of a `PullbackGuess` (24 pairs per basis term: 60 480
-        states at degree 5 in four states) the set fits its pull-back at t as
-        one polynomial and keeps it: the states inside its box are decided
-        by the same rule from that one evaluation, with its own held-out
-        error, instead of from Φ and the inverse guess; only the others
-        take the route above (docs/method.md, "One polynomial for a large
-        query").
+        Once its queries reach ``query.pullback_guess`` (20) states per pair
+        of a `PullbackGuess` (24 pairs per basis term: 60 480 states at
+        degree 5 in four states, in one query or several) the set fits its
+        pull-back at t as one polynomial and keeps it: the states inside
+        its box are decided by the same rule from that one evaluation, with
+        its own held-out error, instead of from Φ and the inverse guess;
+        only the others take the route above (docs/method.md, "One
+        polynomial for a large query").
 
         Parameters
         ----------
@@ -239,21 +240,23 @@ class ReachableSet(Set):
         return g <= 0.0
 
     def _pullback_guess(self, rows: int) -> PullbackGuess | None:
-        """The set's `PullbackGuess`, fitted at the first query of enough `rows`, or None.
+        """The set's `PullbackGuess` for a query of `rows` states, or None.
 
-        Enough: ``query.pullback_guess`` states per pair it is fitted and
-        checked on (`_GUESS_PAIRS` per basis term, each pushed forward by
-        Newton's method), so that it pays for itself in that query.  None
-        before then, and for good when its fit failed or it would decide
-        fewer than half of its held-out states.
+        Fitted once the set's queries (this one included) reach
+        ``query.pullback_guess`` states per pair it is fitted and checked on
+        (`_GUESS_PAIRS` per basis term, each pushed forward by Newton's
+        method), so that it pays for itself; then kept.  None before then,
+        and for good when its fit failed or it would decide fewer than half
+        of its held-out states.
         """
         if "_guess" in self.__dict__:
             return self._guess
+        self._queried = self.__dict__.get("_queried", 0) + rows
         per_pair = defaults["query.pullback_guess"]
         segments = [seg for seg in self._fit.conjugacy.segments if seg.start < self.t]
         terms = max(seg.ef.basis.size for seg in segments)
         n_fit, n_held = (k * terms for k in _GUESS_PAIRS)
-        if per_pair <= 0 or rows < per_pair * (n_fit + n_held):
+        if per_pair <= 0 or self._queried < per_pair * (n_fit + n_held):
             return None
         rng = np.random.default_rng(0)  # the same guess for the same set
         pairs, held = (self._pairs(initial_states(self.base_set, k, rng)) for k in (n_fit, n_held))
