@@ -144,7 +144,7 @@ def membership(sys: Any, S: kr.Set, t: float, n: int, repeat: int,
     target = float(np.mean(inside == truth))
     print(f"\n{n} shell states: Koopman agreement {100 * target:.4f} %  "
           f"(fit {fit_w:.3f} s wall / {fit_c:.3f} s CPU, query {q_w:.3f} / {q_c:.3f})")
-    if "_guess" in R.__dict__:
+    if R.__dict__.get("_guess") is not None:
         again_w, again_c, _ = best_of(repeat, lambda: R.contains(Y))
         print(f"  the set's PullbackGuess (error {R._guess.error:.2g}) was fitted in that query;"
               f" a second query with it kept: {again_w:.3f} s wall / {again_c:.3f} s CPU")

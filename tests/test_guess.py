@@ -25,8 +25,10 @@ def _fit(R: kr.ReachableSet, n_fit: int, n_held: int, seed: int = 0) -> Pullback
     rng = np.random.default_rng(seed)
     pairs, held = (R._pairs(initial_states(R.base_set, k, rng)) for k in (n_fit, n_held))
     basis = R.fit.conjugacy.segments[0].ef.basis
-    guess = PullbackGuess.fit(R.t, type(basis), basis.degree, pairs, held)
+    guess = PullbackGuess.fit(type(basis), basis.degree, pairs, held)
     assert guess is not None
+    G, boxed = guess(held[0])  # the error is the held-out pairs' largest
+    assert guess.error == np.max(np.linalg.norm(G[boxed] - held[1][boxed], axis=1))
     return guess
 
 
@@ -116,8 +118,10 @@ def test_the_guess_is_fitted_once_queries_add_up_and_is_not_pickled(monkeypatch)
     X = R.boundary_points(2000)
     pairs = 24 * R.fit.conjugacy.segments[0].ef.basis.size
     monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 0)
-    assert R._pullback_guess(10**9) is None and "_guess" not in R.__dict__
-    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", X.shape[0] / pairs)
+    assert R._pullback_guess(10**9, lambda G, r: np.ones(len(G), bool)) is None
+    assert "_guess" not in R.__dict__
+    # A threshold of 2000 − 0.5 states: reached at 2000, not at 1500.
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", (X.shape[0] - 0.5) / pairs)
     R = kr.KoopmanReach(kr.quarter_car()).forward(R.base_set, 0.5)  # a fresh count
     first = R.contains(X[:1500])
     assert "_guess" not in R.__dict__
@@ -160,4 +164,63 @@ def test_far_states_in_the_box_are_decided_as_the_flow_decides(quarter_car_set):
     truth = S.contains(flow(vector_field(kr.quarter_car()), X.T, np.array([0.0, -R.t]),
                             rtol=1e-10, atol=1e-12)[:, :, -1].T)
     assert 0 < truth.sum() < 0.1 * truth.size
+    np.testing.assert_array_equal((S.level(G) <= 0)[decided], truth[decided])
+
+
+def test_no_guess_at_time_zero_or_when_it_would_decide_too_little(monkeypatch):
+    """t = 0 has no map to guess; a guess deciding under half its held-out states is dropped.
+
+    With ``query.guess_safety`` 10⁶ the rule's slack swallows every
+    held-out state: the guess is dropped for good (no refit at the next
+    query), and the answers are those of the route without it.  Turning the
+    setting to 0 stops a kept guess being used.
+    """
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 1e-9)
+    K = kr.KoopmanReach(kr.quarter_car())
+    S = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+    X = S.sample(200, seed=1) * 1.3 - 0.15
+    np.testing.assert_array_equal(K.forward(S, 0.0).contains(X), S.contains(X))
+    R = K.forward(S, 0.5)
+    monkeypatch.setitem(kr.config.defaults, "query.guess_safety", 1e6)
+    Y = R.boundary_points(500)
+    inside = R.contains(Y)
+    assert "_guess" in R.__dict__ and R._guess is None
+    fits = []
+    monkeypatch.setattr(PullbackGuess, "fit", classmethod(lambda *a: fits.append(a)))
+    np.testing.assert_array_equal(R.contains(Y), inside)
+    assert fits == []
+    monkeypatch.undo()
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 1e-9)
+    R = K.forward(S, 0.5)
+    R.contains(Y)
+    assert R._guess is not None
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 0)
+    assert R._pullback_guess(10**9, lambda G, r: np.ones(len(G), bool)) is None
+
+
+def test_a_guess_over_several_segments_decides_as_the_flow_does(monkeypatch):
+    """The backward set with Mus = 20 kg spans two segments: decided states agree with DOP853.
+
+    2·10⁴ states in a ±5 % shell around the set (images of the target's
+    boundary samples moved radially): the guess over both segments decides
+    most of them (measured: 81 %), each as DOP853 (rtol 1e-10) does.
+    """
+    from koopreach.koopman.flow import flow
+    from koopreach.systems.dynamics import vector_field
+
+    sys = kr.quarter_car({"Mus": 20.0})
+    S = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
+    R = kr.KoopmanReach(sys).backward(S, 0.5)
+    assert R.diagnostics.n_segments >= 2
+    M = max(seg.ef.basis.size for seg in R.fit.conjugacy.segments)
+    guess = _fit(R, 16 * M, 8 * M)
+    rng = np.random.default_rng(4)
+    edge = S.sample_boundary(20_000, seed=rng)
+    X, ok = R.pushforward(S.center + (edge - S.center) * rng.uniform(0.95, 1.05, (20_000, 1)))
+    X = X[ok]
+    G, boxed = guess(X)
+    decided = boxed & (np.abs(S.level(G)) > S.level_slack(G, 10 * guess.error))
+    assert decided.mean() > 0.5
+    truth = S.contains(flow(vector_field(sys), X.T, np.array([0.0, R.t]), rtol=1e-10,
+                            atol=1e-12)[:, :, -1].T)
     np.testing.assert_array_equal((S.level(G) <= 0)[decided], truth[decided])

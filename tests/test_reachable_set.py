@@ -103,9 +103,9 @@ def _traced_rows(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 
 
 def _force_pullback_guess(monkeypatch: pytest.MonkeyPatch, guess: str) -> None:
-    """``guess="pullback"``: every `contains` may fit the set's `PullbackGuess`."""
-    if guess == "pullback":
-        monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 1e-9)
+    """``guess="pullback"``: the first `contains` fits the set's `PullbackGuess`; else never."""
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess",
+                        1e-9 if guess == "pullback" else 0)
 
 
 @pytest.mark.parametrize("guess", ["inverse", "pullback"])
@@ -199,3 +199,4 @@ def test_contains_of_a_linear_system_is_exact(monkeypatch, guess):
     inside = R.contains(near)
     assert sum(polished) < 0.01 * len(near)
     np.testing.assert_array_equal(inside, S.contains(near @ expm(-A * t).T))
+    assert (R.__dict__.get("_guess") is not None) == (guess == "pullback")

@@ -10,7 +10,7 @@ truncated — or, with ``method="modes"``, the paper's Koopman-mode expansion.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import control as ct
@@ -200,7 +200,10 @@ class ReachableSet(Set):
         its box are decided by the same rule from that one evaluation, with
         its own held-out error, instead of from Φ and the inverse guess;
         only the others take the route above (docs/method.md, "One
-        polynomial for a large query").
+        polynomial for a large query").  Both routes give ``level(X) <= 0``
+        wherever their errors stay within ten times the measured ones, so a
+        state's answer changes when the guess is fitted only where one of
+        them does not (or where Newton's method itself did not converge).
 
         Parameters
         ----------
@@ -226,52 +229,57 @@ class ReachableSet(Set):
             with np.errstate(invalid="ignore"):  # NaN guesses are polished
                 return np.abs(base.level(Y)) > base.level_slack(Y, safety * radius)
 
-        g, ok = np.empty(X.shape[0]), np.ones(X.shape[0], bool)
+        guess = self._pullback_guess(X.shape[0], settle)
+        if guess is None:
+            p = self._fit.conjugacy.trace(X, self.t, settle=settle)
+            g = base.level(p.states)
+            self._check_trust(X, g, p.ok)
+            return g <= 0.0
+        X0, boxed = guess(X)
+        rows = np.flatnonzero(boxed)
+        done = rows[settle(X0[rows], guess.error)]
         rest = np.ones(X.shape[0], bool)
-        guess = self._pullback_guess(X.shape[0])
-        if guess is not None:
-            X0, boxed = guess(X)
-            rows = np.flatnonzero(boxed)
-            done = rows[settle(X0[rows], guess.error)]
-            g[done], rest[done] = base.level(X0[done]), False
+        rest[done] = False
+        # A decided row is trusted (ok): its state lies in the pairs' box,
+        # and the guess's sign is far from the boundary next to its error.
+        g, ok = np.empty(X.shape[0]), np.ones(X.shape[0], bool)
+        g[done] = base.level(X0[done])
         p = self._fit.conjugacy.trace(X[rest], self.t, settle=settle)
         g[rest], ok[rest] = base.level(p.states), p.ok
         self._check_trust(X, g, ok)
         return g <= 0.0
 
-    def _pullback_guess(self, rows: int) -> PullbackGuess | None:
-        """The set's `PullbackGuess` for a query of `rows` states, or None.
+    def _pullback_guess(self, n_states: int, settle: Callable[[FloatArray, float], NDArray]
+                        ) -> PullbackGuess | None:
+        """The set's `PullbackGuess` for a query of `n_states` states, or None.
 
         Fitted once the set's queries (this one included) reach
         ``query.pullback_guess`` states per pair it is fitted and checked on
         (`_GUESS_PAIRS` per basis term, each pushed forward by Newton's
-        method), so that it pays for itself; then kept.  None before then,
-        and for good when its fit failed or it would decide fewer than half
-        of its held-out states.
+        method), so that it pays for itself; then kept while the setting is
+        above 0.  None before then, at t = 0 (no map to guess), and for good
+        when its fit failed or it would `settle` fewer than half of its
+        held-out states.
         """
-        if "_guess" in self.__dict__:
-            return self._guess
-        self._queried = self.__dict__.get("_queried", 0) + rows
         per_pair = defaults["query.pullback_guess"]
         segments = [seg for seg in self._fit.conjugacy.segments if seg.start < self.t]
+        if per_pair <= 0 or not segments:
+            return None
+        if "_guess" in self.__dict__:
+            return self._guess
+        self._queried = self.__dict__.get("_queried", 0) + n_states
         terms = max(seg.ef.basis.size for seg in segments)
         n_fit, n_held = (k * terms for k in _GUESS_PAIRS)
-        if per_pair <= 0 or self._queried < per_pair * (n_fit + n_held):
+        if self._queried < per_pair * (n_fit + n_held):
             return None
         rng = np.random.default_rng(0)  # the same guess for the same set
         pairs, held = (self._pairs(initial_states(self.base_set, k, rng)) for k in (n_fit, n_held))
         guess = None
         if min(len(pairs[0]) / n_fit, len(held[0]) / n_held) >= 0.5:
-            guess = PullbackGuess.fit(self.t, type(segments[0].ef.basis),
+            guess = PullbackGuess.fit(type(segments[0].ef.basis),
                                       max(seg.ef.basis.degree for seg in segments), pairs, held)
-        if guess is not None:
-            G, boxed = guess(held[0])
-            safety = float(defaults["query.guess_safety"])
-            with np.errstate(invalid="ignore"):
-                decided = boxed & (np.abs(self.base_set.level(G)) >
-                                   self.base_set.level_slack(G, safety * guess.error))
-            if decided.mean() < 0.5:
-                guess = None
+        if guess is not None and np.mean(settle(guess(held[0])[0], guess.error)) < 0.5:
+            guess = None  # NaN guesses outside the box do not settle
         self._guess = guess
         return guess
 

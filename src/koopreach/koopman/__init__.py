@@ -1,1 +1,2 @@
-"""Koopman core (layer 2): bases, spectrum, eigenfunction fit, conjugacy, modes, flows."""
+"""Koopman core (layer 2): bases, spectrum, eigenfunction fit, conjugacy, pull-back guess,
+modes, flows."""

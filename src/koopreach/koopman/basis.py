@@ -362,12 +362,24 @@ class Basis(ABC):
         return Polynomial(self, np.asarray(coef, float))
 
     def least_squares(self, X: np.ndarray, Y: np.ndarray) -> Polynomial:
-        """The polynomial ``Ψ(x) @ coef`` nearest to Y (N, k) at states X (N, n), in least squares.
+        """The polynomial ``Ψ(x) @ coef`` nearest to values Y at states X, in least squares.
 
         By the normal equations with a ridge of 1e-12 of the Gram matrix's
         mean diagonal: LAPACK's SVD or QR least squares is an order of
         magnitude slower here, and the fits this serves (inverse guesses)
         only need about 1e-8.
+
+        Parameters
+        ----------
+        X : ndarray (N, n)
+            States (state units), N >= M for a determined fit.
+        Y : ndarray (N, k)
+            Values of the k components at X.
+
+        Returns
+        -------
+        Polynomial
+            On this basis, coefficients (M, k).
         """
         V = self(X)
         G = gram_matrix(V)

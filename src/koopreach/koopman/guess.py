@@ -6,7 +6,7 @@ evaluations per state, Φ and the inverse guess, which are most of a large
 query's cost.  At a fixed elapsed time t the pull-back ``x ↦ x₀`` is one
 smooth map, and one polynomial of the conjugacy's degree approximates it
 about as well as that composition does (the quarter car's forward set at
-0.5 s, degree 5: 3e-7 against 8e-7 for the inverse guess), at half the
+0.5 s, degree 5: 9.7e-7 against 7.6e-7 for the inverse guess), at half the
 cost per state.
 
 It is fitted on pairs ``(x, x₀)`` of states at t and their pre-images;
@@ -14,13 +14,14 @@ It is fitted on pairs ``(x, x₀)`` of states at t and their pre-images;
 its conjugacy (`Conjugacy.pushforward`, whose Newton solves make x ↦ x₀
 the very map a polished pull-back computes), drawn as the fit draws its
 data: a shell around the base set's boundary, and its interior.  The
-error is the largest distance on held-out pairs of the same distribution;
-they cover the image of the base set, so a state of the reachable set has
-its guess within about that error of its pre-image.
+error is the largest distance on held-out pairs of the same distribution,
+drawn over the image of the base set: an estimate (not a bound) of how far
+a state of the reachable set has its guess from its pre-image.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,45 +35,54 @@ __all__ = ["PullbackGuess"]
 
 @dataclass(frozen=True, eq=False)
 class PullbackGuess:
-    """``x₀ ≈ polynomial(x)``: pre-images at the base set's time of states at elapsed time t.
+    """``x₀ ≈ polynomial(x)``: pre-images at the base set's time of states at one time.
 
     Attributes
     ----------
-    t : float
-        Elapsed time from the base set (s).
     polynomial : Polynomial
-        The guess, on the box of the fitted pairs' states at t (padded 5 %):
-        it is used inside that box only.
+        The guess, on the box of the fitted pairs' states (padded 5 %): it
+        is used inside that box only.
     error : float
         Largest distance ``|polynomial(x) − x₀|`` (state units) on the
         held-out pairs inside the box.
     """
 
-    t: float
     polynomial: Polynomial
     error: float
 
     @classmethod
-    def fit(cls, t: float, family: type[Basis], degree: int,
-            pairs: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray, np.ndarray]
-            ) -> PullbackGuess | None:
-        """Fit on `pairs` ``(X, X0)`` (states at t and their pre-images, (K, n) each).
+    def fit(cls, family: type[Basis], degree: int, pairs: tuple[np.ndarray, np.ndarray],
+            held: tuple[np.ndarray, np.ndarray]) -> PullbackGuess | None:
+        """Fit the guess on pairs of states and pre-images; measure it on held-out ones.
 
-        Least squares in the basis `family` of `degree` on the box of X;
-        the error is measured on the held-out pairs `held`.  Returns None
-        when no held-out state lies in the box or the error is not finite.
+        Parameters
+        ----------
+        family : type of Basis
+            The basis family (`LegendreBasis`, `MonomialBasis`), put on the
+            box of the pairs' states (`Basis.on_data`).
+        degree : int
+            Its total degree.
+        pairs : (X, X0), ndarrays (K, n)
+            States at the set's time and their pre-images, fitted by least
+            squares (`Basis.least_squares`).
+        held : (X, X0), ndarrays (K', n)
+            Held-out pairs of the same distribution, which measure `error`.
+
+        Returns
+        -------
+        PullbackGuess or None
+            None when no held-out state lies in the box or the error is not
+            finite.
         """
         X, X0 = pairs
         # A few thousand pairs: a second BLAS thread would only spin.
         with np.errstate(all="ignore"), one_blas_thread():  # failures: a non-finite error
-            guess = cls(float(t), family.on_data(X, degree).least_squares(X, X0), 0.0)
+            guess = cls(family.on_data(X, degree).least_squares(X, X0), np.nan)
             G, boxed = guess(held[0])
             if not boxed.any():
                 return None
             error = float(np.max(np.linalg.norm(G[boxed] - held[1][boxed], axis=1)))
-        if not np.isfinite(error):
-            return None
-        return cls(float(t), guess.polynomial, error)
+        return dataclasses.replace(guess, error=error) if np.isfinite(error) else None
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Guesses (N, n) for states X (N, n), and the rows inside the box (others NaN)."""
