@@ -203,7 +203,7 @@ def test_a_guess_over_several_segments_decides_as_the_flow_does(monkeypatch):
 
     2·10⁴ states in a ±5 % shell around the set (images of the target's
     boundary samples moved radially): the guess over both segments decides
-    most of them (measured: 81 %), each as DOP853 (rtol 1e-10) does.
+    most of them (measured: 98 % at degree 7, error 3e-5), each as DOP853 (rtol 1e-10) does.
     """
     from koopreach.koopman.flow import flow
     from koopreach.systems.dynamics import vector_field
