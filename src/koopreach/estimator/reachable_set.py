@@ -21,6 +21,7 @@ from scipy.optimize import minimize
 from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
+from ..koopman.conjugacy import CHUNK_ROWS
 from ..koopman.guess import PullbackGuess
 from ..sets.base import ProjectedSet, Set
 from ..sets.shift import LevelShift
@@ -219,31 +220,27 @@ class ReachableSet(Set):
             return self.level(X) <= 0.0
         safety = float(defaults["query.guess_safety"])
         base = self.base_set
-        if not (safety > 0 and base.level_slack(X[:1], 0.0) is not None):
-            p = self._fit.conjugacy.trace(X, self.t)
-            g = base.level(p.states)
-            self._check_trust(X, g, p.ok)
-            return g <= 0.0
+        settle = None
+        if safety > 0 and base.level_slack(X[:1], 0.0) is not None:
+            def settle(Y: FloatArray, radius: float) -> NDArray[np.bool_]:
+                with np.errstate(invalid="ignore"):  # NaN guesses are polished
+                    return np.abs(base.level(Y)) > base.level_slack(Y, safety * radius)
 
-        def settle(Y: FloatArray, radius: float) -> NDArray[np.bool_]:
-            with np.errstate(invalid="ignore"):  # NaN guesses are polished
-                return np.abs(base.level(Y)) > base.level_slack(Y, safety * radius)
-
-        guess = self._pullback_guess(X.shape[0], settle)
+        guess = None if settle is None else self._pullback_guess(X.shape[0], settle)
         if guess is None:
             p = self._fit.conjugacy.trace(X, self.t, settle=settle)
             g = base.level(p.states)
             self._check_trust(X, g, p.ok)
             return g <= 0.0
-        X0, boxed = guess(X)
-        rows = np.flatnonzero(boxed)
-        done = rows[settle(X0[rows], guess.error)]
-        rest = np.ones(X.shape[0], bool)
-        rest[done] = False
         # A decided row is trusted (ok): its state lies in the pairs' box,
         # and the guess's sign is far from the boundary next to its error.
         g, ok = np.empty(X.shape[0]), np.ones(X.shape[0], bool)
-        g[done] = base.level(X0[done])
+        rest = np.ones(X.shape[0], bool)
+        for a in range(0, X.shape[0], CHUNK_ROWS):  # temporaries of a chunk, as `trace`'s
+            X0, boxed = guess(X[a:a + CHUNK_ROWS])
+            rows = np.flatnonzero(boxed)
+            done = rows[settle(X0[rows], guess.error)]
+            g[a + done], rest[a + done] = base.level(X0[done]), False
         p = self._fit.conjugacy.trace(X[rest], self.t, settle=settle)
         g[rest], ok[rest] = base.level(p.states), p.ok
         self._check_trust(X, g, ok)
