@@ -72,34 +72,31 @@ def test_modes_route_is_right_away_from_the_set():
     assert np.mean(R.contains(X) == truth) >= 0.998
 
 
+def _counted_rows(monkeypatch: pytest.MonkeyPatch, owner: type, method: str) -> list[int]:
+    """Record the rows of the first array argument of every call of ``owner.method``."""
+    rows: list[int] = []
+    original = getattr(owner, method)
+
+    def counting(self, X, *args, **kwargs):
+        rows.append(X.shape[0])
+        return original(self, X, *args, **kwargs)
+
+    monkeypatch.setattr(owner, method, counting)
+    return rows
+
+
 def _polished_rows(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """Count the rows Newton's method polishes (calls of `Eigenfunctions.inverse`)."""
     from koopreach.koopman.eigenfunctions import Eigenfunctions
 
-    rows: list[int] = []
-    original = Eigenfunctions.inverse
-
-    def counting(self, P, *args, **kwargs):
-        rows.append(P.shape[0])
-        return original(self, P, *args, **kwargs)
-
-    monkeypatch.setattr(Eigenfunctions, "inverse", counting)
-    return rows
+    return _counted_rows(monkeypatch, Eigenfunctions, "inverse")
 
 
 def _traced_rows(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """Count the rows `Conjugacy.trace` maps (those a pull-back guess did not decide)."""
     from koopreach.koopman.conjugacy import Conjugacy
 
-    rows: list[int] = []
-    original = Conjugacy.trace
-
-    def counting(self, X, *args, **kwargs):
-        rows.append(X.shape[0])
-        return original(self, X, *args, **kwargs)
-
-    monkeypatch.setattr(Conjugacy, "trace", counting)
-    return rows
+    return _counted_rows(monkeypatch, Conjugacy, "trace")
 
 
 def _force_pullback_guess(monkeypatch: pytest.MonkeyPatch, guess: str) -> None:
