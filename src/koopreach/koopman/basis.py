@@ -28,6 +28,7 @@ import numpy as np
 import scipy.linalg
 
 from .._blas import blas_threads_for
+from .._rows import row_max
 
 __all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "gram_matrix",
            "total_degree_exponents"]
@@ -196,6 +197,10 @@ class Basis(ABC):
     def scale(self, X: np.ndarray) -> np.ndarray:
         """Scaled coordinates s = (x − m)/h of states X (N, n)."""
         return (X - self.center) / self.halfwidth
+
+    def extent(self, X: np.ndarray) -> np.ndarray:
+        """``max_j |s_j|`` per row of states X (N, n): at most 1 inside the box, NaN stays NaN."""
+        return row_max(np.abs(self.scale(X)))
 
     # -- evaluation ----------------------------------------------------------
     @cached_property

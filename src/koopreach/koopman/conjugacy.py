@@ -25,7 +25,6 @@ from typing import NamedTuple
 import numpy as np
 
 from .._blas import one_blas_thread
-from .._rows import row_max
 from ..koopman.basis import Basis, LegendreBasis, Polynomial
 from ..koopman.eigenfunctions import Eigenfunctions
 
@@ -159,7 +158,7 @@ class Segment:
 
     def in_region(self, X: np.ndarray) -> np.ndarray:
         """Rows of X (N, n) inside the fitted region (scaled coordinates within REGION_LIMIT)."""
-        return row_max(np.abs(self.ef.basis.scale(X))) <= REGION_LIMIT
+        return self.ef.basis.extent(X) <= REGION_LIMIT
 
     def map(self, X: np.ndarray, tau: float, jacobian: bool = False, *, to_start: bool = False
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -201,7 +200,7 @@ class Segment:
             tight = to_start and self.start_box is not None
             box = self.start_box if tight else self.inverse.basis
             in_x = self.in_region(X)
-            spread = row_max(np.abs(box.scale(Pt)))  # the target's scaled extent in box
+            spread = box.extent(Pt)  # the target's scaled extent in box
             reached = in_x & (spread <= REGION_LIMIT)
             if not tight:
                 Y = self.inverse(Pt)[0]
@@ -221,13 +220,13 @@ class Segment:
             # Rows the guess does not settle get chord steps and another try.
             with np.errstate(all="ignore"):
                 if tight:  # `spread` was measured in the start box
-                    spread = row_max(np.abs(self.inverse.basis.scale(Pt)))
+                    spread = self.inverse.basis.extent(Pt)
                 inside = reached & (spread <= 1.0)
                 rows = np.flatnonzero(solve & inside)
                 for k, radius in enumerate((self.guess_error, *self.chord_errors)):
                     if k:
                         Y[rows] = self._chord(Y[rows], Pt[rows])
-                    boxed = row_max(np.abs(self.ef.basis.scale(Y[rows]))) <= 1.0
+                    boxed = self.ef.basis.extent(Y[rows]) <= 1.0
                     done = boxed & np.asarray(settle(Y[rows], radius), bool)
                     ok[rows[done]], solve[rows[done]] = True, False
                     rows = rows[~done]

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._blas import one_blas_thread
-from .._rows import row_max
 from .basis import Basis, Polynomial
 
 __all__ = ["PullbackGuess"]
@@ -86,7 +85,7 @@ class PullbackGuess:
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Guesses (N, n) for states X (N, n), and the rows inside the box (others NaN)."""
-        boxed = row_max(np.abs(self.polynomial.basis.scale(X))) <= 1.0
+        boxed = self.polynomial.basis.extent(X) <= 1.0
         G = np.full(X.shape, np.nan)
         G[boxed] = self.polynomial(X[boxed])[0]
         return G, boxed

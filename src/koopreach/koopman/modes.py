@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 
-from .._rows import row_max
 from ..koopman.basis import LegendreBasis, total_degree_exponents
 from ..koopman.conjugacy import REGION_LIMIT
 from ..koopman.eigenfunctions import Eigenfunctions
@@ -108,8 +107,8 @@ class ModeExpansion:
                 g[sl] = np.real(np.einsum("k,kc->c", w, _products(_complex(self.ef, P),
                                                                  self.exponents)))
                 trusted[sl] = (
-                    (row_max(np.abs(self.ef.basis.scale(X[sl]))) <= REGION_LIMIT)
-                    & (row_max(np.abs(self.phi_box.scale(P @ E.T))) <= REGION_LIMIT))
+                    (self.ef.basis.extent(X[sl]) <= REGION_LIMIT)
+                    & (self.phi_box.extent(P @ E.T) <= REGION_LIMIT))
         return g, trusted
 
     def gradient(self, X: np.ndarray, t: float, *, chunk: int = CHUNK_ROWS) -> np.ndarray:
