@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import control as ct
 import numpy as np
 import pytest
@@ -191,7 +193,7 @@ def test_guess_error_bounds_the_inverse_guess_on_fresh_states(paper):
     assert ok.all()
     assert np.max(np.linalg.norm(guess - polished, axis=1)) <= 3 * seg.guess_error
     with pytest.raises(ValueError, match="settle"):
-        conj.trace(Y, T, jacobian=True, settle=lambda Y, r: np.ones(len(Y), bool))
+        conj.trace(Y, T, jacobian=True, settle=lambda Y, r: (np.ones(len(Y), bool),) * 2)
 
 
 def test_settled_rows_keep_the_guess_and_the_rest_are_polished(paper):
@@ -203,7 +205,11 @@ def test_settled_rows_keep_the_guess_and_the_rest_are_polished(paper):
     steps instead of the guess, match the polished map to 1e-7 (both meet
     Newton's relative residual 1e-9 in Φ; measured 2·10⁻⁸ apart in states);
     the settle sees the guess error, then the chord errors; a
-    segment without a guess error polishes every row.
+    segment without a guess error polishes every row.  Rows decided
+    "inside" keep the guess only where Φ maps it onto its target within the
+    held-out residual: 99 % of these shell states do (the others are
+    polished), and none when that residual is unknown (an older record's
+    segment).
     """
     conj, Y, _ = paper
     seg = conj.segments[0]
@@ -215,10 +221,11 @@ def test_settled_rows_keep_the_guess_and_the_rest_are_polished(paper):
     guessed = Conjugacy(conj.sign, (measured,))
     seen = []
 
-    def every_other(states: np.ndarray, radius: float) -> np.ndarray:
+    def every_other(states: np.ndarray, radius: float, inside: bool = False
+                    ) -> tuple[np.ndarray, np.ndarray]:
         seen.append(radius)
         first = radius == measured.guess_error
-        return (np.arange(len(states)) % 2 == 0) & first
+        return (np.arange(len(states)) % 2 == 0) & first, np.full(len(states), inside)
 
     full = conj.trace(Y, T)
     part = guessed.trace(Y, T, settle=every_other)
@@ -231,3 +238,14 @@ def test_settled_rows_keep_the_guess_and_the_rest_are_polished(paper):
     seen.clear()
     np.testing.assert_array_equal(conj.trace(Y, T, settle=every_other).states, full.states)
     assert not seen  # no guess error: nothing is settled
+
+    def inside(states: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        return every_other(states, radius, inside=True)
+
+    checked = guessed.trace(Y, T, settle=inside).states
+    kept = np.all(checked == part.states, axis=1)
+    assert np.mean(kept[~odd]) >= 0.99  # measured: 4 of 1500 polished
+    np.testing.assert_allclose(checked[~kept], full.states[~kept], rtol=0, atol=1e-7)
+    unknown = Conjugacy(conj.sign, (dataclasses.replace(measured, guess_residuals=()),))
+    np.testing.assert_allclose(unknown.trace(Y, T, settle=inside).states, full.states,
+                               rtol=0, atol=1e-7)

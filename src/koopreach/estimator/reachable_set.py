@@ -10,7 +10,7 @@ truncated — or, with ``method="modes"``, the paper's Koopman-mode expansion.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import control as ct
@@ -21,7 +21,7 @@ from scipy.optimize import minimize
 from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
-from ..koopman.conjugacy import CHUNK_ROWS
+from ..koopman.conjugacy import CHUNK_ROWS, Pullback, Settle
 from ..koopman.guess import PullbackGuess
 from ..sets.base import ProjectedSet, Set
 from ..sets.shift import LevelShift
@@ -176,10 +176,7 @@ class ReachableSet(Set):
             # it becomes NaN, outside; values saying "outside" are kept.
             g, trusted = self._fit.modes.evaluate(X, self.t)
             return np.where(trusted | (g > 0), g, np.nan)
-        X0, ok, _ = self._fit.conjugacy.pullback(X, self.t)
-        g = self.base_set.level(X0)
-        self._check_trust(X, g, ok)
-        return g
+        return self._answer(X, self._fit.conjugacy.trace(X, self.t, inside=self._inside))
 
     def contains(self, X: ArrayLike) -> NDArray[np.bool_]:
         """Test membership, ``level(x) <= 0``, deciding most states without Newton's method.
@@ -222,32 +219,38 @@ class ReachableSet(Set):
         base = self.base_set
         settle = None
         if safety > 0 and base.level_slack(X[:1], 0.0) is not None:
-            def settle(Y: FloatArray, radius: float) -> NDArray[np.bool_]:
+            def settle(Y: FloatArray, radius: float) -> tuple[NDArray, NDArray]:
                 with np.errstate(invalid="ignore"):  # NaN guesses are polished
-                    return np.abs(base.level(Y)) > base.level_slack(Y, safety * radius)
+                    g = base.level(Y)
+                    return np.abs(g) > base.level_slack(Y, safety * radius), g <= 0.0
 
         guess = None if settle is None else self._pullback_guess(X.shape[0], settle)
         if guess is None:
-            p = self._fit.conjugacy.trace(X, self.t, settle=settle)
-            g = base.level(p.states)
-            self._check_trust(X, g, p.ok)
-            return g <= 0.0
+            p = self._fit.conjugacy.trace(X, self.t, settle=settle, inside=self._inside)
+            return self._answer(X, p) <= 0.0
         # A decided row is trusted (ok): its state lies in the pairs' box,
-        # and the guess's sign is far from the boundary next to its error.
+        # and the guess's sign is far from the boundary next to its error;
+        # an "inside" guess is also verified (see `PullbackGuess`).
         g, ok = np.empty(X.shape[0]), np.ones(X.shape[0], bool)
         rest = np.ones(X.shape[0], bool)
         for a in range(0, X.shape[0], CHUNK_ROWS):  # temporaries of a chunk, as `trace`'s
-            X0, boxed = guess(X[a:a + CHUNK_ROWS])
+            part = X[a:a + CHUNK_ROWS]
+            X0, boxed = guess(part)
             rows = np.flatnonzero(boxed)
-            done = rows[settle(X0[rows], guess.error)]
+            decided, inside = settle(X0[rows], guess.error)
+            check = np.flatnonzero(decided & inside)
+            decided[check] = guess.verified(part[rows[check]], X0[rows[check]])
+            done = rows[decided]
             g[a + done], rest[a + done] = base.level(X0[done]), False
-        p = self._fit.conjugacy.trace(X[rest], self.t, settle=settle)
+        p = self._fit.conjugacy.trace(X[rest], self.t, settle=settle, inside=self._inside)
         g[rest], ok[rest] = base.level(p.states), p.ok
-        self._check_trust(X, g, ok)
+        folded = np.zeros(X.shape[0], bool)
+        folded[rest] = p.folded
+        g[folded] = np.nan
+        self._check_trust(X, g, ok, folded)
         return g <= 0.0
 
-    def _pullback_guess(self, n_states: int, settle: Callable[[FloatArray, float], NDArray]
-                        ) -> PullbackGuess | None:
+    def _pullback_guess(self, n_states: int, settle: Settle) -> PullbackGuess | None:
         """The set's `PullbackGuess` for a query of `n_states` states, or None.
 
         Fitted once the set's queries (this one included) reach
@@ -275,7 +278,7 @@ class ReachableSet(Set):
         if min(len(pairs[0]) / n_fit, len(held[0]) / n_held) >= 0.5:
             guess = PullbackGuess.fit(type(segments[0].ef.basis),
                                       max(seg.ef.basis.degree for seg in segments), pairs, held)
-        if guess is not None and np.mean(settle(guess(held[0])[0], guess.error)) < 0.5:
+        if guess is not None and np.mean(settle(guess(held[0])[0], guess.error)[0]) < 0.5:
             guess = None  # NaN guesses outside the box do not settle
         self._guess = guess
         return guess
@@ -290,22 +293,31 @@ class ReachableSet(Set):
         X = self._check_points(X)
         if self.method == "modes":
             return self._fit.modes.gradient(X, self.t)
-        return self._pulled_gradient(X)[2]
+        return self._pulled_gradient(X)[1]
 
     def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """`level` and `gradient` from one pullback (the one `gradient` makes)."""
         X = self._check_points(X)
         if self.method == "modes":
             return super().level_and_gradient(X)
-        X0, ok, G = self._pulled_gradient(X)
-        g = self.base_set.level(X0)
-        self._check_trust(X, g, ok)
-        return g, G
+        p, G = self._pulled_gradient(X)
+        return self._answer(X, p), G
 
-    def _pulled_gradient(self, X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Pre-images X0 of X, their ``ok``, and ∇g = ∇g_S(X0)ᵀ ∂X0/∂X (chain rule)."""
-        X0, ok, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
-        return X0, ok, np.einsum("ki,kij->kj", self.base_set.gradient(X0), J)
+    def _pulled_gradient(self, X: FloatArray) -> tuple[Pullback, FloatArray]:
+        """The pull-back of X, and ∇g = ∇g_S(X0)ᵀ ∂X0/∂X (chain rule)."""
+        p = self._fit.conjugacy.trace(X, self.t, jacobian=True, inside=self._inside)
+        return p, np.einsum("ki,kij->kj", self.base_set.gradient(p.states), p.jacobian)
+
+    def _inside(self, X0: FloatArray) -> NDArray[np.bool_]:
+        """Pre-images in the base set: their chains are checked for folds (`Conjugacy.trace`)."""
+        return self.base_set.level(X0) <= 0.0
+
+    def _answer(self, X: FloatArray, p: Pullback) -> FloatArray:
+        """The level of states X from their pull-back p: NaN (outside) where it folded; warns."""
+        g = self.base_set.level(p.states)
+        g[p.folded] = np.nan
+        self._check_trust(X, g, p.ok, p.folded)
+        return g
 
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states uniformly from the set, by rejection from the flow map's images.
@@ -456,7 +468,16 @@ class ReachableSet(Set):
 
         return reachable_set_plot(self, *args, **kwargs)
 
-    def _check_trust(self, X: FloatArray, g: FloatArray, ok: np.ndarray) -> None:
+    def _check_trust(self, X: FloatArray, g: FloatArray, ok: np.ndarray,
+                     folded: np.ndarray) -> None:
+        if folded.any():
+            warnings.warn(
+                f"{int(folded.sum())} of {X.shape[0]} query states have a fitted pre-image in "
+                f"the base set but pass where the eigenfunctions of the {self.direction} set "
+                f"(t={self.t:g}) were not validated (they fold there, mapping as states of "
+                "the data do); they are taken as outside, which holds where the data "
+                "trajectories cover the tube.  Query closer to the set, or refit with a "
+                "shorter horizon (see docs/limitations.md)", AccuracyWarning, stacklevel=3)
         bad = self._untrusted_near(X, g, ok)
         if bad.any():
             warnings.warn(

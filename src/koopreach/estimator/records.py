@@ -58,7 +58,8 @@ def fit_record(fit: Fit, prefix: str, arrays: dict[str, np.ndarray]) -> dict:
                          "start_box": None if seg.start_box is None else _basis_record(
                              seg.start_box, f"{p}.start_box", arrays),
                          "guess_error": seg.guess_error,
-                         "chord_errors": list(seg.chord_errors)})
+                         "chord_errors": list(seg.chord_errors),
+                         "guess_residuals": list(seg.guess_residuals)})
     arrays[f"{prefix}.times"], arrays[f"{prefix}.slices"] = fit.times, fit.slices
     d = fit.diagnostics
     arrays[f"{prefix}.region.lower"], arrays[f"{prefix}.region.upper"] = d.region
@@ -79,12 +80,14 @@ def fit_from_record(meta: dict, prefix: str, arrays: Any, base_set: Any) -> Fit:
         inverse = _basis(sm["inverse"], f"{p}.inverse.basis", arrays).polynomial(
             arrays[f"{p}.inverse.coef"])
         # Records written before these fields existed lack them: no start
-        # box, unknown guess error (every row is polished).
+        # box, unknown guess error (every row is polished), unknown guess
+        # residuals (no row is settled "inside").
         box = sm.get("start_box")
         segments.append(Segment(sm["start"], sm["stop"], _ef(sm["ef"], f"{p}.ef", arrays),
                                 inverse, arrays[f"{p}.chord"],
                                 None if box is None else _basis(box, f"{p}.start_box", arrays),
-                                sm.get("guess_error"), tuple(sm.get("chord_errors", ()))))
+                                sm.get("guess_error"), tuple(sm.get("chord_errors", ())),
+                                tuple(sm.get("guess_residuals", ()))))
     d = meta["diagnostics"]
     diagnostics = FitDiagnostics(d["degree"], d["n_segments"], d["residual"],
                                  d["condition_number"], d["boundary_error"],

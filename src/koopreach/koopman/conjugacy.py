@@ -38,9 +38,16 @@ REGION_LIMIT = 1.25
 CHUNK_ROWS = 1 << 15
 #: Chord steps a settling map tries after the inverse guess (`Segment.chord_errors`).
 SETTLE_CHORDS = 2
-#: ``settle(Y, radius)``: the rows of pre-images Y (N, n), each known to within
-#: `radius` (state units), whose answer needs no polishing (see `Conjugacy.trace`).
-Settle = Callable[[np.ndarray, float], np.ndarray]
+#: A state x of a pull-back's chain is where its segment was validated when
+#: ``|inverse(Φ(x)) − x|`` is at most this many times `Segment.guess_error`
+#: (`Conjugacy.trace`, ``inside=``), or of 1e-6 times the size of the fitted
+#: region, whichever is larger: an exact guess (a linear system's) would
+#: otherwise flag rounding errors.
+FOLD_FACTOR = 10.0
+#: ``settle(Y, radius) -> (decided, inside)``: of pre-images Y (N, n), each
+#: known to within `radius` (state units), the rows whose answer needs no
+#: polishing, and the rows whose answer is "inside" (see `Conjugacy.trace`).
+Settle = Callable[[np.ndarray, float], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,6 +83,11 @@ class Segment:
         guess (``y ← y − (Φ(y) − p) chordᵀ``), measured alike: rows a caller
         cannot settle from the guess get these steps and a second (third)
         chance before Newton's method.
+    guess_residuals : tuple of float
+        The largest relative residual of Φ (`Eigenfunctions.mismatch`) at
+        the guess, then after each chord step, on the same held-out states.
+        A row settled as "inside" must match its target as closely (see
+        `Conjugacy.trace`); empty: unknown (no row is settled inside).
     """
 
     start: float
@@ -86,6 +98,7 @@ class Segment:
     start_box: Basis | None = None
     guess_error: float | None = None
     chord_errors: tuple[float, ...] = ()
+    guess_residuals: tuple[float, ...] = ()
 
     @classmethod
     def fit(cls, start: float, stop: float, ef: Eigenfunctions, X: np.ndarray, *,
@@ -120,16 +133,20 @@ class Segment:
         return dataclasses.replace(self, start_box=LegendreBasis(lo - pad, hi + pad, 1))
 
     def with_guess_error(self, X: np.ndarray) -> Segment:
-        """This segment with `guess_error` and `chord_errors` measured on held-out states X (K, n).
+        """This segment with `guess_error`, `chord_errors` and `guess_residuals` measured.
+
+        On held-out states X (K, n).
 
         Rows outside the fitted region are ignored (queries there are
         polished, see `map`); with none left the errors are unknown (None).
         """
         X = np.asarray(X, float)
         X = X[self.in_region(X)]
+        unknown = dataclasses.replace(self, guess_error=None, chord_errors=(),
+                                      guess_residuals=())
         if X.shape[0] == 0:
-            return dataclasses.replace(self, guess_error=None, chord_errors=())
-        worst = []
+            return unknown
+        worst, residuals = [], []
         with np.errstate(all="ignore"):
             P = self.ef(X)
             Y = self.inverse(P)[0]
@@ -137,9 +154,11 @@ class Segment:
                 if k:
                     Y = self._chord(Y, P)
                 worst.append(float(np.max(np.linalg.norm(Y - X, axis=1))))
-        if not all(np.isfinite(worst)):
-            return dataclasses.replace(self, guess_error=None, chord_errors=())
-        return dataclasses.replace(self, guess_error=worst[0], chord_errors=tuple(worst[1:]))
+                residuals.append(float(np.max(self.ef.mismatch(Y, P))))
+        if not all(np.isfinite([*worst, *residuals])):
+            return unknown
+        return dataclasses.replace(self, guess_error=worst[0], chord_errors=tuple(worst[1:]),
+                                   guess_residuals=tuple(residuals))
 
     def _chord(self, Y: np.ndarray, P: np.ndarray) -> np.ndarray:
         """One chord step ``y ← y − (Φ(y) − p) chordᵀ`` towards Φ(y) = p, row by row."""
@@ -180,16 +199,17 @@ class Segment:
         `start_box`, ``ok`` implies ``reached``; only rows that are not ``ok``
         can be NaN.
         """
-        return self._map(X, self.ef.evolution(tau), jacobian, to_start)
+        return self._map(X, self.ef.evolution(tau), jacobian, to_start)[:4]
 
     def _map(self, X: np.ndarray, E: np.ndarray, jacobian: bool, to_start: bool,
              settle: Settle | None = None
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
         """`map` with the evolution matrix E = E(τ) (n, n) given, or one per row (N, n, n).
 
-        With `settle` (and a known `guess_error`), the rows of the inverse
-        guess Y for which ``settle(Y, guess_error)`` is True keep the guess:
-        they are not polished by Newton's method (see `Conjugacy.trace`).
+        Returns `map`'s ``(Y, ok, reached, J)`` and Φ(X) (N, n).  With
+        `settle` (and a known `guess_error`), the rows of the inverse guess Y
+        that ``settle(Y, guess_error)`` decides keep the guess: they are not
+        polished by Newton's method (see `Conjugacy.trace`).
         """
         with np.errstate(all="ignore"):  # far rows overflow; they are flagged
             if jacobian:
@@ -227,7 +247,18 @@ class Segment:
                     if k:
                         Y[rows] = self._chord(Y[rows], Pt[rows])
                     boxed = self.ef.basis.extent(Y[rows]) <= 1.0
-                    done = boxed & np.asarray(settle(Y[rows], radius), bool)
+                    decided, inside = settle(Y[rows], radius)
+                    done = boxed & np.asarray(decided, bool)
+                    # An "inside" guess may be an extrapolation of the inverse
+                    # away from the data (whose held-out error says nothing of
+                    # it) landing in the base set: it is kept only where Φ
+                    # maps it onto its target as closely as on held-out states.
+                    check = np.flatnonzero(done & np.asarray(inside, bool))
+                    if check.size:
+                        limit = (self.guess_residuals[k] if k < len(self.guess_residuals)
+                                 else -np.inf)
+                        done[check] = self.ef.mismatch(Y[rows[check]],
+                                                       Pt[rows[check]]) <= limit
                     ok[rows[done]], solve[rows[done]] = True, False
                     rows = rows[~done]
                     if rows.size == 0:
@@ -240,7 +271,37 @@ class Segment:
             with np.errstate(all="ignore"):
                 _, DY = self.ef.values_and_jacobian(Y)
             J = np.linalg.solve(DY, E @ D)
-        return Y, ok, reached, J
+        return Y, ok, reached, J, P
+
+    @property
+    def fold_radius(self) -> float | None:
+        """How far (state units) `folded` lets the inverse guess of a state's Φ be from it.
+
+        `FOLD_FACTOR` times the larger of `guess_error` and 1e-6 times the
+        size of the fitted region (the norm of its box's half-widths); None
+        when the guess error is unknown.
+        """
+        if self.guess_error is None:
+            return None
+        floor = 1e-6 * float(np.linalg.norm(self.ef.basis.halfwidth))
+        return FOLD_FACTOR * max(self.guess_error, floor)
+
+    def folded(self, X: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Rows of states X (N, n), with Φ(X) = P, that are not where this segment was validated.
+
+        Those whose inverse guess ``inverse(P)`` lies farther than
+        `fold_radius` from X.  On held-out states of the data it lies within
+        `guess_error`; away from the data Φ can take a state's value at
+        another state of the data (a fold of the fitted eigenfunctions:
+        Φ(x) = Φ(z) for x ≠ z), where the inverse guess finds z.  None
+        flagged when the guess error is unknown.
+        """
+        radius = self.fold_radius
+        if radius is None or X.shape[0] == 0:
+            return np.zeros(X.shape[0], bool)
+        with np.errstate(all="ignore"):
+            far = np.linalg.norm(self.inverse(P)[0] - X, axis=1)
+        return ~(far <= radius)
 
 
 @dataclass(frozen=True, eq=False)
@@ -276,7 +337,8 @@ class Conjugacy:
         return p.states, p.ok, p.jacobian
 
     def trace(self, X: np.ndarray, t: float, jacobian: bool = False, *,
-              chunk: int = CHUNK_ROWS, settle: Settle | None = None) -> Pullback:
+              chunk: int = CHUNK_ROWS, settle: Settle | None = None,
+              inside: Callable[[np.ndarray], np.ndarray] | None = None) -> Pullback:
         """`pullback` with the rows that were not reached from the base set.
 
         A row is not reached when, at a segment with a `Segment.start_box`,
@@ -292,14 +354,35 @@ class Conjugacy:
 
         `settle` lets a caller that only needs a yes/no answer about the
         pre-image skip Newton's method: in the last map (onto the base set's
-        time), the rows of the inverse guess Y for which
-        ``settle(Y, guess_error)`` is True keep the guess, which lies within
-        the segment's `Segment.guess_error` of the polished pre-image (as
-        measured on held-out states; the caller adds its own safety factor);
-        the others get up to `SETTLE_CHORDS` chord steps, each followed by
-        ``settle(Y, chord_errors[k])``, before Newton's method.  Settled
-        ``states`` are only that accurate, and their ``ok`` says they stayed
-        in the fitted region.  Not with `jacobian`.
+        time), the rows of the inverse guess Y that ``settle(Y, guess_error)``
+        decides keep the guess, which lies within the segment's
+        `Segment.guess_error` of the polished pre-image (as measured on
+        held-out states; the caller adds its own safety factor); the others
+        get up to `SETTLE_CHORDS` chord steps, each followed by
+        ``settle(Y, chord_errors[k])``, before Newton's method.
+
+        The held-out error holds near the data only.  A target away from the
+        data can have a guess that lands in the base set although its
+        polished pre-image lies far outside (seen on a backward set of a
+        Duffing oscillator: 14 of 5000 states of its bounds).  So a row
+        decided "inside" keeps its guess only where Φ maps the guess onto
+        its target within `Segment.guess_residuals` (one more evaluation of
+        Φ, on those rows only); the others go on as undecided.  Rows decided
+        "outside" need no such check where the data cover the tube: there a
+        state of the set has its target near the data, where the held-out
+        error holds.  Settled ``states`` are only that accurate, and their
+        ``ok`` says they stayed in the fitted region.  Not with `jacobian`.
+
+        `inside` marks the pre-images (N, n) -> (N,) bool whose answer is
+        "inside the base set" (a caller's level <= 0).  Their chains are
+        checked: every state the chain passed through must be where its
+        segment was validated (`Segment.folded`; one evaluation of the
+        inverse guess per segment, on those rows only).  Away from the data
+        Φ can fold, giving a state the value of another state of the data,
+        and then a consistent, converged chain to a pre-image in the base
+        set although the state's true pre-image lies far outside (seen on a
+        Duffing oscillator's forward set at 5 s, four segments: 3 of 5000
+        states of its bounds).  Such rows are ``folded`` (and not ``ok``).
         """
         self._check_time(t)
         if not isinstance(chunk, (int, np.integer)) or chunk < 1:
@@ -309,14 +392,17 @@ class Conjugacy:
         X = np.asarray(X, float)
         N, n = X.shape
         out = Pullback(np.empty((N, n)), np.empty(N, bool),
-                       np.empty((N, n, n)) if jacobian else None, np.empty(N, bool))
+                       np.empty((N, n, n)) if jacobian else None, np.empty(N, bool),
+                       np.zeros(N, bool))
         steps = [(seg, seg.ef.evolution(-self.sign * (min(t, seg.stop) - seg.start)))
                  for seg in reversed(self.segments) if seg.start < t]
         with one_blas_thread():
             for a in range(0, N, chunk):
                 sl = slice(a, a + chunk)
-                Y, ok, J, reached = self._pullback(X[sl], steps, jacobian, settle)
+                Y, ok, J, reached, folded = self._pullback(X[sl], steps, jacobian, settle,
+                                                           inside)
                 out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
+                out.folded[sl] = folded
                 if jacobian:
                     out.jacobian[sl] = J
         return out
@@ -358,7 +444,7 @@ class Conjugacy:
             for a in range(0, rows.size, chunk):
                 r = rows[a:a + chunk]
                 E = seg.ef.evolution(self.sign * (np.minimum(t[r], seg.stop) - seg.start))
-                Y[r], ok_k, _, _ = seg._map(Y[r], E, False, False)
+                Y[r], ok_k = seg._map(Y[r], E, False, False)[:2]
                 ok[r] &= ok_k
         return Y, ok
 
@@ -368,22 +454,27 @@ class Conjugacy:
 
     @staticmethod
     def _pullback(X: np.ndarray, steps: list[tuple[Segment, np.ndarray]], jacobian: bool,
-                  settle: Settle | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+                  settle: Settle | None = None,
+                  inside: Callable[[np.ndarray], np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
         """Compose the segments' maps, latest first, over the (segment, E) `steps`.
 
         `settle` applies to the last map only: the earlier ones feed the next
-        segment and are always polished.
+        segment and are always polished.  Returns ``(Y, ok, J, reached,
+        folded)``; see `Conjugacy.trace` for `inside`.
         """
         N, n = X.shape
         Y = X.copy()
         ok = np.ones(N, bool)
         reached = np.ones(N, bool)
         J = np.tile(np.eye(n), (N, 1, 1)) if jacobian else None
+        chain = []  # each map's segment, rows, input states and their Φ
         for i, (seg, E) in enumerate(steps):
             live = np.flatnonzero(reached)  # rows a start box rejected are settled: outside
-            Yk, ok_k, reached_k, Jk = seg._map(Y[live], E, jacobian, True,
-                                               settle if i + 1 == len(steps) else None)
+            Yk, ok_k, reached_k, Jk, Pk = seg._map(Y[live], E, jacobian, True,
+                                                   settle if i + 1 == len(steps) else None)
+            if inside is not None:
+                chain.append((seg, live, Y[live], Pk))
             Y[live] = Yk
             if seg.start_box is not None:
                 reached[live] = reached_k
@@ -391,7 +482,16 @@ class Conjugacy:
             if jacobian:
                 J[live] = Jk @ J[live]
         ok &= reached
-        return Y, ok, J, reached
+        folded = np.zeros(N, bool)
+        if inside is not None:
+            rows = np.flatnonzero(ok)
+            with np.errstate(invalid="ignore"):
+                rows = rows[np.asarray(inside(Y[rows]), bool)]
+            for seg, live, Xk, Pk in chain:  # `ok` rows were live in every map
+                at = np.searchsorted(live, rows)
+                folded[rows[seg.folded(Xk[at], Pk[at])]] = True
+            ok &= ~folded
+        return Y, ok, J, reached, folded
 
     @staticmethod
     def _pushforward(X0: np.ndarray, steps: list[tuple[Segment, np.ndarray]]
@@ -400,7 +500,7 @@ class Conjugacy:
         Y = X0
         ok = np.ones(Y.shape[0], bool)
         for seg, E in steps:
-            Y, ok_k, _, _ = seg._map(Y, E, False, False)
+            Y, ok_k = seg._map(Y, E, False, False)[:2]
             ok &= ok_k
         return Y, ok
 
@@ -420,9 +520,14 @@ class Pullback(NamedTuple):
     reached : ndarray (N,) bool
         False for rows a segment's start box rejected (see
         `Conjugacy.trace`): they are outside the reachable set.
+    folded : ndarray (N,) bool
+        Rows marked `inside` whose chain passed through a state where its
+        segment was not validated (see `Conjugacy.trace`); all False without
+        `inside`.
     """
 
     states: np.ndarray
     ok: np.ndarray
     jacobian: np.ndarray | None
     reached: np.ndarray
+    folded: np.ndarray

@@ -319,6 +319,23 @@ class Eigenfunctions:
         rhs = P @ self.generator().T
         return np.sqrt(np.mean((lhs - rhs) ** 2, axis=0) / np.mean(rhs ** 2, axis=0))
 
+    def mismatch(self, Y: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Relative residual of ``Φ(y) = p`` per row, the measure `inverse` settles rows by.
+
+        ``max_i |φ_i(y) − p_i| / max(max_i |p_i|, φ̄)`` for states Y (N, n)
+        and targets P (N, n); see `inverse` for φ̄.
+        """
+        with np.errstate(all="ignore"):
+            return row_max(np.abs(self(Y) - P)) / self._scale(P)
+
+    def _scale(self, P: np.ndarray) -> np.ndarray:
+        """Each row's scale ``max(max_i |p_i|, φ̄)`` for the relative residual of `inverse`."""
+        # φ̄: rows 1..n of the coefficients are the linear members s_j, so
+        # Σ_j |C[1+j, i]| is coordinate i's linear change over the unit box.
+        n = self.xeq.size
+        floor = float(np.abs(self.coef[1:1 + n]).sum(axis=0).max()) + 1e-300
+        return np.maximum(row_max(np.abs(P)), floor)
+
     def inverse(self, P: np.ndarray, guess: np.ndarray, *, chord: np.ndarray | None = None,
                 tol: float = 1e-9, max_iter: int = 30) -> tuple[np.ndarray, np.ndarray]:
         """Solve Φ(y) = P row by row: chord steps, then damped Newton.
@@ -361,11 +378,7 @@ class Eigenfunctions:
     def _inverse(self, P: np.ndarray, guess: np.ndarray, chord: np.ndarray | None,
                  tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
         Y = np.array(guess, float)
-        n = P.shape[1]
-        # φ̄: rows 1..n of the coefficients are the linear members s_j, so
-        # Σ_j |C[1+j, i]| is coordinate i's linear change over the unit box.
-        floor = float(np.abs(self.coef[1:1 + n]).sum(axis=0).max()) + 1e-300
-        scale = np.maximum(row_max(np.abs(P)), floor)
+        scale = self._scale(P)
         R = self(Y) - P
         r = row_max(np.abs(R)) / scale
         idx = np.flatnonzero(~(r <= tol))  # NaN residuals are unsettled too

@@ -17,6 +17,14 @@ data: a shell around the base set's boundary, and its interior.  The
 error is the largest distance on held-out pairs of the same distribution,
 drawn over the image of the base set: an estimate (not a bound) of how far
 a state of the reachable set has its guess from its pre-image.
+
+That estimate holds near the pairs only.  A state away from them can have
+a guess in the base set although its pre-image lies far outside (seen on a
+backward set of a Duffing oscillator: 10 of 5000 states of its bounds).  So
+the guess carries the pairs' forward map ``x₀ ↦ x`` too, fitted on the same
+pairs over the base set's neighbourhood, where an "inside" guess lies: a
+guess is `verified` where that map takes it back to its state as closely as
+on the held-out pairs.
 """
 
 from __future__ import annotations
@@ -44,10 +52,17 @@ class PullbackGuess:
     error : float
         Largest distance ``|polynomial(x) − x₀|`` (state units) on the
         held-out pairs inside the box.
+    forward : Polynomial
+        ``x ≈ forward(x₀)`` on the box of the pairs' pre-images (padded 5 %).
+    round_trip : float
+        Largest distance ``|forward(polynomial(x)) − x|`` (state units) on
+        the held-out pairs inside both boxes.
     """
 
     polynomial: Polynomial
     error: float
+    forward: Polynomial
+    round_trip: float
 
     @classmethod
     def fit(cls, family: type[Basis], degree: int, pairs: tuple[np.ndarray, np.ndarray],
@@ -70,18 +85,23 @@ class PullbackGuess:
         Returns
         -------
         PullbackGuess or None
-            None when no held-out state lies in the box or the error is not
+            None when no held-out pair lies in the boxes or an error is not
             finite.
         """
         X, X0 = pairs
         # A few thousand pairs: a second BLAS thread would only spin.
         with np.errstate(all="ignore"), one_blas_thread():  # failures: a non-finite error
-            guess = cls(family.on_data(X, degree).least_squares(X, X0), np.nan)
+            guess = cls(family.on_data(X, degree).least_squares(X, X0), np.nan,
+                        family.on_data(X0, degree).least_squares(X0, X), np.nan)
             G, boxed = guess(held[0])
-            if not boxed.any():
+            back = boxed & (guess.forward.basis.extent(G) <= 1.0)
+            if not back.any():
                 return None
             error = float(np.max(np.linalg.norm(G[boxed] - held[1][boxed], axis=1)))
-        return dataclasses.replace(guess, error=error) if np.isfinite(error) else None
+            trip = float(np.max(guess._round_trip(held[0][back], G[back])))
+        if not np.isfinite(error + trip):
+            return None
+        return dataclasses.replace(guess, error=error, round_trip=trip)
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Guesses (N, n) for states X (N, n), and the rows inside the box (others NaN)."""
@@ -89,3 +109,17 @@ class PullbackGuess:
         G = np.full(X.shape, np.nan)
         G[boxed] = self.polynomial(X[boxed])[0]
         return G, boxed
+
+    def verified(self, X: np.ndarray, G: np.ndarray) -> np.ndarray:
+        """Rows of guesses G (N, n) of states X (N, n) that `forward` takes back to X.
+
+        Within `round_trip`, and with G inside the box of `forward`.
+        """
+        back = self.forward.basis.extent(G) <= 1.0
+        ok = np.zeros(X.shape[0], bool)
+        ok[back] = self._round_trip(X[back], G[back]) <= self.round_trip
+        return ok
+
+    def _round_trip(self, X: np.ndarray, G: np.ndarray) -> np.ndarray:
+        with np.errstate(all="ignore"):
+            return np.linalg.norm(self.forward(G)[0] - X, axis=1)
