@@ -79,8 +79,8 @@ def test_folded_chain_is_outside_and_warned(monkeypatch, route):
     boundary although their true pre-images lie three radii away: the last
     segment's Φ gives them the value of states of the data 0.13 away.  Their
     inverse guess finds those states, so they are flagged, taken as outside
-    (level NaN), and an `AccuracyWarning` says so.  Every answer matches
-    DOP853; no state truly inside is flagged.
+    (level NaN, not ``ok`` in `pullback`), and an `AccuracyWarning` says so.
+    Every answer matches DOP853; no state truly inside is flagged.
     """
     _route(monkeypatch, route)
     R = kr.KoopmanReach(DUFFING).forward(kr.Ball([1.0, 0.5], 0.3), 5.0)
@@ -96,6 +96,8 @@ def test_folded_chain_is_outside_and_warned(monkeypatch, route):
     assert 1 <= folded.sum() <= 10
     assert not np.any(folded & truth)
     assert np.all(np.isnan(g[folded]))
+    _, ok = R.pullback(U)  # what unions and users see: folded rows are not ok
+    assert not ok[folded].any()
 
 
 def test_linear_segments_never_fold():

@@ -144,12 +144,14 @@ class ReachableSet(Set):
 
         Returns ``(X0, ok)``: X0 (N, n) the image of X under ``s_{−t}``
         (forward) or ``s_t`` (backward); ok marks rows whose Newton solve
-        converged inside the fitted region.  With ``jacobian=True``,
-        ``(X0, ok, J)`` with J (N, n, n) the derivative ``∂X0/∂X``.
+        converged inside the fitted region and, for X0 in the base set,
+        whose chain passed only where the fit was validated (no fold of Φ,
+        docs/method.md §4).  With ``jacobian=True``, ``(X0, ok, J)`` with J
+        (N, n, n) the derivative ``∂X0/∂X``.
         """
         X = self._check_points(X)
-        X0, ok, J = self._fit.conjugacy.pullback(X, self.t, jacobian=jacobian)
-        return (X0, ok, J) if jacobian else (X0, ok)
+        p = self._fit.conjugacy.trace(X, self.t, jacobian=jacobian, inside=self._inside)
+        return (p.states, p.ok, p.jacobian) if jacobian else (p.states, p.ok)
 
     def pushforward(self, X0: ArrayLike) -> tuple[FloatArray, np.ndarray]:
         """Images at this set's time of base-set states X0 (N, n).
