@@ -10,7 +10,7 @@ import pytest
 from numpy.polynomial import legendre
 
 import koopreach.koopman.basis as basis_mod
-from koopreach._rows import row_max
+from koopreach._rows import row_max, row_norm, row_sumsq
 from koopreach.koopman.basis import (
     Basis,
     LegendreBasis,
@@ -100,6 +100,19 @@ def test_row_max_is_numpy_max_along_rows():
         np.testing.assert_array_equal(out, A.max(axis=1, initial=-np.inf))
         if A.size:
             assert not np.shares_memory(out, A)
+
+
+def test_row_sums_of_squares_are_numpy_sums_along_rows():
+    """Bit for bit below eight columns (numpy adds them in order); to rounding above."""
+    rng = np.random.default_rng(6)
+    for shape in [(1000, 4), (9, 7), (5, 1), (0, 3), (300, 16)]:
+        A = rng.normal(size=shape) * 10.0 ** rng.uniform(-3, 3, shape)
+        if A.size:
+            A[0, -1] = np.nan
+        check = (np.testing.assert_array_equal if shape[1] < 8 else
+                 lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-15))
+        check(row_sumsq(A), np.sum(A * A, axis=1))
+        check(row_norm(A), np.linalg.norm(A, axis=1))
 
 
 def test_monomial_values_are_powers_of_scaled_states():

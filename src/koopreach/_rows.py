@@ -6,7 +6,7 @@ import numpy as np
 
 from ._typing import FloatArray
 
-__all__ = ["row_max"]
+__all__ = ["row_max", "row_norm", "row_sumsq"]
 
 
 def row_max(A: FloatArray) -> FloatArray:
@@ -21,3 +21,21 @@ def row_max(A: FloatArray) -> FloatArray:
     for j in range(1, A.shape[1]):
         np.maximum(out, A[:, j], out=out)
     return out
+
+
+def row_sumsq(A: FloatArray) -> FloatArray:
+    """The sum of squares of each row of A (N, n), n >= 1, as ``np.sum(A * A, axis=1)``.
+
+    Column by column, for the reason of `row_max` (4.6 against 0.8 ms for
+    2·10⁵ rows at n = 4); the same sums in the same order below eight
+    columns, where numpy adds a row's entries one after the other.
+    """
+    out = A[:, 0] * A[:, 0]
+    for j in range(1, A.shape[1]):
+        out += A[:, j] * A[:, j]
+    return out
+
+
+def row_norm(A: FloatArray) -> FloatArray:
+    """The Euclidean norm of each row of A (N, n), as ``np.linalg.norm(A, axis=1)``."""
+    return np.sqrt(row_sumsq(A))

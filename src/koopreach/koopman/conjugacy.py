@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .._blas import one_blas_thread
+from .._rows import row_norm
 from ..koopman.basis import Basis, LegendreBasis, Polynomial
 from ..koopman.eigenfunctions import Eigenfunctions
 
@@ -300,7 +301,7 @@ class Segment:
         if radius is None or X.shape[0] == 0:
             return np.zeros(X.shape[0], bool)
         with np.errstate(all="ignore"):
-            far = np.linalg.norm(self.inverse(P)[0] - X, axis=1)
+            far = row_norm(self.inverse(P)[0] - X)
         return ~(far <= radius)
 
 

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._blas import one_blas_thread
+from .._rows import row_norm
 from .basis import Basis, Polynomial
 
 __all__ = ["PullbackGuess"]
@@ -122,4 +123,4 @@ class PullbackGuess:
 
     def _round_trip(self, X: np.ndarray, G: np.ndarray) -> np.ndarray:
         with np.errstate(all="ignore"):
-            return np.linalg.norm(self.forward(G)[0] - X, axis=1)
+            return row_norm(self.forward(G)[0] - X)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._rows import row_norm
 from .._typing import FloatArray, SeedLike, check_count
 from ..config import defaults
 from .projection import HiddenMinimization
@@ -409,7 +410,7 @@ class Set(abc.ABC):
             return None
         c, M = form
         D = self._check_points(X) - c
-        return (2.0 * radius * np.linalg.norm(D @ M, axis=1)
+        return (2.0 * radius * row_norm(D @ M)
                 + float(np.linalg.norm(M, 2)) * radius**2)
 
     def quadratic_form(self) -> tuple[FloatArray, FloatArray] | None:

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
 
+from .._rows import row_norm, row_sumsq
 from .._typing import FloatArray, SeedLike, as_vector, check_count, readonly
 from .base import Set
 from .sampling import rejection, unit_ball, unit_vectors
@@ -105,7 +106,7 @@ class Ball(_ArrayFields, Set):
         # Scaled before squaring: radii near the float limits neither under-
         # nor overflow (r² of 1e-170 is 0, of 1e300 inf).
         D = (self._check_points(X) - self.center) / self.radius
-        return np.sum(D * D, axis=1) - 1.0
+        return row_sumsq(D) - 1.0
 
     def gradient(self, X: ArrayLike) -> FloatArray:
         """Evaluate ``∇g(x) = 2 (x - c) / r²``; see `Set.gradient`."""
@@ -133,7 +134,7 @@ class Ball(_ArrayFields, Set):
             return super().level_slack(X, radius)
         D = (self._check_points(X) - self.center) / self.radius
         s = radius / self.radius
-        return 2.0 * s * np.linalg.norm(D, axis=1) + s * s
+        return 2.0 * s * row_norm(D) + s * s
 
     def quadratic_form(self) -> tuple[FloatArray, FloatArray] | None:
         """``(c, I/r²)``; None for a subclass that redefines the level."""
