@@ -47,6 +47,9 @@ def test_saved_set_answers_bitwise_identically_in_a_fresh_process(tmp_path, dire
     assert [seg.guess_error for seg in loaded.fit.conjugacy.segments] == errors
     assert ([seg.chord_errors for seg in loaded.fit.conjugacy.segments]
             == [seg.chord_errors for seg in R.fit.conjugacy.segments])
+    residuals = [seg.guess_residuals for seg in R.fit.conjugacy.segments]
+    assert all(len(r) == 3 for r in residuals)  # without them no row is settled inside
+    assert [seg.guess_residuals for seg in loaded.fit.conjugacy.segments] == residuals
     assert loaded.state_labels == R.state_labels and loaded.base_set == PAPER_BALL
 
 
@@ -98,3 +101,26 @@ def test_a_segment_start_box_round_trips():
     np.testing.assert_array_equal(back.start_box.lower, boxed.start_box.lower)
     np.testing.assert_array_equal(back.start_box.upper, boxed.start_box.upper)
     assert back.guess_error == boxed.guess_error
+
+
+def test_a_record_without_guess_residuals_loads_and_answers_as_level():
+    """Files written before `Segment.guess_residuals` load with none, and answer ``level <= 0``.
+
+    (That a segment without them settles no row inside is
+    tests/test_conjugacy.py's.)
+    """
+    from koopreach.estimator.records import fit_from_record, fit_record
+    from koopreach.estimator.reachable_set import ReachableSet
+
+    R = kr.KoopmanReach(kr.quarter_car()).forward(PAPER_BALL, 0.3)
+    arrays: dict = {}
+    meta = json.loads(json.dumps(fit_record(R.fit, "f", arrays)))
+    for seg in meta["segments"]:
+        del seg["guess_residuals"]
+    fit = fit_from_record(meta, "f", arrays, PAPER_BALL)
+    assert all(seg.guess_residuals == () for seg in fit.conjugacy.segments)
+    old = ReachableSet(fit, R.t, R.method, R.params)
+    X0 = PAPER_BALL.center + (PAPER_BALL.sample_boundary(4000, seed=2) - PAPER_BALL.center) \
+        * np.random.default_rng(3).uniform(0.95, 1.05, (4000, 1))
+    X = R.pushforward(X0)[0]
+    np.testing.assert_array_equal(old.contains(X), R.level(X) <= 0)
