@@ -3,10 +3,14 @@
 A set's `bounds()` box holds much more than its tube of data.  There the
 inverse guesses extrapolate and Φ can fold (take at a far state the value of
 a state of the data), so an unchecked "inside" answer can be wrong with no
-warning.  Each test here failed before those checks: 14 (10 with the
-`PullbackGuess`) of 5000 states wrong on the backward set, 3 on the
-four-segment forward set, all "inside" and all silent.  The truth is DOP853
-at rtol 1e-10 (tests/truth.py) from each state over the set's time.
+warning.  The end-to-end tests here failed before those checks: 14 (10 on
+the `PullbackGuess` route, all of them states outside the guess's box, which
+the conjugacy decides) of 5000 states wrong on the Duffing backward set, 3 on
+its four-segment forward set, 87 on cubic damping's forward set at 10 s (48
+of them from the `PullbackGuess`), 832 on its backward set of a box; all
+"inside" and all silent.  The truth is DOP853 at rtol 1e-10 (tests/truth.py)
+from each state over the set's time, or RK4 with 2000 steps per second where
+some state escapes.
 """
 
 from __future__ import annotations
@@ -31,17 +35,37 @@ def _duffing(t, x, u, p):
 DUFFING = ct.nlsys(_duffing, states=2, inputs=0, params={"k3": 2.0}, name="duffing")
 
 
-def _box_truth(R: kr.ReachableSet, n: int = 5000) -> tuple[np.ndarray, np.ndarray]:
-    """n states uniform in R's bounds and whether their true pre-image lies in the base set."""
+def _box_truth(R: kr.ReachableSet, n: int = 5000, field: ct.NonlinearIOSystem = DUFFING
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """n states uniform in R's bounds and whether their true pre-image (under `field`) is in
+    the base set."""
     lo, hi = R.bounds()
     U = np.random.default_rng(3).uniform(lo, hi, (n, R.ndim))
     sign = -1.0 if R.direction == "forward" else 1.0
-    with np.errstate(all="ignore"):
-        X0 = accurate_flow(vector_field(DUFFING), U, [sign * R.t])[0]
+    X0 = _flowed(vector_field(field), U, sign * R.t)
     finite = np.all(np.isfinite(X0), axis=1)
     inside = np.zeros(n, bool)
     inside[finite] = R.base_set.contains(X0[finite])
     return U, inside
+
+
+def _flowed(f, U: np.ndarray, t: float) -> np.ndarray:
+    """`accurate_flow` of rows U over t; where some state escapes (DOP853 fails on the
+    batch), classical RK4 with 2000 steps per second instead, escaped states NaN."""
+    try:
+        with np.errstate(all="ignore"):
+            return accurate_flow(f, U, [t])[0]
+    except AssertionError:
+        steps = int(np.ceil(2000 * abs(t)))
+        h, Y = t / steps, U.T.copy()
+        with np.errstate(all="ignore"):
+            for _ in range(steps):
+                k1 = f(Y)
+                k2 = f(Y + 0.5 * h * k1)
+                k3 = f(Y + 0.5 * h * k2)
+                k4 = f(Y + h * k3)
+                Y = Y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return np.where(np.isfinite(Y.T), Y.T, np.nan)
 
 
 def _route(monkeypatch: pytest.MonkeyPatch, route: str) -> None:
@@ -54,11 +78,12 @@ def _route(monkeypatch: pytest.MonkeyPatch, route: str) -> None:
 def test_backward_set_box_states_agree_with_dop853(monkeypatch, route):
     """Backward set at 2 s of a ball, one segment: no state of its bounds is misjudged.
 
-    Failed before: a target off the data had its inverse guess (or its
-    pull-back guess) in the ball while its polished pre-image lies at 1.4
-    radii, and the guess's held-out error (7e-3) allowed no doubt.  Now an
-    "inside" guess must map back onto its target (Φ, or the guess's forward
-    polynomial) as closely as on held-out states.
+    Failed before: a target off the data had its inverse guess in the ball
+    while its polished pre-image lies at 1.4 radii, and the guess's held-out
+    error (7e-3) allowed no doubt.  Now an "inside" guess must map back onto
+    its target through Φ as closely as on held-out states.  (On the
+    ``pullback`` route these states lie outside the `PullbackGuess`'s box:
+    the conjugacy decides them too.)
     """
     _route(monkeypatch, route)
     R = kr.KoopmanReach(DUFFING).backward(kr.Ball([0.3, 0.2], 0.2), 2.0)
@@ -86,12 +111,13 @@ def test_folded_chain_is_outside_and_warned(monkeypatch, route):
     R = kr.KoopmanReach(DUFFING).forward(kr.Ball([1.0, 0.5], 0.3), 5.0)
     assert R.diagnostics.n_segments >= 3
     U, truth = _box_truth(R)
-    with pytest.warns(kr.AccuracyWarning, match="fold"):
+    with pytest.warns(kr.AccuracyWarning, match="fold") as seen:
         got = R.contains(U)
     np.testing.assert_array_equal(got, truth)
-    with pytest.warns(kr.AccuracyWarning, match="fold"):
+    with pytest.warns(kr.AccuracyWarning, match="fold") as more:
         g = R.level(U)
     np.testing.assert_array_equal(g <= 0, truth)
+    assert {w.filename for w in [*seen, *more]} == {__file__}  # the user's line
     folded = R.fit.conjugacy.trace(U, R.t, inside=lambda X0: R.base_set.level(X0) <= 0).folded
     assert 1 <= folded.sum() <= 10
     assert not np.any(folded & truth)
@@ -154,3 +180,121 @@ def test_pullback_guess_verifies_by_its_forward_map():
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     assert not guess.verified(X, G + 10 * guess.error * direction).any()
     assert not guess.verified(X, np.full_like(G, 1e3)).any()
+
+
+def _cubic_damping(t, x, u, p):
+    return np.array([x[1], -x[0] - 0.2 * x[1] - x[1] ** 3])
+
+
+CUBIC = ct.nlsys(_cubic_damping, states=2, inputs=0, name="cubic_damping")
+
+
+def test_forward_polynomial_rejects_extrapolated_pullback_guesses(monkeypatch):
+    """Cubic damping, forward set at 10 s (three segments), on the `PullbackGuess` route.
+
+    Without `PullbackGuess.verified` 48 states of its bounds, far outside,
+    are decided inside from the guess (87 wrong before any check).  With it
+    every answer matches DOP853.
+    """
+    _route(monkeypatch, "pullback")
+    R = kr.KoopmanReach(CUBIC).forward(kr.Ball([1.5, 0.0], 0.3), 10.0)
+    U, truth = _box_truth(R, field=CUBIC)
+    got = R.contains(U)
+    assert R.__dict__.get("_guess") is not None
+    np.testing.assert_array_equal(got, truth)
+
+
+def test_folds_past_the_query_state_are_found():
+    """Cubic damping, backward set at 1.5 s of a box (five segments): folds along the chain.
+
+    About half of its folded states pass the check at the query state and
+    fold at a later segment's start (measured 791 folded, none truly
+    inside; 380 at the query state alone).  40 answers of 5000 stay wrong,
+    24 of them warned as untrusted and 16 silent: fit error inside the
+    fitted region, not a fold (docs/limitations.md); there were 832.
+    """
+    R = kr.KoopmanReach(CUBIC).backward(kr.Box([0.2, -0.2], [0.6, 0.2]), 1.5)
+    U, truth = _box_truth(R, field=CUBIC)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", kr.AccuracyWarning)
+        got = R.contains(U)
+    assert any("fold" in str(w.message) for w in seen)
+    folded = R.fit.conjugacy.trace(U, R.t, inside=R._inside).folded
+    assert folded.sum() >= 700 and not np.any(folded & truth)
+    assert np.sum(got != truth) <= 45
+
+
+def test_states_of_the_set_sit_well_inside_the_fold_radius():
+    """A margin for `FOLD_FACTOR`: the inverse guess finds every state of the set's tube.
+
+    Images of 4000 states in and around the base set (±5 % shell), at every
+    segment's input, on the quarter car and the four-segment Duffing set:
+    ``|inverse(Φ(x)) − x|`` stays below a quarter of `Segment.fold_radius`
+    (measured up to 0.12 of it; 1.2 guess errors on other systems).
+    """
+    sets = [kr.KoopmanReach(kr.quarter_car()).forward(kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3), 0.5),
+            kr.KoopmanReach(DUFFING).forward(kr.Ball([1.0, 0.5], 0.3), 5.0)]
+    for R in sets:
+        S = R.base_set
+        rng = np.random.default_rng(4)
+        X0 = np.vstack([S.sample(2000, seed=rng), S.center + (S.sample_boundary(
+            2000, seed=rng) - S.center) * rng.uniform(0.95, 1.05, (2000, 1))])
+        for seg in R.fit.conjugacy.segments:
+            X, ok = R.fit.conjugacy.pushforward(X0, seg.stop)
+            far = np.linalg.norm(seg.inverse(seg.ef(X[ok]))[0] - X[ok], axis=1)
+            assert far.max() <= 0.25 * seg.fold_radius
+
+
+def test_fold_check_rows_line_up_with_start_box_rejections():
+    """With start boxes rejecting rows at each segment, chunks of 1 and of all rows agree.
+
+    The five-segment backward set of cubic damping, start boxes from 400
+    base-set states pushed to each segment's start.
+
+    The fold check finds each row's chain states among the rows still live
+    at every map; rejected rows shift those positions.
+    """
+    from koopreach.koopman.conjugacy import Conjugacy
+
+    R = kr.KoopmanReach(CUBIC).backward(kr.Box([0.2, -0.2], [0.6, 0.2]), 1.5)
+    conj = R.fit.conjugacy
+    X0 = R.base_set.sample(400, seed=5)
+    boxed = Conjugacy(conj.sign, tuple(
+        seg.with_start_states(conj.pushforward(X0, seg.start)[0]) for seg in conj.segments))
+    U, _ = _box_truth(R, n=600, field=CUBIC)
+    whole = boxed.trace(U, R.t, inside=R._inside)
+    single = boxed.trace(U, R.t, inside=R._inside, chunk=1)
+    assert 20 < np.sum(~whole.reached) < 580 and whole.folded.any()
+    np.testing.assert_array_equal(whole.folded, single.folded)
+    np.testing.assert_array_equal(whole.ok, single.ok)
+
+
+def test_union_answers_a_state_folded_in_a_member_outside():
+    """A union over k3 ∈ [1.95, 2.05] of the 5 s Duffing set: folded pre-images are NaN.
+
+    A member whose chain folds gives `pullback` NaN (and not ok), so the
+    union does not interpolate a pre-image in the ball from it.  Against
+    DOP853 at 11 values of k3: the union answers every such state of its
+    bounds as the dense grid does (before, one folded state, truly at level
+    +5.5 at best, was inside).
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kr.AccuracyWarning)
+        Un = kr.KoopmanReach(DUFFING).forward(
+            kr.Ball([1.0, 0.5], 0.3), 5.0, params={"k3": kr.Interval(1.95, 2.05)})
+        lo, hi = Un.bounds()
+        U = np.random.default_rng(3).uniform(lo, hi, (5000, 2))
+        folded = np.zeros(len(U), bool)
+        for m in Un.members:
+            folded |= m.fit.conjugacy.trace(U, m.t, inside=m._inside).folded
+        F = U[folded]
+        got = Un.contains(F)
+    assert F.shape[0] >= 1
+    truth = np.zeros(F.shape[0], bool)
+    for k3 in np.linspace(1.95, 2.05, 11):
+        sys = ct.nlsys(_duffing, states=2, inputs=0, params={"k3": k3})
+        with np.errstate(all="ignore"):
+            Y = accurate_flow(vector_field(sys), F, [-5.0])[0]
+        finite = np.all(np.isfinite(Y), axis=1)
+        truth[finite] |= Un.base_set.contains(Y[finite])
+    np.testing.assert_array_equal(got, truth)

@@ -109,8 +109,8 @@ def test_a_record_without_guess_residuals_loads_and_answers_as_level():
     (That a segment without them settles no row inside is
     tests/test_conjugacy.py's.)
     """
-    from koopreach.estimator.records import fit_from_record, fit_record
     from koopreach.estimator.reachable_set import ReachableSet
+    from koopreach.estimator.records import fit_from_record, fit_record
 
     R = kr.KoopmanReach(kr.quarter_car()).forward(PAPER_BALL, 0.3)
     arrays: dict = {}

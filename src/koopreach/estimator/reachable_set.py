@@ -145,13 +145,16 @@ class ReachableSet(Set):
         Returns ``(X0, ok)``: X0 (N, n) the image of X under ``s_{−t}``
         (forward) or ``s_t`` (backward); ok marks rows whose Newton solve
         converged inside the fitted region and, for X0 in the base set,
-        whose chain passed only where the fit was validated (no fold of Φ,
-        docs/method.md §4).  With ``jacobian=True``, ``(X0, ok, J)`` with J
-        (N, n, n) the derivative ``∂X0/∂X``.
+        whose chain passed only where the fit was validated; a row whose
+        chain folded (docs/method.md §4, "Folds") has X0 NaN and is not ok.
+        With ``jacobian=True``, ``(X0, ok, J)`` with J (N, n, n) the
+        derivative ``∂X0/∂X``.
         """
         X = self._check_points(X)
         p = self._fit.conjugacy.trace(X, self.t, jacobian=jacobian, inside=self._inside)
-        return (p.states, p.ok, p.jacobian) if jacobian else (p.states, p.ok)
+        X0 = p.states
+        X0[p.folded] = np.nan  # a union interpolating pre-images must not see them inside
+        return (X0, p.ok, p.jacobian) if jacobian else (X0, p.ok)
 
     def pushforward(self, X0: ArrayLike) -> tuple[FloatArray, np.ndarray]:
         """Images at this set's time of base-set states X0 (N, n).
@@ -166,9 +169,11 @@ class ReachableSet(Set):
     def level(self, X: ArrayLike) -> FloatArray:
         """Level function, <= 0 inside, for states X (N, n).
 
-        With ``method='modes'`` the level is NaN (outside) where the expansion
-        says inside but the state's pre-image leaves the region the modes were
-        fitted on.
+        The level is NaN (outside) where the fitted pre-image lies in the
+        base set but its chain passed where the eigenfunctions fold
+        (docs/method.md §4, "Folds"; with an `AccuracyWarning`); with
+        ``method='modes'``, where the expansion says inside but the state's
+        pre-image leaves the region the modes were fitted on.
         """
         X = self._check_points(X)
         if self.method == "modes":
@@ -190,7 +195,11 @@ class ReachableSet(Set):
         that error has the sign of the polished level, and is decided without
         polishing; only the others are polished.  So the answer is
         ``level(X) <= 0`` wherever the guess error stays within ten times the
-        held-out one.  Base sets without a `level_slack` polish every
+        held-out one.  An "inside" guess must also map back onto its target
+        as closely as on held-out states (the guess may extrapolate far from
+        the data), and every inside answer's chain is checked for folds of
+        Φ; a state that folds is outside, with an `AccuracyWarning`
+        (docs/method.md §4).  Base sets without a `level_slack` polish every
         state; ``method='modes'`` evaluates `level`.
 
         Once its queries reach ``query.pullback_guess`` (20) states per pair
@@ -200,7 +209,8 @@ class ReachableSet(Set):
         its box are decided by the same rule from that one evaluation, with
         its own held-out error, instead of from Φ and the inverse guess;
         only the others take the route above (docs/method.md, "One
-        polynomial for a large query").  Both routes give ``level(X) <= 0``
+        polynomial for a large query"; its inside decisions are checked by
+        the guess's forward map).  Both routes give ``level(X) <= 0``
         wherever their errors stay within ten times the measured ones, so a
         state's answer changes when the guess is fitted only where one of
         them does not (or where Newton's method itself did not converge).
@@ -245,12 +255,9 @@ class ReachableSet(Set):
             done = rows[decided]
             g[a + done], rest[a + done] = base.level(X0[done]), False
         p = self._fit.conjugacy.trace(X[rest], self.t, settle=settle, inside=self._inside)
-        g[rest], ok[rest] = base.level(p.states), p.ok
         folded = np.zeros(X.shape[0], bool)
-        folded[rest] = p.folded
-        g[folded] = np.nan
-        self._check_trust(X, g, ok, folded)
-        return g <= 0.0
+        g[rest], ok[rest], folded[rest] = base.level(p.states), p.ok, p.folded
+        return self._finish(X, g, ok, folded, stacklevel=3) <= 0.0
 
     def _pullback_guess(self, n_states: int, settle: Settle) -> PullbackGuess | None:
         """The set's `PullbackGuess` for a query of `n_states` states, or None.
@@ -315,10 +322,18 @@ class ReachableSet(Set):
         return self.base_set.level(X0) <= 0.0
 
     def _answer(self, X: FloatArray, p: Pullback) -> FloatArray:
-        """The level of states X from their pull-back p: NaN (outside) where it folded; warns."""
-        g = self.base_set.level(p.states)
-        g[p.folded] = np.nan
-        self._check_trust(X, g, p.ok, p.folded)
+        """The level of states X from their pull-back p; see `_finish`."""
+        return self._finish(X, self.base_set.level(p.states), p.ok, p.folded)
+
+    def _finish(self, X: FloatArray, g: FloatArray, ok: np.ndarray, folded: np.ndarray,
+                stacklevel: int = 4) -> FloatArray:
+        """Levels g of states X, NaN (outside) where they folded; warns at the user's call.
+
+        `stacklevel` is the user's frame counted from this one (3 when a
+        query calls it, 4 through `_answer`); `_check_trust` adds its own.
+        """
+        g[folded] = np.nan
+        self._check_trust(X, g, ok, folded, stacklevel + 1)
         return g
 
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
@@ -471,7 +486,7 @@ class ReachableSet(Set):
         return reachable_set_plot(self, *args, **kwargs)
 
     def _check_trust(self, X: FloatArray, g: FloatArray, ok: np.ndarray,
-                     folded: np.ndarray) -> None:
+                     folded: np.ndarray, stacklevel: int) -> None:
         if folded.any():
             warnings.warn(
                 f"{int(folded.sum())} of {X.shape[0]} query states have a fitted pre-image in "
@@ -479,7 +494,8 @@ class ReachableSet(Set):
                 f"(t={self.t:g}) were not validated (they fold there, mapping as states of "
                 "the data do); they are taken as outside, which holds where the data "
                 "trajectories cover the tube.  Query closer to the set, or refit with a "
-                "shorter horizon (see docs/limitations.md)", AccuracyWarning, stacklevel=3)
+                "shorter horizon (see docs/limitations.md)", AccuracyWarning,
+                stacklevel=stacklevel)
         bad = self._untrusted_near(X, g, ok)
         if bad.any():
             warnings.warn(
@@ -487,4 +503,5 @@ class ReachableSet(Set):
                 f"{self.direction} set (t={self.t:g}) left the fitted region or the "
                 "eigenfunction inverse did not converge; their level values are "
                 "extrapolated.  Query closer to the set, or refit with a larger set or a "
-                "longer horizon (see docs/limitations.md)", AccuracyWarning, stacklevel=3)
+                "longer horizon (see docs/limitations.md)", AccuracyWarning,
+                stacklevel=stacklevel)

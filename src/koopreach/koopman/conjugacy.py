@@ -242,8 +242,7 @@ class Segment:
             with np.errstate(all="ignore"):
                 if tight:  # `spread` was measured in the start box
                     spread = self.inverse.basis.extent(Pt)
-                inside = reached & (spread <= 1.0)
-                rows = np.flatnonzero(solve & inside)
+                rows = np.flatnonzero(solve & reached & (spread <= 1.0))
                 for k, radius in enumerate((self.guess_error, *self.chord_errors)):
                     if k:
                         Y[rows] = self._chord(Y[rows], Pt[rows])
@@ -515,7 +514,8 @@ class Pullback(NamedTuple):
         The pre-images (state units); extrapolated where not ``ok``.
     ok : ndarray (N,) bool
         Rows whose every Newton solve converged inside the fitted region
-        (for a row a `settle` accepted: whose guess lies inside it).
+        (for a row a `settle` accepted: whose guess lies inside it), and
+        which did not fold.
     jacobian : ndarray (N, n, n) or None
         ∂states/∂X when asked.
     reached : ndarray (N,) bool

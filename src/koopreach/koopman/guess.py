@@ -20,7 +20,8 @@ a state of the reachable set has its guess from its pre-image.
 
 That estimate holds near the pairs only.  A state away from them can have
 a guess in the base set although its pre-image lies far outside (seen on a
-backward set of a Duffing oscillator: 10 of 5000 states of its bounds).  So
+forward set of a cubically damped oscillator at 10 s: 48 of 5000 states of
+its bounds, decided inside from the guess while far outside).  So
 the guess carries the pairs' forward map ``x₀ ↦ x`` too, fitted on the same
 pairs over the base set's neighbourhood, where an "inside" guess lies: a
 guess is `verified` where that map takes it back to its state as closely as
