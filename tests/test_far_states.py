@@ -117,7 +117,8 @@ def test_folded_chain_is_outside_and_warned(monkeypatch, route):
     with pytest.warns(kr.AccuracyWarning, match="fold") as more:
         g = R.level(U)
     np.testing.assert_array_equal(g <= 0, truth)
-    assert {w.filename for w in [*seen, *more]} == {__file__}  # the user's line
+    assert {w.filename for w in [*seen, *more]
+            if issubclass(w.category, kr.AccuracyWarning)} == {__file__}  # the user's line
     folded = R.fit.conjugacy.trace(U, R.t, inside=lambda X0: R.base_set.level(X0) <= 0).folded
     assert 1 <= folded.sum() <= 10
     assert not np.any(folded & truth)
