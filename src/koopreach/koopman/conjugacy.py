@@ -40,10 +40,10 @@ CHUNK_ROWS = 1 << 15
 #: Chord steps a settling map tries after the inverse guess (`Segment.chord_errors`).
 SETTLE_CHORDS = 2
 #: A state x of a pull-back's chain is where its segment was validated when
-#: ``|inverse(Φ(x)) − x|`` is at most this many times `Segment.guess_error`
-#: (`Conjugacy.trace`, ``inside=``), or of 1e-6 times the size of the fitted
-#: region, whichever is larger: an exact guess (a linear system's) would
-#: otherwise flag rounding errors.
+#: ``|inverse(Φ(x)) − x|`` is at most this many times the larger of
+#: `Segment.guess_error` and 1e-6 times the size of the fitted region
+#: (`Segment.fold_radius`, `Conjugacy.trace` with ``inside=``); the floor
+#: keeps an exact guess (a linear system's) from flagging rounding errors.
 FOLD_FACTOR = 10.0
 #: ``settle(Y, radius) -> (decided, inside)``: of pre-images Y (N, n), each
 #: known to within `radius` (state units), the rows whose answer needs no
