@@ -154,7 +154,7 @@ class Segment:
             for k in range(SETTLE_CHORDS + 1):
                 if k:
                     Y = self._chord(Y, P)
-                worst.append(float(np.max(np.linalg.norm(Y - X, axis=1))))
+                worst.append(float(np.max(row_norm(Y - X))))
                 residuals.append(float(np.max(self.ef.mismatch(Y, P))))
         if not all(np.isfinite([*worst, *residuals])):
             return unknown

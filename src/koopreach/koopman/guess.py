@@ -99,7 +99,7 @@ class PullbackGuess:
             back = boxed & (guess.forward.basis.extent(G) <= 1.0)
             if not back.any():
                 return None
-            error = float(np.max(np.linalg.norm(G[boxed] - held[1][boxed], axis=1)))
+            error = float(np.max(row_norm(G[boxed] - held[1][boxed])))
             trip = float(np.max(guess._round_trip(held[0][back], G[back])))
         if not np.isfinite(error + trip):
             return None
