@@ -417,8 +417,11 @@ def test_a_cached_contour_warns_as_the_first_did():
     """Warnings of the tracing (here from the minimizers, x[1] = 0.8) come on every call."""
     proj = _WarningBall([0.0, 0.8, 0.0], 1.0).projection((0, 2))
     for _ in range(2):
-        with pytest.warns(kr.AccuracyWarning, match="untrusted"):
-            proj.contour(20)
+        with pytest.warns(kr.AccuracyWarning, match="untrusted") as seen:
+            proj.contour(60)
+        # The tracing warned at each of its refinement levels; each distinct
+        # warning comes once (before: three times here).
+        assert len(seen) == 1
 
 
 def test_kept_projections_follow_the_bounds_and_are_not_pickled(quarter_car_sets):

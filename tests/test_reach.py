@@ -193,6 +193,37 @@ def test_accuracy_warning_when_the_fit_cannot_be_trusted():
         reach.forward(PAPER_BALL, 0.5)
 
 
+def test_every_set_of_an_untrusted_fit_warns_and_says_so(tmp_path):
+    """An untrusted fit warns for each set made from it, reused or loaded, and the set says so.
+
+    Before: a later query served by the cached fit (t within its horizon)
+    returned its set with no warning, and a loaded set was silent.
+    """
+    import json
+
+    reach = kr.KoopmanReach(kr.quarter_car(params={"Ks2": 20000.0}), degree=2, max_segments=1)
+    with pytest.warns(kr.AccuracyWarning, match="boundary error"):
+        R = reach.forward(PAPER_BALL, 0.5)
+    assert R.untrusted is not None and "cannot be trusted" in R.untrusted
+    with pytest.warns(kr.AccuracyWarning, match="boundary error"):
+        again = reach.forward(PAPER_BALL, 0.25)  # the same fit, reused
+    assert again.fit is R.fit and again.untrusted == R.untrusted
+    path = tmp_path / "untrusted.npz"
+    R.save(path)
+    with pytest.warns(kr.AccuracyWarning, match="a loaded forward set .* cannot be trusted"):
+        loaded = kr.load(path)
+    assert loaded.untrusted == R.untrusted
+    # A file written before sets recorded it loads as trusted, silently.
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    del meta["set"]["untrusted"]
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "old.npz", **arrays)
+    assert kr.load(tmp_path / "old.npz").untrusted is None
+    assert kr.KoopmanReach(kr.quarter_car()).forward(PAPER_BALL, 0.5).untrusted is None
+
+
 def test_paper_region_warns():
     # The paper's fixed data region [-1, 1]^4 misses the wheel velocities
     # (tens of m/s) that the tube reaches.

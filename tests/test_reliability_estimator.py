@@ -79,6 +79,10 @@ def test_bad_arguments_name_themselves():
         kr.KoopmanReach(qc, region=kr.Box([-1, -1], [1, 1]))
     with pytest.raises(ValueError, match="seed must be an integer"):
         kr.KoopmanReach(qc, seed=None)
+    # Before: "1" was read as 1 s and True as 1 s.
+    for t in ("1", True, ["0.5"]):
+        with pytest.raises(ValueError, match="t must be a non-negative time"):
+            kr.KoopmanReach(qc).forward(PAPER_BALL, t)
 
 
 def test_extreme_ball_radii():

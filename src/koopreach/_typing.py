@@ -70,8 +70,13 @@ def check_sign(direction: str) -> int:
 
 
 def check_times(t: float | Sequence[float]) -> FloatArray:
-    """Times as a 1-D array of finite non-negative values (s), else ValueError naming `t`."""
+    """Times as a 1-D array of finite non-negative values (s), else ValueError naming `t`.
+
+    Numbers only: a string (``"1"``) or a bool is refused, not converted.
+    """
     try:
+        if np.asarray(t).dtype.kind not in "iuf":
+            raise TypeError
         ts = np.atleast_1d(np.asarray(t, float))
     except (TypeError, ValueError):
         raise ValueError(f"t must be a non-negative time or 1-D array of times, got "

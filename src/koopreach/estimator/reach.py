@@ -248,7 +248,13 @@ class KoopmanReach:
         self._query(initial_set, t, check_sign(direction), params)
         return self
 
-    def _get_fit(self, S: Set, ts: FloatArray, sign: int, merged: Mapping[str, float]) -> Fit:
+    def _get_fit(self, S: Set, ts: FloatArray, sign: int, merged: Mapping[str, float]
+                 ) -> tuple[Fit, str | None]:
+        """The fit for S up to ``max(ts)`` (cached or made), and its untrusted message.
+
+        The message (`untrusted_message`) is warned each time, whether the
+        fit is made or reused: every set made from it is untrusted.
+        """
         if not isinstance(S, Set):
             raise TypeError(f"the set must be a koopreach.Set, got {type(S).__name__}")
         if S.ndim != self.sys.nstates:
@@ -266,16 +272,16 @@ class KoopmanReach:
             with np.errstate(all="ignore"):  # failures show in the diagnostics instead
                 fit = fit_tube(model, S, sign, max(horizon, 1e-9), self._options())
             self._fits.append((key, fit))
-            message = untrusted_message(fit.diagnostics, self.tol,
-                                        np.abs(np.asarray(fit.slices)).max(axis=(0, 1)))
-            if message:
-                warnings.warn(message, AccuracyWarning, stacklevel=2)
+        message = untrusted_message(fit.diagnostics, self.tol,
+                                    np.abs(np.asarray(fit.slices)).max(axis=(0, 1)))
+        if message:
+            warnings.warn(message, AccuracyWarning, stacklevel=2)
         self.fit_ = fit
         self.xeq_ = model.xeq
         self.eigenvalues_ = model.eigenvalues
         self.left_eigenvectors_ = model.left_eigenvectors
         self._last_params = dict(merged)
-        return fit
+        return fit, message
 
     @property
     def linearization_(self) -> ct.StateSpace:
@@ -379,10 +385,11 @@ class KoopmanReach:
             if any(isinstance(v, Interval) for v in merged.values()):
                 sets = build_union(self, S, ts, sign, merged)
             else:
-                fit = self._get_fit(S, ts, sign, merged)
+                fit, untrusted = self._get_fit(S, ts, sign, merged)
                 labels = tuple(self.sys.state_labels)
                 units = getattr(self.sys, "state_units", None)
-                sets = [ReachableSet(fit, tk, self.method, merged, labels, units) for tk in ts]
+                sets = [ReachableSet(fit, tk, self.method, merged, labels, units,
+                                     untrusted=untrusted) for tk in ts]
             sets = apply_guarantee(self, sets, guarantee)
         return sets if np.ndim(t) else sets[0]
 

@@ -47,9 +47,12 @@ class ReachableSet(Set):
     What it promises: membership is decided by the fitted flow map, whose
     validated boundary error (`diagnostics.boundary_error`, the mean distance
     from the base set's boundary of accurately flowed boundary states pulled
-    back, relative to the set's size) is at most ``tol`` unless
-    `AccuracyWarning` was issued; states misclassified by such a set lie
-    within about that distance of the true boundary.  It is not an outer
+    back, relative to the set's size) is at most ``tol``, or at most
+    ``fit.warn_factor·tol`` (4·tol) where the refinement could not reach
+    ``tol``; states misclassified by such a set lie within about that
+    distance of the true boundary.  Above that it is `untrusted`: an
+    `AccuracyWarning` says so whenever such a set is made (a fit reused by
+    later queries included) and whenever it is loaded.  It is not an outer
     approximation: ask for ``guarantee=`` for one.
 
     Attributes
@@ -64,11 +67,16 @@ class ReachableSet(Set):
         The parameter values it was computed for.
     diagnostics : FitDiagnostics
         The diagnostics of the fit behind it.
+    untrusted : str or None
+        The `AccuracyWarning` text of a fit whose boundary error exceeds
+        ``fit.warn_factor·tol``: its answers cannot be trusted.  None
+        otherwise.
     """
 
     def __init__(self, fit: Fit, t: float, method: str, params: Mapping[str, float],
                  state_labels: tuple[str, ...] | None = None,
-                 state_units: tuple[str, ...] | None = None) -> None:
+                 state_units: tuple[str, ...] | None = None, *,
+                 untrusted: str | None = None) -> None:
         self._fit = fit
         self.base_set = fit.base_set
         self.t = float(t)
@@ -76,6 +84,7 @@ class ReachableSet(Set):
         self.method = method
         self.params = dict(params)
         self.diagnostics = fit.diagnostics
+        self.untrusted = untrusted
         self._labels = state_labels
         self._units = state_units
         self._projections: dict[tuple, ProjectedSet] = {}
@@ -169,11 +178,15 @@ class ReachableSet(Set):
     def level(self, X: ArrayLike) -> FloatArray:
         """Level function, <= 0 inside, for states X (N, n).
 
-        The level is NaN (outside) where the fitted pre-image lies in the
-        base set but its chain passed where the eigenfunctions fold
-        (docs/method.md §4, "Folds"; with an `AccuracyWarning`); with
-        ``method='modes'``, where the expansion says inside but the state's
-        pre-image leaves the region the modes were fitted on.
+        The level is NaN (outside) where the state is outside by a test
+        that gives no value: where its pull-back leaves the region the data
+        trajectories start from (a segment's start box, `Conjugacy.trace`;
+        far states, without a warning: the data cover the tube), and where
+        the fitted pre-image lies in the base set but its chain passed where
+        the eigenfunctions fold (docs/method.md §4, "Folds"; with an
+        `AccuracyWarning`); with ``method='modes'``, where the expansion
+        says inside but the state's pre-image leaves the region the modes
+        were fitted on.
         """
         X = self._check_points(X)
         if self.method == "modes":
@@ -458,19 +471,29 @@ class ReachableSet(Set):
                 "params": {k: float(v) for k, v in self.params.items()},
                 "state_labels": self.state_labels,
                 "state_units": self.state_units,
+                "untrusted": self.untrusted,
                 "fit": fit_record(self._fit, f"{prefix}.fit", arrays),
                 "base": self.base_set.to_record(f"{prefix}.base", arrays)}
 
     @classmethod
     def from_record(cls, meta: dict[str, Any], prefix: str, arrays: Any,
                     load: Any) -> ReachableSet:
-        """Rebuild from `to_record`'s output; see `Set.from_record`."""
+        """Rebuild from `to_record`'s output; see `Set.from_record`.
+
+        An `untrusted` set says so again, with an `AccuracyWarning` (files
+        written before sets recorded it load as trusted).
+        """
         base = load(meta["base"], f"{prefix}.base", arrays)
         fit = fit_from_record(meta["fit"], f"{prefix}.fit", arrays, base)
         labels, units = meta["state_labels"], meta["state_units"]
+        untrusted = meta.get("untrusted")
+        if untrusted:
+            warnings.warn(f"a loaded {('forward' if fit.sign > 0 else 'backward')} set "
+                          f"(t={float(meta['t']):g}): {untrusted}", AccuracyWarning,
+                          stacklevel=4)
         return cls(fit, meta["t"], meta["method"], meta["params"],
                    None if labels is None else tuple(labels),
-                   None if units is None else tuple(units))
+                   None if units is None else tuple(units), untrusted=untrusted)
 
     def plot(self, *args: Any, **kwargs: Any) -> ct.ControlPlot:
         """Plot this set's projection; see `koopreach.reachable_set_plot`.

@@ -218,7 +218,7 @@ class HiddenMinimization:
             them once per `resolution`, `margin` and
             ``projection.trust_level`` (like its anchors, they assume the set
             does not change); later calls return copies and issue the
-            warnings of the tracing again.
+            tracing's warnings again (each distinct one once).
 
         Raises
         ------
@@ -238,7 +238,9 @@ class HiddenMinimization:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 curves = self._trace(nu, nv, float(margin))
-            self._curves[key] = curves, [(w.category, str(w.message)) for w in caught]
+            # Each distinct warning once: the trace queries the set many times.
+            self._curves[key] = curves, list(dict.fromkeys((w.category, str(w.message))
+                                                           for w in caught))
         curves, issued = self._curves[key]
         for category, message in issued:
             warnings.warn(message, category, stacklevel=2)
