@@ -247,6 +247,41 @@ def test_non_origin_equilibrium_found():
     np.testing.assert_allclose(reach.xeq_, [1.0, 0.0], atol=1e-8)
 
 
+def _double_well(t, x, u, p):
+    return np.array([x[1], x[0] - x[0] ** 3 - 0.5 * x[1]])
+
+
+def test_a_set_in_one_well_gets_that_well_not_the_saddle_between():
+    """Double-well oscillator: wells at x = ±1, a saddle at the origin.
+
+    Before: the origin (an equilibrium) was taken, and a ball in the right
+    well's basin got 85 % shell agreement at 1.5 s with an AccuracyWarning.
+    Now the stable equilibrium the set's centre settles at is taken, per set
+    (the same estimator serves both wells), and the sets agree with DOP853
+    (tests/truth.py) on at least 99.9 % of a ±5 % shell, without a warning.
+    """
+    sys = ct.nlsys(_double_well, states=2, inputs=0, name="double_well")
+    reach = kr.KoopmanReach(sys)
+    for center, well in (([1.2, 0.2], 1.0), ([-1.3, -0.1], -1.0)):
+        R = reach.forward(kr.Ball(center, 0.2), 1.5)
+        np.testing.assert_allclose(reach.xeq_, [well, 0.0], atol=1e-9)
+        # python-control's linearize differences with a 1e-6 step: 3e-6 off.
+        np.testing.assert_allclose(reach.linearization_.A, [[0, 1], [-2, -0.5]], atol=1e-5)
+        assert agreement([R], vector_field(sys), np.array(center), 0.2, [1.5], "forward",
+                         n=4000)[0] >= 0.999
+
+
+def test_an_unstable_origin_is_kept_where_the_centre_settles_nowhere():
+    """x' = x + x³ (with a damped second state): the centre escapes; the origin stays."""
+    from koopreach.estimator.model import make_model
+
+    def f(t, x, u, p):
+        return np.array([x[0] + x[0] ** 3, -x[1]])
+    sys = ct.nlsys(f, states=2, inputs=0)
+    model = make_model(sys, None, np.zeros(0), {}, np.array([0.5, 0.5]))
+    np.testing.assert_array_equal(model.xeq, [0.0, 0.0])
+
+
 @pytest.mark.parametrize("A, match", [
     (np.array([[0.0, 1.0], [-1.0, 0.0]]), "not hyperbolic"),
     (np.array([[-1.0, 1.0], [0.0, -1.0]]), "not diagonalizable"),

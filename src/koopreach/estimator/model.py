@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import control as ct
 import numpy as np
+from scipy.integrate import solve_ivp
 
 from .._typing import FloatArray
 from ..koopman.spectrum import spectrum
@@ -67,6 +68,58 @@ def _operating_point(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
         "the sets are analysed around")
 
 
+#: `_attractor`: the longest simulation (s) and the most field evaluations
+#: spent looking for the equilibrium a state settles at.
+_SETTLE_TIME, _SETTLE_EVALUATIONS = 1e4, 20000
+
+
+def _stable(F: VectorField, x: FloatArray) -> bool:
+    """Whether every eigenvalue of ``Df(x)`` has a negative real part."""
+    return bool(np.all(np.linalg.eigvals(F.jacobian(x)).real < 0))
+
+
+def _attractor(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
+               params: Mapping[str, float], start: FloatArray) -> FloatArray | None:
+    """The stable equilibrium the state `start` settles at, or None.
+
+    The state is simulated (LSODA: the approach to an equilibrium is stiff
+    when its time scales differ) until the field is small, and the end point
+    is polished by `control.find_operating_point`.  None when it does not
+    settle within `_SETTLE_TIME` s and `_SETTLE_EVALUATIONS` evaluations, or
+    escapes, or settles where the equilibrium is not stable.
+    """
+    count = 0
+
+    def rhs(t: float, x: FloatArray) -> FloatArray:
+        nonlocal count
+        count += 1
+        if count > _SETTLE_EVALUATIONS:
+            raise _Unsettled
+        return F(x)
+
+    def settled(t: float, x: FloatArray) -> float:
+        return float(np.linalg.norm(F(x))) - 1e-6 * max(1.0, float(np.linalg.norm(x)))
+
+    settled.terminal = True  # type: ignore[attr-defined]
+    try:
+        with np.errstate(all="ignore"):
+            sol = solve_ivp(rhs, (0.0, _SETTLE_TIME), np.asarray(start, float), method="LSODA",
+                            rtol=1e-6, atol=1e-9, events=settled)
+    except (_Unsettled, ValueError, ArithmeticError):
+        return None
+    if sol.status != 1 or not np.all(np.isfinite(sol.y[:, -1])):
+        return None
+    try:
+        x = _operating_point(sys, F, ueq, params, [sol.y[:, -1]])
+    except ValueError:
+        return None
+    return x if _stable(F, x) else None
+
+
+class _Unsettled(Exception):
+    """`_attractor`'s simulation spent its evaluations without settling."""
+
+
 def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
                params: Mapping[str, float], start: FloatArray | None = None) -> Model:
     """The `Model` of `sys` at `params`, its equilibrium found or checked.
@@ -78,6 +131,11 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
     xeq : array_like or None
         The equilibrium, or None to take the origin if it is one, else search
         with `control.find_operating_point` from the origin and from `start`.
+        When that equilibrium is not stable (or none is found) and `start`
+        is given, the stable equilibrium `start` settles at is taken instead
+        if there is one: the base set lies in its basin, where its
+        eigenfunctions hold (a double-well oscillator's set near one well,
+        whose origin is a saddle).
     ueq : ndarray (ninputs,)
         The constant input.
     params : dict
@@ -108,13 +166,32 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
         if not _is_equilibrium(F, x):
             raise ValueError(f"xeq={x.tolist()} is not an equilibrium: |f(xeq, ueq)| = "
                              f"{np.linalg.norm(F(x)):.3g}")
-    elif _is_equilibrium(F, np.zeros(n)):
-        x = np.zeros(n)
     else:
-        starts = [np.zeros(n)] + ([np.asarray(start, float)] if start is not None else [])
-        x = _operating_point(sys, F, ueq, params, starts)
+        x = _default_equilibrium(sys, F, ueq, params, start)
     A = F.jacobian(x)
     if not np.all(np.isfinite(A)):
         raise ValueError(f"the Jacobian of {sys.name!r} at xeq={x.tolist()} is not finite")
     lam, W, _ = spectrum(A)
     return Model(F, x, A, lam, W)
+
+
+def _default_equilibrium(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
+                         params: Mapping[str, float], start: FloatArray | None) -> FloatArray:
+    """`make_model`'s equilibrium when none is given (see its `xeq`)."""
+    n = sys.nstates
+    x, failure = None, None
+    if _is_equilibrium(F, np.zeros(n)):
+        x = np.zeros(n)
+    else:
+        starts = [np.zeros(n)] + ([np.asarray(start, float)] if start is not None else [])
+        try:
+            x = _operating_point(sys, F, ueq, params, starts)
+        except ValueError as exc:
+            failure = exc
+    if start is not None and (x is None or not _stable(F, x)):
+        settled = _attractor(sys, F, ueq, params, np.asarray(start, float))
+        if settled is not None:
+            return settled
+    if x is None:
+        raise failure  # type: ignore[misc]
+    return x

@@ -49,7 +49,12 @@ class KoopmanReach:
     xeq : array_like, optional
         Hyperbolic equilibrium.  Default: the origin if it is one, else
         `control.find_operating_point` started from the origin, then from the
-        query set's centre; ValueError (asking for `xeq`) when both fail.
+        query set's centre.  When that equilibrium is not stable, or none is
+        found, the stable equilibrium the set's centre settles at (simulated
+        until the field is small, then polished) is taken if there is one —
+        the set lies in its basin, where its eigenfunctions hold (a
+        double-well oscillator's set in one well: the origin between the
+        wells is a saddle).  ValueError (asking for `xeq`) when all fail.
     ueq : array_like, optional
         Constant input (default zeros).
     params : dict, optional
@@ -209,7 +214,11 @@ class KoopmanReach:
         return params_key(merged), frozen(self.xeq), frozen(self.ueq)
 
     def _model(self, merged: Mapping[str, float], start: FloatArray | None = None) -> Model:
+        # Without xeq the equilibrium may depend on the set (the one its centre
+        # settles at, see `make_model`): the centre is part of the key.
         key = self._model_key(merged)
+        if self.xeq is None and start is not None:
+            key = (*key, tuple(np.asarray(start, float).tolist()))
         if key not in self._models:
             ueq = np.zeros(self.sys.ninputs) if self.ueq is None else np.asarray(self.ueq,
                                                                                 float)
@@ -261,7 +270,8 @@ class KoopmanReach:
             raise ValueError(f"the set has dimension {S.ndim}, the system {self.sys.nstates} "
                              "states")
         lo, hi = (np.asarray(b, float) for b in S.bounds())
-        model = self._model(merged, 0.5 * (lo + hi))
+        center = 0.5 * (lo + hi)
+        model = self._model(merged, center)
         horizon = float(ts.max())
         key = (sign, self._model_key(merged), self._options(), fit_settings())
         for k, fit in self._fits:
@@ -277,6 +287,7 @@ class KoopmanReach:
         if message:
             warnings.warn(message, AccuracyWarning, stacklevel=2)
         self.fit_ = fit
+        self._last_start = center
         self.xeq_ = model.xeq
         self.eigenvalues_ = model.eigenvalues
         self.left_eigenvectors_ = model.left_eigenvectors
@@ -291,7 +302,7 @@ class KoopmanReach:
         (``ControlDimension``); that case gets a single zero input column.
         """
         merged = self._last_params
-        model = self._model(merged)
+        model = self._model(merged, self._last_start)
         ueq = np.zeros(self.sys.ninputs) if self.ueq is None else np.asarray(self.ueq, float)
         if self.sys.nstates == 1 and self.sys.ninputs == 0:
             n = self.sys.noutputs
