@@ -205,9 +205,10 @@ def test_every_set_of_an_untrusted_fit_warns_and_says_so(tmp_path):
     with pytest.warns(kr.AccuracyWarning, match="boundary error"):
         R = reach.forward(PAPER_BALL, 0.5)
     assert R.untrusted is not None and "cannot be trusted" in R.untrusted
-    with pytest.warns(kr.AccuracyWarning, match="boundary error"):
+    with pytest.warns(kr.AccuracyWarning, match="boundary error") as seen:
         again = reach.forward(PAPER_BALL, 0.25)  # the same fit, reused
     assert again.fit is R.fit and again.untrusted == R.untrusted
+    assert [w.filename for w in seen] == [__file__]  # the user's line, not reach.py's
     path = tmp_path / "untrusted.npz"
     R.save(path)
     with pytest.warns(kr.AccuracyWarning, match="a loaded forward set .* cannot be trusted"):
@@ -255,31 +256,79 @@ def test_a_set_in_one_well_gets_that_well_not_the_saddle_between():
     """Double-well oscillator: wells at x = ±1, a saddle at the origin.
 
     Before: the origin (an equilibrium) was taken, and a ball in the right
-    well's basin got 85 % shell agreement at 1.5 s with an AccuracyWarning.
-    Now the stable equilibrium the set's centre settles at is taken, per set
-    (the same estimator serves both wells), and the sets agree with DOP853
-    (tests/truth.py) on at least 99.9 % of a ±5 % shell, without a warning.
+    well's basin got 85 % shell agreement at 1.5 s with an AccuracyWarning
+    (51 % for a ball centred on the well).  Now the stable equilibrium the
+    set's centre settles at is taken, per set (the same estimator serves
+    both wells), and the sets agree with DOP853 (tests/truth.py) on at least
+    99.9 % of a ±5 % shell, without a warning.  A ball around the saddle
+    keeps it (99.98 % before and after).
     """
     sys = ct.nlsys(_double_well, states=2, inputs=0, name="double_well")
     reach = kr.KoopmanReach(sys)
-    for center, well in (([1.2, 0.2], 1.0), ([-1.3, -0.1], -1.0)):
+    for center, well in (([1.2, 0.2], 1.0), ([-1.3, -0.1], -1.0), ([1.0, 0.0], 1.0),
+                         ([0.1, 0.0], 0.0)):
         R = reach.forward(kr.Ball(center, 0.2), 1.5)
         np.testing.assert_allclose(reach.xeq_, [well, 0.0], atol=1e-9)
         # python-control's linearize differences with a 1e-6 step: 3e-6 off.
-        np.testing.assert_allclose(reach.linearization_.A, [[0, 1], [-2, -0.5]], atol=1e-5)
+        np.testing.assert_allclose(reach.linearization_.A,
+                                   [[0, 1], [1 - 3 * well ** 2, -0.5]], atol=1e-5)
         assert agreement([R], vector_field(sys), np.array(center), 0.2, [1.5], "forward",
                          n=4000)[0] >= 0.999
 
 
-def test_an_unstable_origin_is_kept_where_the_centre_settles_nowhere():
-    """x' = x + x³ (with a damped second state): the centre escapes; the origin stays."""
-    from koopreach.estimator.model import make_model
+def _source_and_node(t, x, u, p):
+    return np.array([x[0] * (1 - x[0] ** 2), x[1] * (1 - x[1] ** 2)])
 
-    def f(t, x, u, p):
-        return np.array([x[0] + x[0] ** 3, -x[1]])
-    sys = ct.nlsys(f, states=2, inputs=0)
-    model = make_model(sys, None, np.zeros(0), {}, np.array([0.5, 0.5]))
-    np.testing.assert_array_equal(model.xeq, [0.0, 0.0])
+
+def test_a_backward_set_keeps_the_source_its_tube_runs_into():
+    """A source at the origin, a stable node at (1, 1): backward sets near the source.
+
+    The backward tube runs under −f, for which the source is stable: it is
+    kept, whichever node the set's centre settles at forward in time (a
+    first version of the rule took (1, 1) and agreed on 50-59 %).
+    """
+    sys = ct.nlsys(_source_and_node, states=2, inputs=0)
+    for center in ([0.1, 0.1], [0.3, 0.3]):
+        reach = kr.KoopmanReach(sys)
+        R = reach.backward(kr.Ball(center, 0.2), 1.0)
+        np.testing.assert_array_equal(reach.xeq_, [0.0, 0.0])
+        assert agreement([R], vector_field(sys), np.array(center), 0.2, [1.0], "backward",
+                         n=4000)[0] >= 0.999
+
+
+def _escape(t, x, u, p):
+    return np.array([x[0] + x[0] ** 3, -x[1]])
+
+
+def _three(t, x, u, p):
+    return np.array([x[0] * (x[0] - 1) * (x[0] - 2), -x[1]])
+
+
+def _badly_scaled(t, x, u, p):
+    return np.array([-1e6 * x[0] + x[1], -1e-3 * x[1]])
+
+
+def test_the_default_equilibrium_needs_a_stable_settling_point():
+    """Where the centre settles nowhere or at an unstable equilibrium, the old rule stands.
+
+    x₁' = x₁ + x₁³ escapes; x₁' = x₁(x₁ − 1)(x₁ − 2) has an unstable origin,
+    a stable point at 1 and an unstable one at 2, where a centre at rest
+    stays.  A badly scaled stable system settles at its origin (within the
+    simulation's tolerance, then polished by Newton's method).
+    """
+    from koopreach.estimator.model import _attractor, make_model
+
+    for f, center in ((_escape, [0.5, 0.5]), (_three, [2.0, 0.0])):
+        sys = ct.nlsys(f, states=2, inputs=0)
+        box = (np.array(center) - 0.1, np.array(center) + 0.1)
+        np.testing.assert_array_equal(make_model(sys, None, np.zeros(0), {}, box).xeq, [0, 0])
+    sys = ct.nlsys(_three, states=2, inputs=0)
+    box = (np.array([1.3, -0.1]), np.array([1.5, 0.1]))
+    np.testing.assert_allclose(make_model(sys, None, np.zeros(0), {}, box).xeq, [1.0, 0.0],
+                               atol=1e-12)
+    scaled = vector_field(ct.nlsys(_badly_scaled, states=2, inputs=0))
+    np.testing.assert_allclose(_attractor(scaled, np.array([1.0, 1.0]), 1), [0.0, 0.0],
+                               atol=1e-12)
 
 
 @pytest.mark.parametrize("A, match", [

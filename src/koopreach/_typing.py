@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 import operator
 from collections.abc import Sequence
 
@@ -72,10 +73,15 @@ def check_sign(direction: str) -> int:
 def check_times(t: float | Sequence[float]) -> FloatArray:
     """Times as a 1-D array of finite non-negative values (s), else ValueError naming `t`.
 
-    Numbers only: a string (``"1"``) or a bool is refused, not converted.
+    Real numbers only: a string (``"1"``) or a bool, alone or in a list, is
+    refused, not converted.
     """
     try:
-        if np.asarray(t).dtype.kind not in "iuf":
+        values = list(t) if isinstance(t, list | tuple) else [t]
+        if any(isinstance(v, str | bytes | bool | np.bool_) or (
+                np.ndim(v) == 0 and not isinstance(v, numbers.Real)) for v in values):
+            raise TypeError
+        if np.asarray(t).dtype.kind not in "iufO":
             raise TypeError
         ts = np.atleast_1d(np.asarray(t, float))
     except (TypeError, ValueError):

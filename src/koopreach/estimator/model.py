@@ -69,25 +69,30 @@ def _operating_point(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
 
 
 #: `_attractor`: the longest simulation (s) and the most field evaluations
-#: spent looking for the equilibrium a state settles at.
-_SETTLE_TIME, _SETTLE_EVALUATIONS = 1e4, 20000
+#: spent looking for the equilibrium a state settles at (a state that does
+#: not settle, on a limit cycle say, costs at most these: 0.03-0.04 s for a
+#: two-state Van der Pol oscillator).
+_SETTLE_TIME, _SETTLE_EVALUATIONS = 1e4, 1000
+#: `_attractor`'s simulation stops where ``|f(x)| <= _SETTLE_SPEED·max(1, |x|)``;
+#: Newton's method takes it from there to the equilibrium.
+_SETTLE_SPEED = 1e-4
 
 
-def _stable(F: VectorField, x: FloatArray) -> bool:
-    """Whether every eigenvalue of ``Df(x)`` has a negative real part."""
-    return bool(np.all(np.linalg.eigvals(F.jacobian(x)).real < 0))
+def _stable(F: VectorField, x: FloatArray, sign: int) -> bool:
+    """Whether every eigenvalue of ``sign·Df(x)`` has a negative real part."""
+    return bool(np.all((sign * np.linalg.eigvals(F.jacobian(x))).real < 0))
 
 
-def _attractor(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
-               params: Mapping[str, float], start: FloatArray) -> FloatArray | None:
-    """The stable equilibrium the state `start` settles at, or None.
+def _attractor(F: VectorField, start: FloatArray, sign: int) -> FloatArray | None:
+    """The equilibrium `start` settles at under ``dx/dt = sign·f(x)``, if stable there; or None.
 
     The state is simulated (LSODA: the approach to an equilibrium is stiff
-    when its time scales differ) until the field is small, and the end point
-    is polished by `control.find_operating_point`.  None when it does not
-    settle within `_SETTLE_TIME` s and `_SETTLE_EVALUATIONS` evaluations, or
-    escapes, or settles where the equilibrium is not stable.
+    when its time scales differ) until the field is small, then polished by
+    Newton's method.  None when it does not settle within `_SETTLE_TIME` s
+    and `_SETTLE_EVALUATIONS` evaluations, escapes, or settles where the
+    equilibrium is not stable under ``sign·f``.
     """
+    start = np.asarray(start, float)
     count = 0
 
     def rhs(t: float, x: FloatArray) -> FloatArray:
@@ -95,25 +100,37 @@ def _attractor(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
         count += 1
         if count > _SETTLE_EVALUATIONS:
             raise _Unsettled
-        return F(x)
+        return sign * F(x)
 
     def settled(t: float, x: FloatArray) -> float:
-        return float(np.linalg.norm(F(x))) - 1e-6 * max(1.0, float(np.linalg.norm(x)))
+        return float(np.linalg.norm(F(x))) - _SETTLE_SPEED * max(1.0, float(np.linalg.norm(x)))
 
-    settled.terminal = True  # type: ignore[attr-defined]
-    try:
-        with np.errstate(all="ignore"):
-            sol = solve_ivp(rhs, (0.0, _SETTLE_TIME), np.asarray(start, float), method="LSODA",
-                            rtol=1e-6, atol=1e-9, events=settled)
-    except (_Unsettled, ValueError, ArithmeticError):
+    def escaped(t: float, x: FloatArray) -> float:
+        return 1e6 * (1.0 + float(np.linalg.norm(start))) - float(np.linalg.norm(x))
+
+    settled.terminal = escaped.terminal = True  # type: ignore[attr-defined]
+    x = start
+    with np.errstate(all="ignore"):
+        if settled(0.0, start) > 0:  # a start already at rest has no event to fire
+            try:
+                sol = solve_ivp(rhs, (0.0, _SETTLE_TIME), start, method="LSODA", rtol=1e-6,
+                                atol=1e-9, events=(settled, escaped))
+            except (_Unsettled, ValueError, ArithmeticError):
+                return None
+            if sol.status != 1 or sol.t_events[0].size == 0:
+                return None
+            x = sol.y[:, -1]
+        try:  # polished to rounding: |f| small is not yet the equilibrium of a stiff field
+            for _ in range(30):
+                step = np.linalg.solve(F.jacobian(x), F(x))
+                x = x - step
+                if not np.linalg.norm(step) > 1e-12 * max(1.0, float(np.linalg.norm(x))):
+                    break
+        except np.linalg.LinAlgError:
+            return None
+    if not (np.all(np.isfinite(x)) and _is_equilibrium(F, x)):
         return None
-    if sol.status != 1 or not np.all(np.isfinite(sol.y[:, -1])):
-        return None
-    try:
-        x = _operating_point(sys, F, ueq, params, [sol.y[:, -1]])
-    except ValueError:
-        return None
-    return x if _stable(F, x) else None
+    return x if _stable(F, x, sign) else None
 
 
 class _Unsettled(Exception):
@@ -121,7 +138,8 @@ class _Unsettled(Exception):
 
 
 def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
-               params: Mapping[str, float], start: FloatArray | None = None) -> Model:
+               params: Mapping[str, float],
+               bounds: tuple[FloatArray, FloatArray] | None = None, sign: int = 1) -> Model:
     """The `Model` of `sys` at `params`, its equilibrium found or checked.
 
     Parameters
@@ -130,18 +148,21 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
         The system.
     xeq : array_like or None
         The equilibrium, or None to take the origin if it is one, else search
-        with `control.find_operating_point` from the origin and from `start`.
-        When that equilibrium is not stable (or none is found) and `start`
-        is given, the stable equilibrium `start` settles at is taken instead
-        if there is one: the base set lies in its basin, where its
-        eigenfunctions hold (a double-well oscillator's set near one well,
-        whose origin is a saddle).
+        with `control.find_operating_point` from the origin and from the
+        query set's centre.  Where that equilibrium is not stable in the
+        query's direction (for ``sign·f``) and lies outside the set's
+        `bounds` (or none is found), the equilibrium the set's centre settles
+        at under ``sign·f`` is taken instead when it is stable there: the set
+        lies in its basin, where its eigenfunctions hold (a double-well
+        oscillator's forward set in one well, whose origin is a saddle).
     ueq : ndarray (ninputs,)
         The constant input.
     params : dict
         Parameter values (validated by the caller).
-    start : ndarray (n,), optional
-        A second starting point of the search (the query set's centre).
+    bounds : (ndarray (n,), ndarray (n,)), optional
+        The query set's bounds: its centre starts the searches.
+    sign : int, optional
+        +1 for forward sets, −1 for backward ones (whose tube runs under −f).
 
     Returns
     -------
@@ -167,7 +188,7 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
             raise ValueError(f"xeq={x.tolist()} is not an equilibrium: |f(xeq, ueq)| = "
                              f"{np.linalg.norm(F(x)):.3g}")
     else:
-        x = _default_equilibrium(sys, F, ueq, params, start)
+        x = _default_equilibrium(sys, F, ueq, params, bounds, sign)
     A = F.jacobian(x)
     if not np.all(np.isfinite(A)):
         raise ValueError(f"the Jacobian of {sys.name!r} at xeq={x.tolist()} is not finite")
@@ -176,20 +197,26 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
 
 
 def _default_equilibrium(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
-                         params: Mapping[str, float], start: FloatArray | None) -> FloatArray:
+                         params: Mapping[str, float],
+                         bounds: tuple[FloatArray, FloatArray] | None, sign: int) -> FloatArray:
     """`make_model`'s equilibrium when none is given (see its `xeq`)."""
     n = sys.nstates
+    start = None if bounds is None else 0.5 * (np.asarray(bounds[0], float)
+                                               + np.asarray(bounds[1], float))
     x, failure = None, None
     if _is_equilibrium(F, np.zeros(n)):
         x = np.zeros(n)
     else:
-        starts = [np.zeros(n)] + ([np.asarray(start, float)] if start is not None else [])
+        starts = [np.zeros(n)] + ([start] if start is not None else [])
         try:
             x = _operating_point(sys, F, ueq, params, starts)
         except ValueError as exc:
             failure = exc
-    if start is not None and (x is None or not _stable(F, x)):
-        settled = _attractor(sys, F, ueq, params, np.asarray(start, float))
+    # An unstable equilibrium within the set's bounds is the set's own (a set
+    # around a saddle): kept.  Elsewhere its eigenfunctions do not reach the set.
+    if bounds is not None and (x is None or not (
+            _stable(F, x, sign) or np.all((bounds[0] <= x) & (x <= bounds[1])))):
+        settled = _attractor(F, start, sign)
         if settled is not None:
             return settled
     if x is None:

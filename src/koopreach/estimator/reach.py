@@ -49,12 +49,14 @@ class KoopmanReach:
     xeq : array_like, optional
         Hyperbolic equilibrium.  Default: the origin if it is one, else
         `control.find_operating_point` started from the origin, then from the
-        query set's centre.  When that equilibrium is not stable, or none is
-        found, the stable equilibrium the set's centre settles at (simulated
-        until the field is small, then polished) is taken if there is one —
-        the set lies in its basin, where its eigenfunctions hold (a
-        double-well oscillator's set in one well: the origin between the
-        wells is a saddle).  ValueError (asking for `xeq`) when all fail.
+        query set's centre.  Where that equilibrium is not stable in the
+        query's direction (``f`` forward, ``−f`` backward) and lies outside
+        the set's bounds, or none is found, the equilibrium the set's centre
+        settles at in that direction is taken if it is stable there — the
+        set lies in its basin, where its eigenfunctions hold (a double-well
+        oscillator's set in one well: the origin between the wells is a
+        saddle; docs/method.md §1).  ValueError (asking for `xeq`) when all
+        fail.
     ueq : array_like, optional
         Constant input (default zeros).
     params : dict, optional
@@ -213,18 +215,20 @@ class KoopmanReach:
 
         return params_key(merged), frozen(self.xeq), frozen(self.ueq)
 
-    def _model(self, merged: Mapping[str, float], start: FloatArray | None = None) -> Model:
-        # Without xeq the equilibrium may depend on the set (the one its centre
-        # settles at, see `make_model`): the centre is part of the key.
+    def _model(self, merged: Mapping[str, float],
+               bounds: tuple[FloatArray, FloatArray] | None = None, sign: int = 1) -> Model:
+        # Without xeq the equilibrium may depend on the set and the direction
+        # (the one the set's centre settles at, see `make_model`): both are
+        # part of the key.
         key = self._model_key(merged)
-        if self.xeq is None and start is not None:
-            key = (*key, tuple(np.asarray(start, float).tolist()))
+        if self.xeq is None and bounds is not None:
+            key = (*key, sign, tuple(np.concatenate(bounds).tolist()))
         if key not in self._models:
             ueq = np.zeros(self.sys.ninputs) if self.ueq is None else np.asarray(self.ueq,
                                                                                 float)
             if ueq.shape != (self.sys.ninputs,):
                 raise ValueError(f"ueq must have shape ({self.sys.ninputs},), got {ueq.shape}")
-            self._models[key] = make_model(self.sys, self.xeq, ueq, merged, start)
+            self._models[key] = make_model(self.sys, self.xeq, ueq, merged, bounds, sign)
         return self._models[key]
 
     # -- fitting ---------------------------------------------------------------
@@ -269,9 +273,8 @@ class KoopmanReach:
         if S.ndim != self.sys.nstates:
             raise ValueError(f"the set has dimension {S.ndim}, the system {self.sys.nstates} "
                              "states")
-        lo, hi = (np.asarray(b, float) for b in S.bounds())
-        center = 0.5 * (lo + hi)
-        model = self._model(merged, center)
+        bounds = tuple(np.asarray(b, float) for b in S.bounds())
+        model = self._model(merged, bounds, sign)
         horizon = float(ts.max())
         key = (sign, self._model_key(merged), self._options(), fit_settings())
         for k, fit in self._fits:
@@ -287,7 +290,7 @@ class KoopmanReach:
         if message:
             warnings.warn(message, AccuracyWarning, stacklevel=2)
         self.fit_ = fit
-        self._last_start = center
+        self._last_query = (bounds, sign)
         self.xeq_ = model.xeq
         self.eigenvalues_ = model.eigenvalues
         self.left_eigenvectors_ = model.left_eigenvectors
@@ -302,7 +305,9 @@ class KoopmanReach:
         (``ControlDimension``); that case gets a single zero input column.
         """
         merged = self._last_params
-        model = self._model(merged, self._last_start)
+        # Estimators pickled before the equilibrium depended on the set have
+        # no _last_query: their model is the parameters' alone.
+        model = self._model(merged, *getattr(self, "_last_query", ()))
         ueq = np.zeros(self.sys.ninputs) if self.ueq is None else np.asarray(self.ueq, float)
         if self.sys.nstates == 1 and self.sys.ninputs == 0:
             n = self.sys.noutputs
@@ -431,4 +436,5 @@ class _AggregatedWarnings(warnings.catch_warnings):
             text = messages[0] if len(messages) == 1 else (
                 f"{len(messages)} accuracy problems in this query; the first "
                 f"{min(len(messages), _SHOWN)}:\n- " + "\n- ".join(messages[:_SHOWN]))
-            warnings.warn(text, AccuracyWarning, stacklevel=3)
+            # __exit__, _query, forward (or fit), the caller.
+            warnings.warn(text, AccuracyWarning, stacklevel=4)
