@@ -257,11 +257,12 @@ def test_a_set_in_one_well_gets_that_well_not_the_saddle_between():
 
     Before: the origin (an equilibrium) was taken, and a ball in the right
     well's basin got 85 % shell agreement at 1.5 s with an AccuracyWarning
-    (52 % for a ball centred on the well, 98.3 % in the other well).  Now the stable equilibrium the
-    set's centre settles at is taken, per set (the same estimator serves
-    both wells), and the sets agree with DOP853 (tests/truth.py) on at least
-    99.9 % of a ±5 % shell, without a warning.  A ball around the saddle
-    keeps it (99.90 % of 2·10⁴ shell states before and after).
+    (52 % for a ball centred on the well, 98.3 % in the other well).  Now
+    the stable equilibrium the set's centre settles at is taken, per set
+    (the same estimator serves both wells), and the sets agree with DOP853
+    (tests/truth.py) on at least 99.9 % of a ±5 % shell, without a warning.
+    A ball around the saddle keeps it (99.90 % of 2·10⁴ shell states before
+    and after).
     """
     sys = ct.nlsys(_double_well, states=2, inputs=0, name="double_well")
     reach = kr.KoopmanReach(sys)
