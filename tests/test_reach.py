@@ -297,6 +297,53 @@ def test_a_backward_set_keeps_the_source_its_tube_runs_into():
                          n=4000)[0] >= 0.999
 
 
+def test_a_backward_set_around_a_well_keeps_the_well():
+    """Double well, a backward set whose ball holds the right well.
+
+    The saddle at the origin is not stable for −f, and the well is a source
+    for −f, so no settling point exists: the equilibrium within the set's
+    bounds is found by Newton's method from its centre (a first version of
+    the rule kept the saddle: 92.5 % and an AccuracyWarning).
+    """
+    sys = ct.nlsys(_double_well, states=2, inputs=0, name="double_well")
+    reach = kr.KoopmanReach(sys)
+    R = reach.backward(kr.Ball([1.1, 0.1], 0.15), 0.3)
+    np.testing.assert_allclose(reach.xeq_, [1.0, 0.0], atol=1e-12)
+    assert agreement([R], vector_field(sys), np.array([1.1, 0.1]), 0.15, [0.3], "backward",
+                     n=4000)[0] >= 0.999
+
+
+class _Field:
+    """A stand-in `VectorField` on one state: ``eps·(x − x³)``, failing below `floor`."""
+
+    def __init__(self, eps: float, floor: float = -np.inf) -> None:
+        self.eps, self.floor = eps, floor
+
+    def __call__(self, x):
+        if np.any(np.asarray(x) < self.floor):
+            raise ValueError("math domain error")
+        return self.eps * (x - x ** 3)
+
+    def jacobian(self, x):
+        return np.atleast_2d(self.eps * (1 - 3 * np.asarray(x, float) ** 2))
+
+
+def test_the_settling_point_is_where_the_state_flows_on_every_time_scale():
+    """A slow field (rates 1e-5 /s) settles at the well it flows to, and a failing field is None.
+
+    Before: the rest test was absolute, so every state of the slow field was
+    "at rest", and Newton's method from 0.55 jumped to the well at −1.  A
+    field raising where it is evaluated made `_attractor` raise.
+    """
+    from koopreach.estimator.model import _attractor
+
+    for eps in (1.0, 1e-5):
+        np.testing.assert_allclose(_attractor(_Field(eps), np.array([0.55]), 1), [1.0])
+        np.testing.assert_allclose(_attractor(_Field(eps), np.array([0.55]), -1), [0.0],
+                                   atol=1e-12)  # the source, stable for −f
+    assert _attractor(_Field(1.0, floor=1.0), np.array([0.55]), 1) is None
+
+
 def _escape(t, x, u, p):
     return np.array([x[0] + x[0] ** 3, -x[1]])
 
@@ -310,23 +357,26 @@ def _badly_scaled(t, x, u, p):
 
 
 def test_the_default_equilibrium_needs_a_stable_settling_point():
-    """Where the centre settles nowhere or at an unstable equilibrium, the old rule stands.
+    """Where the centre settles nowhere or at an unstable equilibrium, none is taken from it.
 
-    x₁' = x₁ + x₁³ escapes; x₁' = x₁(x₁ − 1)(x₁ − 2) has an unstable origin,
-    a stable point at 1 and an unstable one at 2, where a centre at rest
-    stays.  A badly scaled stable system settles at its origin (within the
-    simulation's tolerance, then polished by Newton's method).
+    x₁' = x₁ + x₁³ escapes: the origin stands.  x₁' = x₁(x₁ − 1)(x₁ − 2) has
+    an unstable origin, a stable point at 1 and an unstable one at 2: a set
+    flowing to 1 gets 1; a centre at rest at 2 settles at no stable point,
+    and a set around 2 gets 2, the equilibrium within its bounds.  A badly
+    scaled stable system settles at its origin (within the simulation's
+    tolerance, then polished by Newton's method).
     """
     from koopreach.estimator.model import _attractor, make_model
 
-    for f, center in ((_escape, [0.5, 0.5]), (_three, [2.0, 0.0])):
-        sys = ct.nlsys(f, states=2, inputs=0)
-        box = (np.array(center) - 0.1, np.array(center) + 0.1)
-        np.testing.assert_array_equal(make_model(sys, None, np.zeros(0), {}, box).xeq, [0, 0])
-    sys = ct.nlsys(_three, states=2, inputs=0)
-    box = (np.array([1.3, -0.1]), np.array([1.5, 0.1]))
-    np.testing.assert_allclose(make_model(sys, None, np.zeros(0), {}, box).xeq, [1.0, 0.0],
-                               atol=1e-12)
+    def default(f, lo, hi):
+        box = (np.array(lo, float), np.array(hi, float))
+        return make_model(ct.nlsys(f, states=2, inputs=0), None, np.zeros(0), {}, box).xeq
+
+    np.testing.assert_array_equal(default(_escape, [0.4, 0.4], [0.6, 0.6]), [0, 0])
+    np.testing.assert_allclose(default(_three, [1.3, -0.1], [1.5, 0.1]), [1, 0], atol=1e-12)
+    np.testing.assert_allclose(default(_three, [1.9, -0.1], [2.1, 0.1]), [2, 0], atol=1e-12)
+    three = vector_field(ct.nlsys(_three, states=2, inputs=0))
+    assert _attractor(three, np.array([2.0, 0.0]), 1) is None
     scaled = vector_field(ct.nlsys(_badly_scaled, states=2, inputs=0))
     np.testing.assert_allclose(_attractor(scaled, np.array([1.0, 1.0]), 1), [0.0, 0.0],
                                atol=1e-12)

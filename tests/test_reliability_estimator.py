@@ -80,9 +80,14 @@ def test_bad_arguments_name_themselves():
     with pytest.raises(ValueError, match="seed must be an integer"):
         kr.KoopmanReach(qc, seed=None)
     # Before: "1" was read as 1 s and True as 1 s.
-    for t in ("1", True, ["0.5"]):
+    for t in ("1", True, ["0.5"], [0.5, True]):
         with pytest.raises(ValueError, match="t must be a non-negative time"):
             kr.KoopmanReach(qc).forward(PAPER_BALL, t)
+    from fractions import Fraction
+
+    from koopreach._typing import check_times
+    for t in (np.array(0.5), [np.array(0.5), np.float32(1.0)], Fraction(1, 2), (0.1, 0.2)):
+        assert check_times(t).dtype == float
 
 
 def test_extreme_ball_radii():

@@ -77,12 +77,11 @@ def check_times(t: float | Sequence[float]) -> FloatArray:
     refused, not converted.
     """
     try:
-        values = list(t) if isinstance(t, list | tuple) else [t]
-        if any(isinstance(v, str | bytes | bool | np.bool_) or (
-                np.ndim(v) == 0 and not isinstance(v, numbers.Real)) for v in values):
-            raise TypeError
-        if np.asarray(t).dtype.kind not in "iufO":
-            raise TypeError
+        # Element by element as objects: numpy would turn [0.5, True] into floats.
+        for v in np.asarray(t, dtype=object).ravel():
+            v = v.item() if isinstance(v, np.ndarray) and v.ndim == 0 else v
+            if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Real):
+                raise TypeError
         ts = np.atleast_1d(np.asarray(t, float))
     except (TypeError, ValueError):
         raise ValueError(f"t must be a non-negative time or 1-D array of times, got "

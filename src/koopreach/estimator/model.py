@@ -68,14 +68,19 @@ def _operating_point(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
         "the sets are analysed around")
 
 
-#: `_attractor`: the longest simulation (s) and the most field evaluations
-#: spent looking for the equilibrium a state settles at (a state that does
-#: not settle, on a limit cycle say, costs at most these: 0.03-0.04 s for a
-#: two-state Van der Pol oscillator).
+#: `_attractor`: the longest simulation (in time scales: s over the slowest
+#: rate ``min |λ(Df(start))|`` where that is below 1 /s) and the most field
+#: evaluations spent looking for the equilibrium a state settles at (a
+#: state that does not settle, on a limit cycle say, costs at most these:
+#: 0.03-0.04 s for a two-state Van der Pol oscillator).
 _SETTLE_TIME, _SETTLE_EVALUATIONS = 1e4, 1000
-#: `_attractor`'s simulation stops where ``|f(x)| <= _SETTLE_SPEED·max(1, |x|)``;
-#: Newton's method takes it from there to the equilibrium.
-_SETTLE_SPEED = 1e-4
+#: `_attractor`'s simulation stops where the Newton-like distance estimate
+#: ``|Df(start)⁻¹ f(x)|`` is below this times ``max(1, |x|)``: as close to
+#: the equilibrium on every time scale (slow and stiff fields alike), from
+#: where Newton's method takes it there.
+_SETTLE_DISTANCE = 1e-3
+#: Failures of a user's field or of the linear algebra on a trial state.
+_FAILURES = (np.linalg.LinAlgError, ValueError, ArithmeticError)
 
 
 def _stable(F: VectorField, x: FloatArray, sign: int) -> bool:
@@ -83,17 +88,43 @@ def _stable(F: VectorField, x: FloatArray, sign: int) -> bool:
     return bool(np.all((sign * np.linalg.eigvals(F.jacobian(x))).real < 0))
 
 
+def _polished(F: VectorField, x: FloatArray, reach: float) -> FloatArray | None:
+    """The equilibrium Newton's method finds from x within `reach` of it (state units), or None."""
+    y = np.asarray(x, float)
+    try:
+        with np.errstate(all="ignore"):
+            for _ in range(30):
+                step = np.linalg.solve(F.jacobian(y), F(y))
+                y = y - step
+                if not np.linalg.norm(step) > 1e-12 * max(1.0, float(np.linalg.norm(y))):
+                    break
+    except _FAILURES:
+        return None
+    # Newton's method may jump to another root: only one next to x is x's.
+    if not (np.all(np.isfinite(y)) and np.linalg.norm(y - x) <= reach and _is_equilibrium(F, y)):
+        return None
+    return y
+
+
 def _attractor(F: VectorField, start: FloatArray, sign: int) -> FloatArray | None:
     """The equilibrium `start` settles at under ``dx/dt = sign·f(x)``, if stable there; or None.
 
     The state is simulated (LSODA: the approach to an equilibrium is stiff
-    when its time scales differ) until the field is small, then polished by
-    Newton's method.  None when it does not settle within `_SETTLE_TIME` s
-    and `_SETTLE_EVALUATIONS` evaluations, escapes, or settles where the
-    equilibrium is not stable under ``sign·f``.
+    when its time scales differ) until it is near an equilibrium on every
+    time scale (`_SETTLE_DISTANCE`), then polished by Newton's method.  None when it does
+    not settle within `_SETTLE_TIME` s and `_SETTLE_EVALUATIONS` evaluations,
+    escapes, or settles where the equilibrium is not stable under ``sign·f``.
     """
     start = np.asarray(start, float)
     count = 0
+    try:
+        with np.errstate(all="ignore"):
+            J0 = F.jacobian(start)
+            slowest = float(np.min(np.abs(np.linalg.eigvals(J0))))
+    except _FAILURES:
+        return None
+    if not (np.all(np.isfinite(J0)) and slowest > 0):
+        return None
 
     def rhs(t: float, x: FloatArray) -> FloatArray:
         nonlocal count
@@ -103,34 +134,27 @@ def _attractor(F: VectorField, start: FloatArray, sign: int) -> FloatArray | Non
         return sign * F(x)
 
     def settled(t: float, x: FloatArray) -> float:
-        return float(np.linalg.norm(F(x))) - _SETTLE_SPEED * max(1.0, float(np.linalg.norm(x)))
+        distance = float(np.linalg.norm(np.linalg.solve(J0, F(x))))
+        return distance - _SETTLE_DISTANCE * max(1.0, float(np.linalg.norm(x)))
 
     def escaped(t: float, x: FloatArray) -> float:
         return 1e6 * (1.0 + float(np.linalg.norm(start))) - float(np.linalg.norm(x))
 
     settled.terminal = escaped.terminal = True  # type: ignore[attr-defined]
     x = start
-    with np.errstate(all="ignore"):
-        if settled(0.0, start) > 0:  # a start already at rest has no event to fire
-            try:
-                sol = solve_ivp(rhs, (0.0, _SETTLE_TIME), start, method="LSODA", rtol=1e-6,
+    try:
+        with np.errstate(all="ignore"):
+            if settled(0.0, start) > 0:  # a start already at rest has no event to fire
+                horizon = _SETTLE_TIME / min(1.0, slowest)
+                sol = solve_ivp(rhs, (0.0, horizon), start, method="LSODA", rtol=1e-6,
                                 atol=1e-9, events=(settled, escaped))
-            except (_Unsettled, ValueError, ArithmeticError):
-                return None
-            if sol.status != 1 or sol.t_events[0].size == 0:
-                return None
-            x = sol.y[:, -1]
-        try:  # polished to rounding: |f| small is not yet the equilibrium of a stiff field
-            for _ in range(30):
-                step = np.linalg.solve(F.jacobian(x), F(x))
-                x = x - step
-                if not np.linalg.norm(step) > 1e-12 * max(1.0, float(np.linalg.norm(x))):
-                    break
-        except np.linalg.LinAlgError:
-            return None
-    if not (np.all(np.isfinite(x)) and _is_equilibrium(F, x)):
+                if sol.status != 1 or sol.t_events[0].size == 0:
+                    return None
+                x = sol.y[:, -1]
+    except (_Unsettled, *_FAILURES):
         return None
-    return x if _stable(F, x, sign) else None
+    y = _polished(F, x, 1e-2 * max(1.0, float(np.linalg.norm(x))))
+    return y if y is not None and _stable(F, y, sign) else None
 
 
 class _Unsettled(Exception):
@@ -212,10 +236,16 @@ def _default_equilibrium(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatAr
             x = _operating_point(sys, F, ueq, params, starts)
         except ValueError as exc:
             failure = exc
-    # An unstable equilibrium within the set's bounds is the set's own (a set
-    # around a saddle): kept.  Elsewhere its eigenfunctions do not reach the set.
-    if bounds is not None and (x is None or not (
-            _stable(F, x, sign) or np.all((bounds[0] <= x) & (x <= bounds[1])))):
+    # An equilibrium within the set's bounds is the set's own, stable or not
+    # (a set around a saddle): kept, or found by Newton's method from the
+    # centre.  Elsewhere an unstable one's eigenfunctions do not reach the set.
+    def within(y: FloatArray) -> bool:
+        return bool(np.all((bounds[0] <= y) & (y <= bounds[1])))
+
+    if bounds is not None and (x is None or not (_stable(F, x, sign) or within(x))):
+        own = _polished(F, start, float(np.linalg.norm(bounds[1] - bounds[0])))
+        if own is not None and within(own):
+            return own
         settled = _attractor(F, start, sign)
         if settled is not None:
             return settled
