@@ -111,9 +111,10 @@ def _attractor(F: VectorField, start: FloatArray, sign: int) -> FloatArray | Non
 
     The state is simulated (LSODA: the approach to an equilibrium is stiff
     when its time scales differ) until it is near an equilibrium on every
-    time scale (`_SETTLE_DISTANCE`), then polished by Newton's method.  None when it does
-    not settle within `_SETTLE_TIME` s and `_SETTLE_EVALUATIONS` evaluations,
-    escapes, or settles where the equilibrium is not stable under ``sign·f``.
+    time scale (`_SETTLE_DISTANCE`), then polished by Newton's method.  None
+    when it does not settle within `_SETTLE_TIME` time scales and
+    `_SETTLE_EVALUATIONS` evaluations, escapes, meets a failure of the field,
+    or settles where the equilibrium is not stable under ``sign·f``.
     """
     start = np.asarray(start, float)
     count = 0
@@ -175,10 +176,12 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
         with `control.find_operating_point` from the origin and from the
         query set's centre.  Where that equilibrium is not stable in the
         query's direction (for ``sign·f``) and lies outside the set's
-        `bounds` (or none is found), the equilibrium the set's centre settles
-        at under ``sign·f`` is taken instead when it is stable there: the set
+        `bounds` (or none is found), an equilibrium within the bounds that
+        Newton's method finds from the centre is taken, else the one the
+        centre settles at under ``sign·f`` when it is stable there: the set
         lies in its basin, where its eigenfunctions hold (a double-well
-        oscillator's forward set in one well, whose origin is a saddle).
+        oscillator's forward set in one well, whose origin is a saddle;
+        docs/method.md §1).
     ueq : ndarray (ninputs,)
         The constant input.
     params : dict

@@ -51,12 +51,12 @@ class KoopmanReach:
         `control.find_operating_point` started from the origin, then from the
         query set's centre.  Where that equilibrium is not stable in the
         query's direction (``f`` forward, ``−f`` backward) and lies outside
-        the set's bounds, or none is found, the equilibrium the set's centre
-        settles at in that direction is taken if it is stable there — the
-        set lies in its basin, where its eigenfunctions hold (a double-well
-        oscillator's set in one well: the origin between the wells is a
-        saddle; docs/method.md §1).  ValueError (asking for `xeq`) when all
-        fail.
+        the set's bounds, or none is found, an equilibrium within the bounds
+        is taken, else the one the set's centre settles at in that direction
+        if it is stable there — the set lies in its basin, where its
+        eigenfunctions hold (a double-well oscillator's set in one well: the
+        origin between the wells is a saddle; docs/method.md §1).
+        ValueError (asking for `xeq`) when all fail.
     ueq : array_like, optional
         Constant input (default zeros).
     params : dict, optional
