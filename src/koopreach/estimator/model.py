@@ -72,7 +72,7 @@ def _operating_point(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatArray,
 #: rate ``min |λ(Df(start))|`` where that is below 1 /s) and the most field
 #: evaluations spent looking for the equilibrium a state settles at (a
 #: state that does not settle, on a limit cycle say, costs at most these:
-#: 0.03-0.04 s for a two-state Van der Pol oscillator).
+#: 0.04-0.05 s for a two-state Van der Pol oscillator).
 _SETTLE_TIME, _SETTLE_EVALUATIONS = 1e4, 1000
 #: `_attractor`'s simulation stops where the Newton-like distance estimate
 #: ``|Df(start)⁻¹ f(x)|`` is below this times ``max(1, |x|)``: as close to
