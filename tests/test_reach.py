@@ -382,6 +382,24 @@ def test_the_default_equilibrium_needs_a_stable_settling_point():
                                atol=1e-12)
 
 
+def test_a_stable_origin_is_kept_for_backward_sets_without_a_search(monkeypatch):
+    """The paper's backward sets: the stable origin stands, and no settling point is sought.
+
+    (A first version searched under −f for every backward set of a stable
+    origin: about 0.08 s per quarter-car fit, 1 s of the paper job.)
+    """
+    import koopreach.estimator.model as model
+
+    def refuse(*args):
+        raise AssertionError("searched for a settling point")
+
+    monkeypatch.setattr(model, "_attractor", refuse)
+    box = tuple(np.asarray(b, float) for b in PAPER_BALL.bounds())
+    for sign in (1, -1):
+        m = model.make_model(kr.quarter_car(), None, np.zeros(1), {}, box, sign)
+        np.testing.assert_array_equal(m.xeq, np.zeros(4))
+
+
 @pytest.mark.parametrize("A, match", [
     (np.array([[0.0, 1.0], [-1.0, 0.0]]), "not hyperbolic"),
     (np.array([[-1.0, 1.0], [0.0, -1.0]]), "not diagonalizable"),

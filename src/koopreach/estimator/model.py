@@ -174,9 +174,9 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
     xeq : array_like or None
         The equilibrium, or None to take the origin if it is one, else search
         with `control.find_operating_point` from the origin and from the
-        query set's centre.  Where that equilibrium is not stable in the
-        query's direction (for ``sign·f``) and lies outside the set's
-        `bounds` (or none is found), an equilibrium within the bounds that
+        query set's centre.  Where that equilibrium is not stable (nor, for
+        backward sets, a source: stable for ``sign·f``) and lies outside the
+        set's `bounds` (or none is found), an equilibrium within the bounds that
         Newton's method finds from the centre is taken, else the one the
         centre settles at under ``sign·f`` when it is stable there: the set
         lies in its basin, where its eigenfunctions hold (a double-well
@@ -241,11 +241,14 @@ def _default_equilibrium(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatAr
             failure = exc
     # An equilibrium within the set's bounds is the set's own, stable or not
     # (a set around a saddle): kept, or found by Newton's method from the
-    # centre.  Elsewhere an unstable one's eigenfunctions do not reach the set.
+    # centre.  A stable one is kept for either direction (its basin holds
+    # the backward tube too), and a source for backward sets (whose tube
+    # runs into it).  Elsewhere a saddle's eigenfunctions do not reach the set.
     def within(y: FloatArray) -> bool:
         return bool(np.all((bounds[0] <= y) & (y <= bounds[1])))
 
-    if bounds is not None and (x is None or not (_stable(F, x, sign) or within(x))):
+    if bounds is not None and (x is None or not (
+            _stable(F, x, 1) or _stable(F, x, sign) or within(x))):
         own = _polished(F, start, float(np.linalg.norm(bounds[1] - bounds[0])))
         if own is not None and within(own):
             return own

@@ -49,8 +49,8 @@ class KoopmanReach:
     xeq : array_like, optional
         Hyperbolic equilibrium.  Default: the origin if it is one, else
         `control.find_operating_point` started from the origin, then from the
-        query set's centre.  Where that equilibrium is not stable in the
-        query's direction (``f`` forward, ``−f`` backward) and lies outside
+        query set's centre.  Where that equilibrium is not stable (nor, for
+        backward sets, a source, into which their tube runs) and lies outside
         the set's bounds, or none is found, an equilibrium within the bounds
         is taken, else the one the set's centre settles at in that direction
         if it is stable there — the set lies in its basin, where its
