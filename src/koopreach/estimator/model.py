@@ -247,8 +247,11 @@ def _default_equilibrium(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatAr
     def within(y: FloatArray) -> bool:
         return bool(np.all((bounds[0] <= y) & (y <= bounds[1])))
 
-    if bounds is not None and (x is None or not (
-            _stable(F, x, 1) or _stable(F, x, sign) or within(x))):
+    def kept(y: FloatArray) -> bool:
+        re = np.linalg.eigvals(F.jacobian(y)).real  # one Jacobian for both directions
+        return bool(np.all(re < 0) or np.all(sign * re < 0) or within(y))
+
+    if bounds is not None and (x is None or not kept(x)):
         own = _polished(F, start, float(np.linalg.norm(bounds[1] - bounds[0])))
         if own is not None and within(own):
             return own
