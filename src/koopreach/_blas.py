@@ -4,13 +4,18 @@ OpenBLAS's threads cost more than they save on the fits' small Gram and
 Cholesky products, and erratically so: a (2646 × 242) syrk took 6–13 ms on
 one thread and 9–92 ms on two inside a fit of the quarter car (2-core
 machine).  Large products (the 16-state chain's (11 628 × 1904) Gram: 1.2 s
-on one thread, 0.73 s on two) keep the threads.
+on one thread, 0.73 s on two) keep the threads.  A whole fit runs on one
+thread, and its large products get the caller's threads back: after a
+threaded call OpenBLAS's workers spin on the other core (on this machine's
+two hyperthreads of one core they slowed the quarter car's fit from 0.099
+to 0.124 s, and doubled its CPU time).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
+from contextvars import ContextVar
 from functools import cache
 
 from threadpoolctl import ThreadpoolController
@@ -27,20 +32,37 @@ def _controller() -> ThreadpoolController:
     return ThreadpoolController()
 
 
+#: BLAS threads of the caller of the outermost `one_blas_thread` block (None outside).
+_CALLER_THREADS: ContextVar[int | None] = ContextVar("koopreach_blas_threads", default=None)
+
+
 @contextmanager
 def one_blas_thread() -> Iterator[None]:
     """Run the block on one BLAS thread (its products are all small).
 
     The queries' products are (N, n) by (n, n): the threads only spin,
-    doubling the CPU time for the same wall time.
+    doubling the CPU time for the same wall time.  A `blas_threads_for`
+    block inside it with large work gets the caller's threads back.
     """
-    with _controller().limit(limits=1, user_api="blas"):
-        yield
+    controller = _controller()
+    caller = _CALLER_THREADS.get()
+    if caller is None:
+        caller = max((lib.num_threads
+                      for lib in controller.select(user_api="blas").lib_controllers), default=1)
+    token = _CALLER_THREADS.set(caller)
+    try:
+        with controller.limit(limits=1, user_api="blas"):
+            yield
+    finally:
+        _CALLER_THREADS.reset(token)
 
 
 @contextmanager
 def blas_threads_for(work: float) -> Iterator[None]:
     """Run the block on one BLAS thread when it does fewer than `SMALL_WORK` multiply-adds.
+
+    Larger work runs on the caller's threads: those of the code around the
+    outermost `one_blas_thread` block it is in, if any.
 
     Parameters
     ----------
@@ -48,5 +70,12 @@ def blas_threads_for(work: float) -> Iterator[None]:
         Multiply-adds of the BLAS calls in the block (e.g. ``N·M²`` for a
         Gram matrix of an (N, M) table).
     """
-    with one_blas_thread() if work < SMALL_WORK else nullcontext():
+    caller = _CALLER_THREADS.get()
+    if work < SMALL_WORK:
+        context = one_blas_thread()
+    elif caller is None:
+        context = nullcontext()
+    else:
+        context = _controller().limit(limits=caller, user_api="blas")
+    with context:
         yield

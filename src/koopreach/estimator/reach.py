@@ -21,6 +21,7 @@ import control as ct
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .._blas import one_blas_thread
 from .._typing import FloatArray, check_sign, check_times
 from .._warnings import AccuracyWarning
 from ..config import fit_settings
@@ -282,7 +283,10 @@ class KoopmanReach:
                     fit.conjugacy.horizon >= horizon:
                 break
         else:
-            with np.errstate(all="ignore"):  # failures show in the diagnostics instead
+            # Failures show in the diagnostics instead.  One BLAS thread: a
+            # fit's products are small, and its large ones take the caller's
+            # threads back (`koopreach._blas`).
+            with np.errstate(all="ignore"), one_blas_thread():
                 fit = fit_tube(model, S, sign, max(horizon, 1e-9), self._options())
             self._fits.append((key, fit))
         message = untrusted_message(fit.diagnostics, self.tol,
