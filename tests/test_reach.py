@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import warnings
+
 import control as ct
 import numpy as np
 import pytest
 import qpsolvers
 import scipy.linalg
-from truth import agreement, shell
+from truth import accurate_flow, agreement, shell
 
 import koopreach as kr
+from koopreach.estimator.fitting import set_size
 from koopreach.systems.dynamics import vector_field
 
 PAPER_BALL = kr.Ball([0.5, 0.5, 0.0, 0.0], 0.3)
@@ -505,3 +508,64 @@ def test_data_states_per_term(monkeypatch):
     assert [_n_points(m) for m in (126, 330, 495, 969)] == [3150, 8000, 8000, 11628]
     monkeypatch.setitem(kr.config.defaults, "fit.points_per_term", 25)
     assert _n_points(969) == 25 * 969
+
+
+def _brusselator(t: float, x: np.ndarray, u: np.ndarray, params: dict) -> np.ndarray:
+    """Brusselator a = 1, b = 1.5: a stable focus at (1, 1.5)."""
+    x1, x2 = x[0], x[1]
+    return np.array([1.0 - 2.5 * x1 + x1 * x1 * x2, 1.5 * x1 - x1 * x1 * x2])
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_a_thin_rotated_ellipsoid_is_measured_across_its_thin_side(direction):
+    """Review finding: semi-axes 0.4 and 0.02 rotated by 0.6 rad, t = 1 s.
+
+    The boundary error was relative to half the smallest side of the bounds
+    (0.23, not 0.02): the fit stopped at 2.5e-4 "of the size" and 114 of
+    6000 states of the ±5 % radial shell (1.9 %) were wrong, with no
+    warning (backward 0.67 %).  Held to 99.9 % of the shell against DOP853
+    (rtol 1e-10), or to a warning.
+    """
+    sys = ct.nlsys(_brusselator, None, states=2, inputs=0, name="brusselator")
+    c, th = np.array([1.3, 1.5]), 0.6
+    Q = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    E = kr.Ellipsoid(c, Q @ np.diag([1 / 0.4**2, 1 / 0.02**2]) @ Q.T)
+    assert set_size(E) == pytest.approx(0.02, rel=1e-12)
+    rng = np.random.default_rng(5)
+    s = rng.uniform(0.95, 1.05, 6000)
+    X0 = c + s[:, None] * (E.sample_boundary(6000, seed=7) - c)
+    sign = 1.0 if direction == "forward" else -1.0
+    Y = accurate_flow(lambda X: _brusselator(0.0, X, None, {}), X0, [0.0, sign * 1.0])[-1]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        R = getattr(kr.KoopmanReach(sys), direction)(E, 1.0)
+        agree = np.mean(R.contains(Y) == (s <= 1.0))
+    warned = any(issubclass(w.category, kr.AccuracyWarning) for w in caught)
+    assert warned or agree >= 0.999, agree
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+def test_a_resonant_linearization_fits(direction):
+    """Review finding: x₁' = −x₁, x₂' = −2x₂ + x₁² (λ₂ = 2λ₁) crashed in the Cholesky solve.
+
+    The member x₁² solves the PDE's linear part exactly, so its column of
+    K = G − λU is null and rounding made its Gram diagonal negative: a NaN
+    column scale.  The eigenfunction (``x₂ + x₁² log x₁``) is smooth on the
+    data, which stay away from x₁ = 0.  Measured 99.96 % (forward) and
+    99.98 % (backward) of 5000 shell states; held to 99.9 % against DOP853
+    (rtol 1e-10), or to a warning.
+    """
+    def f(X: np.ndarray) -> np.ndarray:
+        return np.array([-X[0], -2.0 * X[1] + X[0] ** 2])
+
+    sys = ct.nlsys(lambda t, x, u, p: f(x), None, states=2, inputs=0, name="resonant")
+    c = np.array([1.0, 0.0])
+    X0, inside = shell(c, 0.5, 5000)
+    sign = 1.0 if direction == "forward" else -1.0
+    Y = accurate_flow(f, X0, [0.0, sign * 1.0])[-1]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        R = getattr(kr.KoopmanReach(sys), direction)(kr.Ball(c, 0.5), 1.0)
+        agree = np.mean(R.contains(Y) == inside)
+    warned = any(issubclass(w.category, kr.AccuracyWarning) for w in caught)
+    assert warned or agree >= 0.999, agree

@@ -39,6 +39,29 @@ def test_samples_are_uniform_on_a_nonlinear_image(cubic_set):
     assert stats.kstest(naive, stats.uniform(lo, hi - lo).cdf).pvalue < 1e-6  # test has power
 
 
+def test_zero_samples_are_an_empty_array(cubic_set):
+    """As `Ball.sample(0)`; it raised "need at least one array to concatenate" (review)."""
+    assert cubic_set.sample(0).shape == (0, 1)
+
+
+def test_infinite_and_huge_states_are_outside_without_numpy_warnings(cubic_set):
+    """Review: ``contains([[inf, 0]])`` warned "invalid value in multiply" (the slack probe
+    ran on the first query row), and huge pre-images "overflow in multiply"."""
+    X = np.array([[np.inf], [-np.inf], [1e300], [-1e300], [np.nan]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        assert not cubic_set.contains(X).any()
+        assert np.isnan(cubic_set.level(X)).all()
+
+
+def test_the_untrusted_warning_counts_the_inside_answers(cubic_set):
+    """Review: two states far outside were answered inside, warned only as "extrapolated"."""
+    X = cubic_set.sample(2, seed=2)
+    with pytest.warns(kr.AccuracyWarning, match=r"\(1 inside, 1 outside\) may be wrong"):
+        cubic_set._check_trust(X, np.array([-0.5, 0.05]), np.zeros(2, bool),
+                               np.zeros(2, bool), 2)
+
+
 def test_volume_matches_the_exact_interval(cubic_set):
     lo, hi = _flow_1d(np.array([0.3, 1.3]), 0.4)
     vol, err = cubic_set.volume(20_000, seed=0)

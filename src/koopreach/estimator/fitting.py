@@ -34,7 +34,17 @@ _DIRECTION = {1: "forward", -1: "backward"}
 
 
 def set_size(S: Any) -> float:
-    """Characteristic radius of a set: half the smallest side of its bounds."""
+    """Characteristic radius of a set: its smallest semi-axis, or half its bounds' smallest side.
+
+    The semi-axis ``1/sqrt(λ_max(M))`` where the level is quadratic
+    (`Set.quadratic_form`: balls, ellipsoids); half the smallest side of
+    ``S.bounds()`` for other sets.  A rotated thin ellipsoid's bounds are
+    wide in every direction (semi-axes 0.4 and 0.02 rotated by 0.6 rad: half
+    sides 0.23 and 0.33), which hid a boundary error 11 times its shell's.
+    """
+    form = S.quadratic_form()
+    if form is not None:
+        return float(1.0 / np.sqrt(np.linalg.eigvalsh(form[1]).max()))
     lo, hi = S.bounds()
     return float(0.5 * np.min(hi - lo))
 
@@ -234,8 +244,9 @@ def _trajectories(model: Model, X0: FloatArray, timepts: FloatArray,
     except IntegrationError as exc:
         direction = _DIRECTION[1 if timepts[-1] >= timepts[0] else -1]
         raise IntegrationError(f"the {what} of the {direction} fit from "
-                               f"{S!r} over t <= {horizon:g} s cannot be integrated: {exc}",
-                               exc.t, exc.trajectories) from exc
+                               f"{S!r} over t <= {horizon:g} s cannot be integrated (they "
+                               "start in the set and in a shell around its boundary, "
+                               f"fit.shell_margin): {exc}", exc.t, exc.trajectories) from exc
 
 
 def _with_guess_errors(conj: Conjugacy, tube: _Tube) -> Conjugacy:

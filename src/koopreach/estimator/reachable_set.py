@@ -243,9 +243,10 @@ class ReachableSet(Set):
         safety = float(defaults["query.guess_safety"])
         base = self.base_set
         settle = None
-        if safety > 0 and base.level_slack(X[:1], 0.0) is not None:
+        if safety > 0 and base.level_slack(X[:0], 0.0) is not None:
             def settle(Y: FloatArray, radius: float) -> tuple[NDArray, NDArray]:
-                with np.errstate(invalid="ignore"):  # NaN guesses are polished
+                # NaN guesses are polished; huge ones (far states) overflow to inf.
+                with np.errstate(invalid="ignore", over="ignore"):
                     g = base.level(Y)
                     return np.abs(g) > base.level_slack(Y, safety * radius), g <= 0.0
 
@@ -266,10 +267,10 @@ class ReachableSet(Set):
             check = np.flatnonzero(decided & inside)
             decided[check] = guess.verified(part[rows[check]], X0[rows[check]])
             done = rows[decided]
-            g[a + done], rest[a + done] = base.level(X0[done]), False
+            g[a + done], rest[a + done] = self._base_level(X0[done]), False
         p = self._fit.conjugacy.trace(X[rest], self.t, settle=settle, inside=self._inside)
         folded = np.zeros(X.shape[0], bool)
-        g[rest], ok[rest], folded[rest] = base.level(p.states), p.ok, p.folded
+        g[rest], ok[rest], folded[rest] = self._base_level(p.states), p.ok, p.folded
         return self._finish(X, g, ok, folded, stacklevel=3) <= 0.0
 
     def _pullback_guess(self, n_states: int, settle: Settle) -> PullbackGuess | None:
@@ -332,11 +333,19 @@ class ReachableSet(Set):
 
     def _inside(self, X0: FloatArray) -> NDArray[np.bool_]:
         """Pre-images in the base set: their chains are checked for folds (`Conjugacy.trace`)."""
-        return self.base_set.level(X0) <= 0.0
+        return self._base_level(X0) <= 0.0
 
     def _answer(self, X: FloatArray, p: Pullback) -> FloatArray:
         """The level of states X from their pull-back p; see `_finish`."""
-        return self._finish(X, self.base_set.level(p.states), p.ok, p.folded)
+        return self._finish(X, self._base_level(p.states), p.ok, p.folded)
+
+    def _base_level(self, X0: FloatArray) -> FloatArray:
+        """The base set's level at pre-images X0, overflow to inf (outside) without a warning.
+
+        The pre-images of far states can be huge.
+        """
+        with np.errstate(over="ignore", invalid="ignore"):
+            return self.base_set.level(X0)
 
     def _finish(self, X: FloatArray, g: FloatArray, ok: np.ndarray, folded: np.ndarray,
                 stacklevel: int = 4) -> FloatArray:
@@ -378,6 +387,8 @@ class ReachableSet(Set):
         n = check_count(n)
         if self.method == "modes":
             return super().sample(n, seed=seed)
+        if n == 0:
+            return np.empty((0, self.ndim))
         rng = np.random.default_rng(seed)
 
         def propose(m: int) -> tuple[FloatArray, FloatArray]:
@@ -521,10 +532,12 @@ class ReachableSet(Set):
                 stacklevel=stacklevel)
         bad = self._untrusted_near(X, g, ok)
         if bad.any():
+            inside = int(np.sum(g[bad] <= 0.0))
             warnings.warn(
                 f"{int(bad.sum())} of {X.shape[0]} query states at or near the "
                 f"{self.direction} set (t={self.t:g}) left the fitted region or the "
                 "eigenfunction inverse did not converge; their level values are "
-                "extrapolated.  Query closer to the set, or refit with a larger set or a "
-                "longer horizon (see docs/limitations.md)", AccuracyWarning,
-                stacklevel=stacklevel)
+                f"extrapolated, and their answers ({inside} inside, "
+                f"{int(bad.sum()) - inside} outside) may be wrong either way.  Query closer "
+                "to the set, or refit with a larger set or a longer horizon (see "
+                "docs/limitations.md)", AccuracyWarning, stacklevel=stacklevel)

@@ -119,6 +119,20 @@ class _Solved:
     condition: float
 
 
+def _column_norms(H: np.ndarray) -> np.ndarray:
+    """The column norms ``sqrt(diag H)`` of R that scale it to unit columns (1 for null columns).
+
+    ``H = RᵀR`` is formed by blocks (``GᵀG − 2a·UᵀG + a²·UᵀU``), so a column
+    that is null (a member that solves the PDE's linear part exactly: at a
+    resonance ``λ_i = Σ_j k_j λ_j``, e.g. ``x₁²`` for the eigenvalues −1 and
+    −2) can get a diagonal that rounding makes slightly negative.
+    """
+    diag = np.diag(H).real
+    d = np.sqrt(np.where(diag > 0.0, diag, 0.0))
+    d[d == 0.0] = 1.0
+    return d
+
+
 def _ridge(Hn: np.ndarray, qn: np.ndarray, rho: float) -> tuple[np.ndarray, float]:
     """argmin ½c̃ᴴH̃c̃ + Re q̃ᴴc̃ + ½ρ‖c̃‖² by Cholesky (ρ raised tenfold until it factors).
 
@@ -163,8 +177,7 @@ def _ridge_pair(D1: np.ndarray, D2: np.ndarray, q: np.ndarray, ss: float, rho: f
     (``diag D1``) and ρ, so the solution is the real route's up to rounding;
     the condition estimate is the complex factor's diagonal spread.
     """
-    d = np.sqrt(np.diag(D1)).copy()
-    d[d == 0.0] = 1.0
+    d = _column_norms(D1)
     m = d.size
     Hn = (D1 - 1j * D2) / np.outer(d, d)
     qn = (q[:m] + 1j * q[m:]) / d
@@ -209,8 +222,7 @@ def _elastic_net(Hn: np.ndarray, qn: np.ndarray, mu: float, rho: float, solver: 
 def _solve_problem(H: np.ndarray, q: np.ndarray, ss: float, rho: float, route: str,
                    solver: str, sparsity_tol: float) -> _Solved:
     """One eigenvalue problem ``min ½cᵀHc + qᵀc`` (+ regularization) by the chosen route."""
-    d = np.sqrt(np.diag(H)).copy()
-    d[d == 0.0] = 1.0
+    d = _column_norms(H)
     Hn = H / np.outer(d, d)
     qn = q / d
     c_full, cond = _ridge(Hn, qn, rho)
