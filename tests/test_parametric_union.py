@@ -174,6 +174,24 @@ def test_a_failed_pre_image_spoils_only_its_stencils(reach, monkeypatch):
     np.testing.assert_allclose(after[far], before[far], rtol=0, atol=1e-12)
 
 
+def test_untrusted_cells_answer_no_state_inside(reach, monkeypatch):
+    """Review: where every stencil of a cell had a member's pre-image outside its fitted
+    region, the interpolated (extrapolated) pre-image answered states far outside the
+    union inside (Brusselator over b ∈ [1.4, 1.6]: 86 of 1500 states of its bounds).
+    With every member's pre-images flagged untrusted, no state is inside."""
+    U = reach.forward(S0, T, params={"w": W})
+    X = U.sample(200, seed=1)
+    assert U.contains(X).all()
+    real = type(U.members[0]).pullback
+
+    def untrusted(self, Y, jacobian=False):
+        out = real(self, Y, jacobian)
+        return (out[0], np.zeros_like(out[1]), *out[2:])
+
+    monkeypatch.setattr(type(U.members[0]), "pullback", untrusted)
+    assert np.all(U.level(X) == np.inf)
+
+
 def test_level_and_gradient_of_unions_is_level_and_gradient(reach):
     """One evaluation of both, equal to the separate calls (parametric and member unions)."""
     U = reach.forward(S0, T, params={"w": W})

@@ -264,20 +264,29 @@ class ParametricUnion(UnionSet):
         widened by half its extent on each side (room for the cubic between
         them), meets the base set's bounds.  In other cells the level stays
         far above the minimum.
+
+        Only the cells the `plan` trusts for a row count: in a cell whose
+        every stencil has a member's pre-image of the row outside that
+        member's fitted region, the interpolated pre-image is extrapolation
+        (it answered states far outside "inside").  The data cover each
+        member's tube, so the row is outside the members there; a row
+        without a trusted cell has level +inf, outside, as a reachable set's
+        state whose pull-back leaves the fitted region is.
         """
         N, k = P.shape[1], len(self.grid)
+        trusted = plan[1]
         cells = list(itertools.product(*(range(g - 1) for g in self.grid)))
         cell_best, cell_u = np.full((len(cells), N), np.inf), np.zeros((len(cells), N, k))
         for point in itertools.product(*self._search_grid()):
             g = self._base_level(self._at_point(P, plan, np.array(point)))
             for c in self._cells_of(np.array(point)):
-                better = g < cell_best[c]
+                better = trusted[c] & (g < cell_best[c])
                 cell_best[c, better], cell_u[c, better] = g[better], point
         best = cell_best.min(axis=0)
         # Rows already well inside need no better level; for the others, the
-        # cells near their best and those the pre-images may pass through.
+        # trusted cells near their best and those the pre-images may pass through.
         close = cell_best <= np.minimum(best + REFINE_LEVEL, CLOSE_LEVEL)
-        near = (close | self._may_enter(P, cells)) & (best > -REFINE_LEVEL)
+        near = (close | self._may_enter(P, cells)) & (best > -REFINE_LEVEL) & trusted
         pair_cell, pair_row = np.nonzero(near)
         U = cell_u[cell_best.argmin(axis=0), np.arange(N)]
         if not pair_row.size:
@@ -381,8 +390,10 @@ class ParametricUnion(UnionSet):
     def level(self, X: ArrayLike) -> FloatArray:
         """Evaluate ``min_u g(P(x, u))``, the interpolated union's level; see `Set.level`.
 
-        Warns (`AccuracyWarning`) for states at or near the set whose level
-        rests on a pre-image outside a member's fitted region.
+        The minimum runs over the parameter cells whose stencils the
+        members' pre-images of the state trust (`_minimize`): +inf (outside)
+        for a state with none.  Warns (`AccuracyWarning`) for states at or
+        near the set whose minimizing stencil is untrusted.
         """
         X = self._check_points(X)
         g, trusted, _, _ = self._solve(X)
