@@ -177,7 +177,8 @@ def _build_grid(reach: Any, S: Any, ts: FloatArray, sign: int, params: Mapping[s
             converged = False
             warnings.warn(
                 f"the union over {names} did not converge within {max_members} parameter "
-                f"values: interpolating between {int(np.prod(grid))} of them errs by "
+                f"values (its next refinement needs {int(np.prod(finer))}): interpolating "
+                f"between {int(np.prod(grid))} of them errs by "
                 f"{history[-1]:.2e} of the base set's size (tol {tol:.1e}), so it may miss "
                 "or add states near its boundary.  Try a narrower interval, max_members=, "
                 "or guarantee= for an outer set (see docs/limitations.md)",
@@ -282,7 +283,8 @@ def _build_support(reach: Any, S: Any, ts: FloatArray, sign: int,
             converged = False
             warnings.warn(
                 f"the union over {names} did not converge within {max_members} parameter "
-                f"values: the last refinement moved its supports by {history[-1]:.2e} of the "
+                f"values (its next refinement needs {len(members) + len(new)}): the last "
+                f"refinement moved its supports by {history[-1]:.2e} of the "
                 f"set's size (tol {tol:.1e}); its bounds may be too low.  Try a narrower "
                 "interval, max_members=, or guarantee= (see docs/limitations.md)",
                 AccuracyWarning, stacklevel=4)
