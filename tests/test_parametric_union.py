@@ -192,6 +192,14 @@ def test_untrusted_cells_answer_no_state_inside(reach, monkeypatch):
     assert np.all(U.level(X) == np.inf)
 
 
+def test_parameters_at_names_the_shape_it_needs(reach):
+    """Review: states passed instead of unit points gave "zip() argument 2 is longer"."""
+    U = reach.forward(S0, T, params={"w": W})
+    assert U.parameters_at([[0.5]]) == [{"w": 1.5}]
+    with pytest.raises(ValueError, match=r"U must have shape \(N, 1\)"):
+        U.parameters_at([[1.0, 0.0]])
+
+
 def test_level_and_gradient_of_unions_is_level_and_gradient(reach):
     """One evaluation of both, equal to the separate calls (parametric and member unions)."""
     U = reach.forward(S0, T, params={"w": W})

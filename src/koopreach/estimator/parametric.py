@@ -439,8 +439,18 @@ class ParametricUnion(UnionSet):
         return np.einsum("ki,kij->kj", self.base_set.gradient(P), J)
 
     def parameters_at(self, U: ArrayLike) -> list[dict[str, float]]:
-        """The parameter values (by name) at unit-box points U (N, k)."""
+        """The parameter values (by name) at unit-box points U (N, k).
+
+        Raises
+        ------
+        ValueError
+            If U does not have one column per interval parameter.
+        """
         U = np.atleast_2d(np.asarray(U, float))
+        if U.ndim != 2 or U.shape[1] != len(self.names):
+            raise ValueError(f"U must have shape (N, {len(self.names)}): one unit-box "
+                             f"coordinate per interval parameter {list(self.names)}, got "
+                             f"shape {U.shape}")
         fixed = {n: float(v) for n, v in self.params.items() if n not in self.names}
         return [{**fixed, **{n: float(self.params[n].at(x))
                              for n, x in zip(self.names, u, strict=True)}} for u in U]
