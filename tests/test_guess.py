@@ -8,10 +8,12 @@ import control as ct
 import numpy as np
 import pytest
 from scipy.linalg import expm
+from truth import accurate_flow, shell
 
 import koopreach as kr
 from koopreach.estimator.fitting import initial_states
-from koopreach.koopman.guess import PullbackGuess
+from koopreach.koopman.guess import FALLBACK_COST, PullbackGuess
+from koopreach.systems.dynamics import vector_field
 
 A = np.array([[0.0, 1.0], [-2.0, -0.5]])
 
@@ -71,6 +73,71 @@ def test_the_error_bounds_fresh_pairs(quarter_car_set):
     assert boxed.mean() > 0.99
     assert np.max(np.linalg.norm(G[boxed] - X0[boxed], axis=1)) <= 2 * guess.error
     assert guess.error <= 4 * quarter_car_set.fit.conjugacy.segments[0].guess_error
+
+
+def _settles(S: kr.Set):
+    """The `settles` of `PullbackGuess.cheapest` for base set S (``contains``'s rule)."""
+    safety = kr.config.defaults["query.guess_safety"]
+    return lambda G, error: np.abs(S.level(G)) > S.level_slack(G, safety * error)
+
+
+def test_the_cheapest_guess_has_the_least_expected_cost(quarter_car_set):
+    """`cheapest` is the argmin of ``M_d + (1 − s_d)·FALLBACK_COST·M`` over the degrees.
+
+    Each degree fitted and measured directly by `fit`.  On the paper's
+    forward set the conjugacy's degree 5 is not the cheapest (measured:
+    degree 3, error 1.1e-5, which settles 99.6 % of the held-out states).
+    """
+    R = quarter_car_set
+    rng = np.random.default_rng(0)
+    pairs, held = (R._pairs(initial_states(R.base_set, k, rng)) for k in (2016, 1008))
+    basis = R.fit.conjugacy.segments[0].ef.basis
+    settles = _settles(R.base_set)
+    costs = {}
+    for d in range(1, basis.degree + 1):
+        guess = PullbackGuess.fit(type(basis), d, pairs, held)
+        share = np.mean(settles(guess(held[0])[0], guess.error))
+        costs[d] = guess.polynomial.basis.size + (1 - share) * FALLBACK_COST * basis.size
+    chosen = PullbackGuess.cheapest(type(basis), basis.degree, pairs, held, settles)
+    assert chosen.polynomial.basis.degree == min(costs, key=costs.get) < basis.degree
+    assert chosen.forward.basis.degree == chosen.polynomial.basis.degree
+
+
+def test_a_cheaper_guess_answers_as_the_conjugacy_does(monkeypatch, quarter_car_set):
+    """The chosen guess's answers on 20 000 shell states: those of the route without it.
+
+    And the truth's (DOP853 at rtol 1e-10) on at least 99.99 % of them
+    (measured: all but one, a state the route without the guess misses
+    too).  The guess is of a lower degree than the conjugacy (see above),
+    so its answers come from another polynomial with its own error.
+    """
+    S = quarter_car_set.base_set
+    X0, inside = shell(S.center, S.radius, 20000, seed=5)
+    Y = accurate_flow(vector_field(kr.quarter_car()), X0, [0.5])[0]
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 0)
+    plain = kr.KoopmanReach(kr.quarter_car()).forward(S, 0.5).contains(Y)
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 1e-9)
+    R = kr.KoopmanReach(kr.quarter_car()).forward(S, 0.5)
+    guessed = R.contains(Y)
+    assert R._guess.polynomial.basis.degree < R.fit.conjugacy.segments[0].ef.basis.degree
+    np.testing.assert_array_equal(guessed, plain)
+    assert np.mean(guessed == inside) >= 0.9999
+
+
+def test_a_linear_flow_gets_an_affine_guess(monkeypatch):
+    """x0 = e^{−At} x is affine: the cheapest guess has degree 1, and answers exactly.
+
+    On 20 000 exact images of shell states (e^{At} x0): every answer is the
+    truth's.
+    """
+    t = 0.7
+    monkeypatch.setitem(kr.config.defaults, "query.pullback_guess", 1e-9)
+    R = kr.KoopmanReach(ct.nlsys(ct.ss(A, np.zeros((2, 1)), np.eye(2), 0))).forward(
+        kr.Ball([1.0, 0.5], 0.4), t)
+    X0, inside = shell([1.0, 0.5], 0.4, 20000, seed=2)
+    np.testing.assert_array_equal(R.contains(X0 @ expm(A * t).T), inside)
+    assert R._guess.polynomial.basis.degree == 1
+    assert R._guess.error < 1e-8
 
 
 def test_contains_polishes_the_states_the_guess_cannot_decide(monkeypatch, quarter_car_set):
@@ -186,7 +253,7 @@ def test_no_guess_at_time_zero_or_when_it_would_decide_too_little(monkeypatch):
     inside = R.contains(Y)
     assert "_guess" in R.__dict__ and R._guess is None
     fits = []
-    monkeypatch.setattr(PullbackGuess, "fit", classmethod(lambda *a: fits.append(a)))
+    monkeypatch.setattr(PullbackGuess, "cheapest", classmethod(lambda *a: fits.append(a)))
     np.testing.assert_array_equal(R.contains(Y), inside)
     assert fits == []
     monkeypatch.undo()

@@ -34,6 +34,8 @@ def _controller() -> ThreadpoolController:
 
 #: BLAS threads of the caller of the outermost `one_blas_thread` block (None outside).
 _CALLER_THREADS: ContextVar[int | None] = ContextVar("koopreach_blas_threads", default=None)
+#: True where BLAS already runs on one thread by a `one_blas_thread` block.
+_ONE_THREAD: ContextVar[bool] = ContextVar("koopreach_one_blas_thread", default=False)
 
 
 @contextmanager
@@ -42,19 +44,25 @@ def one_blas_thread() -> Iterator[None]:
 
     The queries' products are (N, n) by (n, n): the threads only spin,
     doubling the CPU time for the same wall time.  A `blas_threads_for`
-    block inside it with large work gets the caller's threads back.
+    block inside it with large work gets the caller's threads back.  Directly
+    inside another such block it costs nothing (the limit is already set),
+    so per-call helpers (`Polynomial`) can use it.
     """
+    if _ONE_THREAD.get():
+        yield
+        return
     controller = _controller()
     caller = _CALLER_THREADS.get()
     if caller is None:
         caller = max((lib.num_threads
                       for lib in controller.select(user_api="blas").lib_controllers), default=1)
-    token = _CALLER_THREADS.set(caller)
+    tokens = _CALLER_THREADS.set(caller), _ONE_THREAD.set(True)
     try:
         with controller.limit(limits=1, user_api="blas"):
             yield
     finally:
-        _CALLER_THREADS.reset(token)
+        _ONE_THREAD.reset(tokens[1])
+        _CALLER_THREADS.reset(tokens[0])
 
 
 @contextmanager
@@ -76,6 +84,17 @@ def blas_threads_for(work: float) -> Iterator[None]:
     elif caller is None:
         context = nullcontext()
     else:
-        context = _controller().limit(limits=caller, user_api="blas")
+        context = _restored(caller)
     with context:
         yield
+
+
+@contextmanager
+def _restored(caller: int) -> Iterator[None]:
+    """The caller's `caller` BLAS threads back, inside a `one_blas_thread` block."""
+    token = _ONE_THREAD.set(False)
+    try:
+        with _controller().limit(limits=caller, user_api="blas"):
+            yield
+    finally:
+        _ONE_THREAD.reset(token)

@@ -336,7 +336,8 @@ class KoopmanReach:
     # -- queries ---------------------------------------------------------------
     def forward(self, initial_set: Set, t: float | Sequence[float],
                 params: Mapping[str, Any] | None = None,
-                guarantee: tuple[float, float] | None = None) -> Set | list[Set]:
+                guarantee: tuple[float, float] | None = None,
+                progress: bool = True) -> Set | list[Set]:
         """Forward reachable set(s) of `initial_set` at time(s) t.
 
         ``{x : g(s_{−t}(x)) <= 0}``: the states reached at time t from the set.
@@ -356,17 +357,21 @@ class KoopmanReach:
             a fresh true reachable state, drawn from the set's boundary (and
             the intervals) as its ``statement`` says, lies outside with
             probability at most ``epsilon``.  Both in (0, 1).
+        progress : bool, optional
+            Show a progress bar over a union's refinement rounds (`Interval`
+            parameter values; `koopreach.reach_union`).  Default True.
 
         Returns
         -------
         ReachableSet or UnionSet (CalibratedSet with a guarantee), or a list
         of them when t is an array.
         """
-        return self._query(initial_set, t, 1, params, guarantee)
+        return self._query(initial_set, t, 1, params, guarantee, progress)
 
     def backward(self, target_set: Set, t: float | Sequence[float],
                  params: Mapping[str, Any] | None = None,
-                 guarantee: tuple[float, float] | None = None) -> Set | list[Set]:
+                 guarantee: tuple[float, float] | None = None,
+                 progress: bool = True) -> Set | list[Set]:
         """Backward reachable set(s) of `target_set` at time(s) t.
 
         ``{x : g(s_t(x)) <= 0}``: the states that reach the set after time t.
@@ -386,24 +391,28 @@ class KoopmanReach:
             a fresh true reachable state, drawn from the set's boundary (and
             the intervals) as its ``statement`` says, lies outside with
             probability at most ``epsilon``.  Both in (0, 1).
+        progress : bool, optional
+            Show a progress bar over a union's refinement rounds (`Interval`
+            parameter values; `koopreach.reach_union`).  Default True.
 
         Returns
         -------
         ReachableSet or UnionSet (CalibratedSet with a guarantee), or a list
         of them when t is an array.
         """
-        return self._query(target_set, t, -1, params, guarantee)
+        return self._query(target_set, t, -1, params, guarantee, progress)
 
     def _query(self, S: Set, t: float | Sequence[float], sign: int,
                params: Mapping[str, Any] | None,
-               guarantee: tuple[float, float] | None = None) -> Set | list[Set]:
+               guarantee: tuple[float, float] | None = None, progress: bool = True
+               ) -> Set | list[Set]:
         ts = check_times(t)
         if guarantee is not None:
             check_guarantee(guarantee)
         merged = self._merged(params)
         with _AggregatedWarnings():
             if any(isinstance(v, Interval) for v in merged.values()):
-                sets = build_union(self, S, ts, sign, merged)
+                sets = build_union(self, S, ts, sign, merged, progress)
             else:
                 fit, untrusted = self._get_fit(S, ts, sign, merged)
                 labels = tuple(self.sys.state_labels)

@@ -280,9 +280,10 @@ class ReachableSet(Set):
         ``query.pullback_guess`` states per pair it is fitted and checked on
         (`_GUESS_PAIRS` per basis term, each pushed forward by Newton's
         method), so that it pays for itself; then kept while the setting is
-        above 0.  None before then, at t = 0 (no map to guess), and for good
-        when its fit failed or it would `settle` fewer than half of its
-        held-out states.
+        above 0.  Its degree is the one of least expected cost
+        (`PullbackGuess.cheapest`), at most the conjugacy's.  None before
+        then, at t = 0 (no map to guess), and for good when its fit failed or
+        it would `settle` fewer than half of its held-out states.
         """
         per_pair = defaults["query.pullback_guess"]
         segments = [seg for seg in self._fit.conjugacy.segments if seg.start < self.t]
@@ -299,10 +300,10 @@ class ReachableSet(Set):
         pairs, held = (self._pairs(initial_states(self.base_set, k, rng)) for k in (n_fit, n_held))
         guess = None
         if min(len(pairs[0]) / n_fit, len(held[0]) / n_held) >= 0.5:
-            guess = PullbackGuess.fit(type(segments[0].ef.basis),
-                                      max(seg.ef.basis.degree for seg in segments), pairs, held)
-        if guess is not None and np.mean(settle(guess(held[0])[0], guess.error)[0]) < 0.5:
-            guess = None  # NaN guesses outside the box do not settle
+            # NaN guesses outside the box do not settle.
+            guess = PullbackGuess.cheapest(type(segments[0].ef.basis),
+                                           max(seg.ef.basis.degree for seg in segments),
+                                           pairs, held, lambda G, e: settle(G, e)[0])
         self._guess = guess
         return guess
 

@@ -409,7 +409,7 @@ def reach_union(reach: Any, S0: Any, t: float | Sequence[float],
 
 
 def build_union(reach: Any, S: Any, ts: FloatArray, sign: int,
-                params: Mapping[str, Any]) -> list[UnionSet]:
+                params: Mapping[str, Any], progress: bool = True) -> list[UnionSet]:
     """`KoopmanReach` queries with `Interval` parameter values: the default `reach_union`.
 
     Parameters
@@ -425,6 +425,8 @@ def build_union(reach: Any, S: Any, ts: FloatArray, sign: int,
     params : dict
         The query's parameter values merged over the constructor's, some of
         them intervals.
+    progress : bool
+        Show a progress bar per refinement round.
 
     Returns
     -------
@@ -432,4 +434,4 @@ def build_union(reach: Any, S: Any, ts: FloatArray, sign: int,
         One per time.
     """
     return _build(reach, S, ts, sign, params, None, defaults["union.max_members"],
-                  defaults["union.n_boundary"], None, None, True)
+                  defaults["union.n_boundary"], None, None, progress)

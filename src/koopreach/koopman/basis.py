@@ -27,7 +27,7 @@ from math import comb
 import numpy as np
 import scipy.linalg
 
-from .._blas import blas_threads_for
+from .._blas import blas_threads_for, one_blas_thread
 from .._rows import row_max
 
 __all__ = ["Basis", "LegendreBasis", "MonomialBasis", "Polynomial", "gram_matrix",
@@ -537,11 +537,18 @@ class Polynomial:
         Rows are evaluated `chunk` at a time with the rows along the last
         axis of every temporary (contiguous products; chunks that stay in
         cache), by `_blocks` (k·M multiply-adds per row and value).  The
-        contractions are `numpy.einsum` loops, not BLAS: BLAS threads on
-        these small products are up to 100× slower on a loaded machine, and
-        every operation is per row, so a row's value does not depend on the
-        other rows of X.
+        inner sums are BLAS products on one thread (threads on these small
+        products are up to 100× slower on a loaded machine), with the rows
+        as the product's columns: OpenBLAS sums each column in the same
+        order whatever the width, except a one-column product, which takes
+        another kernel (1e-15 apart), so `_contract` gives a one-row chunk
+        two copies of it: a row's value does not depend on the other rows of X.
         """
+        with one_blas_thread():
+            return self._evaluate(X, jacobian, chunk)
+
+    def _evaluate(self, X: np.ndarray, jacobian: bool, chunk: int
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
         N, n = X.shape
         k = self.coef.shape[1]
         blocks = self._blocks
@@ -571,12 +578,14 @@ def _contract(blocks: list[tuple[np.ndarray, int, np.ndarray]], A2: np.ndarray,
               A1s: list[np.ndarray], k: int) -> np.ndarray:
     """``Σ_u A1[u] Σ_v A2[v] C[v, :, u]`` for each A1 of `A1s`, shape (len(A1s), c, k).
 
-    Over the degree blocks of `Polynomial`; the inner sums over A2 are formed
-    once and serve every A1.
+    Over the degree blocks of `Polynomial`; the inner sums over A2 (BLAS
+    products, one row a column) are formed once and serve every A1.
     """
-    out = np.zeros((len(A1s), k, A2.shape[1]))
+    c = A2.shape[1]
+    out = np.zeros((len(A1s), k, c))
+    wide = np.repeat(A2, 2, axis=1) if c == 1 else A2  # see `Polynomial.__call__`
     for rows, L, T in blocks:
-        B = np.einsum("mv,vc->mc", T, A2[:L]).reshape(k, rows.size, -1)
+        B = (T @ wide[:L])[:, :c].reshape(k, rows.size, c)
         for q, A1 in enumerate(A1s):
             out[q] += np.einsum("kuc,uc->kc", B, A1[rows])
     return out.transpose(0, 2, 1)

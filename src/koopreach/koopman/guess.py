@@ -4,10 +4,13 @@ r"""`PullbackGuess`: a conjugacy's pull-back at one time, as one polynomial.
 from the inverse guess ``x₀ ≈ inverse(E(−t) Φ(x))``: two polynomial
 evaluations per state, Φ and the inverse guess, which are most of a large
 query's cost.  At a fixed elapsed time t the pull-back ``x ↦ x₀`` is one
-smooth map, and one polynomial of the conjugacy's degree approximates it
-about as well as that composition does (the quarter car's forward set at
-0.5 s, degree 5: 9.7e-7 against 7.6e-7 for the inverse guess), at half the
-cost per state.
+smooth map, and one polynomial approximates it about as well as that
+composition does (the quarter car's forward set at 0.5 s: 9.7e-7 at the
+conjugacy's degree 5, 1.2e-6 at degree 4, against 7.6e-7 for the inverse
+guess), at half the cost per state or less.  A lower degree costs less per
+state and leaves more states undecided, each of which then costs about
+`FALLBACK_COST` evaluations: `PullbackGuess.cheapest` picks the degree of
+least expected cost.
 
 It is fitted on pairs ``(x, x₀)`` of states at t and their pre-images;
 `koopreach.ReachableSet` makes them by pushing base-set states forward by
@@ -31,6 +34,7 @@ on the held-out pairs.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +43,12 @@ from .._blas import one_blas_thread
 from .._rows import row_norm
 from .basis import Basis, Polynomial
 
-__all__ = ["PullbackGuess"]
+__all__ = ["FALLBACK_COST", "PullbackGuess"]
+
+#: What a state the guess leaves undecided costs, in evaluations of a guess
+#: of the conjugacy's degree: the conjugacy's route (Φ, the inverse guess
+#: and Newton's steps; 41 on the quarter car's forward set at 0.5 s).
+FALLBACK_COST = 40.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,20 +99,55 @@ class PullbackGuess:
             None when no held-out pair lies in the boxes or an error is not
             finite.
         """
-        X, X0 = pairs
         # A few thousand pairs: a second BLAS thread would only spin.
         with np.errstate(all="ignore"), one_blas_thread():  # failures: a non-finite error
-            guess = cls(family.on_data(X, degree).least_squares(X, X0), np.nan,
-                        family.on_data(X0, degree).least_squares(X0, X), np.nan)
-            G, boxed = guess(held[0])
-            back = boxed & (guess.forward.basis.extent(G) <= 1.0)
-            if not back.any():
+            candidate = _Candidate.fit(family, degree, pairs, held)
+            return None if candidate is None else candidate.completed(pairs, held)
+
+    @classmethod
+    def cheapest(cls, family: type[Basis], degree: int, pairs: tuple[np.ndarray, np.ndarray],
+                 held: tuple[np.ndarray, np.ndarray],
+                 settles: Callable[[np.ndarray, float], np.ndarray]) -> PullbackGuess | None:
+        """The guess of degree 1 … `degree` with the least expected cost per state.
+
+        A guess of M_d terms that settles a fraction s_d of the held-out
+        states costs about ``M_d + (1 − s_d) · FALLBACK_COST · M`` per state,
+        M the terms at `degree` (an evaluation costs about k·M_d
+        multiply-adds, and an undecided state takes the conjugacy's route).
+        The degrees are tried upwards until M_d alone exceeds the least cost
+        so far.  Each candidate decides states by its own held-out error, so
+        the choice moves cost, not the rule of ``contains``.
+
+        Parameters
+        ----------
+        family, degree, pairs, held
+            As for `fit`; `degree` is the largest tried.
+        settles : callable
+            ``settles(G, error)``: which rows of guesses G (N, n), NaN where
+            not boxed, a query decides from a guess of that error.
+
+        Returns
+        -------
+        PullbackGuess or None
+            None when no candidate fits or the cheapest settles fewer than
+            half of the held-out states (then none pays for itself).
+        """
+        full = family.count(pairs[0].shape[1], degree)
+        best, least, settled = None, np.inf, 0.0
+        with np.errstate(all="ignore"), one_blas_thread():  # as in `fit`
+            for d in range(1, degree + 1):
+                if family.count(pairs[0].shape[1], d) >= least:
+                    break
+                candidate = _Candidate.fit(family, d, pairs, held)
+                if candidate is None:
+                    continue
+                share = float(np.mean(settles(candidate.guesses, candidate.error)))
+                cost = candidate.polynomial.basis.size + (1.0 - share) * FALLBACK_COST * full
+                if cost < least:
+                    best, least, settled = candidate, cost, share
+            if best is None or settled < 0.5:
                 return None
-            error = float(np.max(row_norm(G[boxed] - held[1][boxed])))
-            trip = float(np.max(guess._round_trip(held[0][back], G[back])))
-        if not np.isfinite(error + trip):
-            return None
-        return dataclasses.replace(guess, error=error, round_trip=trip)
+            return best.completed(pairs, held)
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Guesses (N, n) for states X (N, n), and the rows inside the box (others NaN)."""
@@ -125,3 +169,40 @@ class PullbackGuess:
     def _round_trip(self, X: np.ndarray, G: np.ndarray) -> np.ndarray:
         with np.errstate(all="ignore"):
             return row_norm(self.forward(G)[0] - X)
+
+
+@dataclass(frozen=True, eq=False)
+class _Candidate:
+    """A guess polynomial of one degree with its held-out guesses and error, no forward map."""
+
+    degree: int
+    polynomial: Polynomial
+    error: float
+    guesses: np.ndarray
+    boxed: np.ndarray
+
+    @classmethod
+    def fit(cls, family: type[Basis], degree: int, pairs: tuple[np.ndarray, np.ndarray],
+            held: tuple[np.ndarray, np.ndarray]) -> _Candidate | None:
+        """Least squares on `pairs`, measured on `held` (None: none boxed, or not finite)."""
+        X, X0 = pairs
+        polynomial = family.on_data(X, degree).least_squares(X, X0)
+        boxed = polynomial.basis.extent(held[0]) <= 1.0
+        if not boxed.any():
+            return None
+        guesses = np.full(held[0].shape, np.nan)
+        guesses[boxed] = polynomial(held[0][boxed])[0]
+        error = float(np.max(row_norm(guesses[boxed] - held[1][boxed])))
+        return cls(degree, polynomial, error, guesses, boxed) if np.isfinite(error) else None
+
+    def completed(self, pairs: tuple[np.ndarray, np.ndarray],
+                  held: tuple[np.ndarray, np.ndarray]) -> PullbackGuess | None:
+        """The `PullbackGuess` with its forward map fitted at the same degree, and measured."""
+        X, X0 = pairs
+        forward = type(self.polynomial.basis).on_data(X0, self.degree).least_squares(X0, X)
+        guess = PullbackGuess(self.polynomial, self.error, forward, np.nan)
+        back = self.boxed & (forward.basis.extent(self.guesses) <= 1.0)
+        if not back.any():
+            return None
+        trip = float(np.max(guess._round_trip(held[0][back], self.guesses[back])))
+        return dataclasses.replace(guess, round_trip=trip) if np.isfinite(trip) else None
