@@ -316,6 +316,27 @@ def test_a_backward_set_around_a_well_keeps_the_well():
                      n=4000)[0] >= 0.999
 
 
+def _logistic(t, x, u, p):
+    return x * (1 - x)
+
+
+def test_a_backward_set_around_a_stable_point_gets_that_point_not_the_source():
+    """Logistic x' = x(1 − x): a source at 0, a stable point at 1, a backward set around 1.
+
+    The source is kept for backward sets whose tube runs into it, but this
+    set holds the stable point, whose repelling basin (under −f) its tube
+    never leaves: the equilibrium within its bounds is its own.  Before: the
+    source, 77.7 % of 3001 states in [0, 3] and an AccuracyWarning; now
+    agreement with DOP853 on at least 99.9 % of a ±5 % shell, no warning.
+    """
+    sys = ct.nlsys(_logistic, states=1, inputs=0, name="logistic")
+    reach = kr.KoopmanReach(sys)
+    R = reach.backward(kr.Ball([1.0], 0.2), 1.0)
+    np.testing.assert_allclose(reach.xeq_, [1.0], atol=1e-12)
+    assert agreement([R], vector_field(sys), np.array([1.0]), 0.2, [1.0], "backward",
+                     n=4000)[0] >= 0.999
+
+
 class _Field:
     """A stand-in `VectorField` on one state: ``eps·(x − x³)``, failing below `floor`."""
 

@@ -174,14 +174,14 @@ def make_model(sys: ct.NonlinearIOSystem, xeq: object, ueq: FloatArray,
     xeq : array_like or None
         The equilibrium, or None to take the origin if it is one, else search
         with `control.find_operating_point` from the origin and from the
-        query set's centre.  Where that equilibrium is not stable (nor, for
-        backward sets, a source: stable for ``sign·f``) and lies outside the
-        set's `bounds` (or none is found), an equilibrium within the bounds that
-        Newton's method finds from the centre is taken, else the one the
-        centre settles at under ``sign·f`` when it is stable there: the set
-        lies in its basin, where its eigenfunctions hold (a double-well
-        oscillator's forward set in one well, whose origin is a saddle;
-        docs/method.md §1).
+        query set's centre.  Where that equilibrium lies outside the set's
+        `bounds` (or none is found), an equilibrium within the bounds that
+        Newton's method finds from the centre is taken.  Failing that, where
+        it is not stable either (nor, for backward sets, a source: stable for
+        ``sign·f``), the one the centre settles at under ``sign·f`` when it
+        is stable there: the set lies in its basin, where its eigenfunctions
+        hold (a double-well oscillator's forward set in one well, whose
+        origin is a saddle; docs/method.md §1).
     ueq : ndarray (ninputs,)
         The constant input.
     params : dict
@@ -241,20 +241,24 @@ def _default_equilibrium(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatAr
             failure = exc
     # An equilibrium within the set's bounds is the set's own, stable or not
     # (a set around a saddle): kept, or found by Newton's method from the
-    # centre.  A stable one is kept for either direction (its basin holds
-    # the backward tube too), and a source for backward sets (whose tube
-    # runs into it).  Elsewhere a saddle's eigenfunctions do not reach the set.
+    # centre, first (the logistic x' = x(1 − x) has a source at 0 and a
+    # backward set around its stable point 1, which the source's
+    # eigenfunctions cannot reach: 78 % with a warning).  Outside the bounds
+    # a stable equilibrium is kept for either direction (its basin holds the
+    # backward tube too), and a source for backward sets (whose tube runs
+    # into it).  Elsewhere a saddle's eigenfunctions do not reach the set.
     def within(y: FloatArray) -> bool:
         return bool(np.all((bounds[0] <= y) & (y <= bounds[1])))
 
     def kept(y: FloatArray) -> bool:
         re = np.linalg.eigvals(F.jacobian(y)).real  # one Jacobian for both directions
-        return bool(np.all(re < 0) or np.all(sign * re < 0) or within(y))
+        return bool(np.all(re < 0) or np.all(sign * re < 0))
 
-    if bounds is not None and (x is None or not kept(x)):
+    if bounds is not None and (x is None or not within(x)):
         own = _polished(F, start, float(np.linalg.norm(bounds[1] - bounds[0])))
         if own is not None and within(own):
             return own
+    if bounds is not None and (x is None or not (within(x) or kept(x))):
         settled = _attractor(F, start, sign)
         if settled is not None:
             return settled

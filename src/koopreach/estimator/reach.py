@@ -50,13 +50,14 @@ class KoopmanReach:
     xeq : array_like, optional
         Hyperbolic equilibrium.  Default: the origin if it is one, else
         `control.find_operating_point` started from the origin, then from the
-        query set's centre.  Where that equilibrium is not stable (nor, for
-        backward sets, a source, into which their tube runs) and lies outside
-        the set's bounds, or none is found, an equilibrium within the bounds
-        is taken, else the one the set's centre settles at in that direction
-        if it is stable there — the set lies in its basin, where its
-        eigenfunctions hold (a double-well oscillator's set in one well: the
-        origin between the wells is a saddle; docs/method.md §1).
+        query set's centre.  Where that equilibrium lies outside the set's
+        bounds, or none is found, an equilibrium within the bounds is taken;
+        failing that, where it is not stable either (nor, for backward sets,
+        a source, into which their tube runs), the one the set's centre
+        settles at in that direction if it is stable there — the set lies in
+        its basin, where its eigenfunctions hold (a double-well oscillator's
+        set in one well: the origin between the wells is a saddle;
+        docs/method.md §1).
         ValueError (asking for `xeq`) when all fail.
     ueq : array_like, optional
         Constant input (default zeros).
