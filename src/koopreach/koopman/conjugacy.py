@@ -238,12 +238,21 @@ class Segment:
             # Only where the guess error was measured: X in the fitted region
             # (`reached` holds that), its target and the guess inside the
             # data's boxes (no extrapolation allowance); others are polished.
-            # Rows the guess does not settle get chord steps and another try.
+            # Rows the guess does not settle get chord steps and another try,
+            # while the held-out error shrinks along them.  Newton's method
+            # starts from the inverse guess all the same, as it does without
+            # `settle`: chord steps that diverge (held-out errors growing from
+            # 0.3 to 0.6 on a saddle's basin boundary) led it to another root
+            # of Φ(y) = p, answered outside although `level` said inside.
+            start = Y.copy()
             with np.errstate(all="ignore"):
                 if tight:  # `spread` was measured in the start box
                     spread = self.inverse.basis.extent(Pt)
                 rows = np.flatnonzero(solve & reached & (spread <= 1.0))
-                for k, radius in enumerate((self.guess_error, *self.chord_errors)):
+                radii = (self.guess_error, *self.chord_errors)
+                for k, radius in enumerate(radii):
+                    if k and not radius < radii[k - 1]:
+                        break
                     if k:
                         Y[rows] = self._chord(Y[rows], Pt[rows])
                     boxed = self.ef.basis.extent(Y[rows]) <= 1.0
@@ -263,6 +272,7 @@ class Segment:
                     rows = rows[~done]
                     if rows.size == 0:
                         break
+            Y[solve] = start[solve]
         if solve.any():
             Y[solve], ok[solve] = self.ef.inverse(Pt[solve], Y[solve], chord=self.chord)
         ok &= (reached if tight else in_x) & self.in_region(Y)
