@@ -171,6 +171,34 @@ def test_polynomial_evaluator_matches_basis_times_coef(family, n):
                                rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("n, degree, k", [(1, 9, 1), (2, 7, 2), (3, 7, 3), (4, 5, 4),
+                                           (5, 3, 5), (7, 3, 7), (5, 3, 2), (8, 3, 8)])
+def test_a_rows_value_does_not_depend_on_the_batch(n, degree, k):
+    """`Polynomial`: bit for bit the same value and Jacobian of a row in any batch and chunk.
+
+    The inner sums are BLAS products, whose kernels differ for a one-column
+    product and for a left factor of an odd number of rows (found by review:
+    odd state dimensions gave last-bit differences at batch sizes 2, 3, 5,
+    9, 33 and 2049).  Against the whole batch of 3000 rows: single rows,
+    small batches, a shuffled batch, chunks of 1, 7 and 2049.
+    """
+    lo, hi, X = _box(n, seed=7)
+    X = np.vstack([X] * (3000 // X.shape[0] + 1))[:3000] * np.linspace(0.9, 1.0, 3000)[:, None]
+    B = LegendreBasis(lo, hi, degree)
+    poly = B.polynomial(np.random.default_rng(8).normal(size=(B.size, k)))
+    ref, jac = poly(X, jacobian=True)
+    for size in (1, 2, 3, 5, 9, 33, 2049):
+        for a in (0, 1, 1000):
+            v, J = poly(X[a:a + size], jacobian=True)
+            assert np.array_equal(v, ref[a:a + size]) and np.array_equal(J, jac[a:a + size])
+    order = np.random.default_rng(9).permutation(3000)
+    v, J = poly(X[order], jacobian=True)
+    assert np.array_equal(v, ref[order]) and np.array_equal(J, jac[order])
+    for chunk in (1, 7, 2049):
+        v, J = poly(X, jacobian=True, chunk=chunk)
+        assert np.array_equal(v, ref) and np.array_equal(J, jac)
+
+
 @pytest.mark.parametrize("family", FAMILIES)
 def test_fold_affine_reproduces_the_affine_part(family):
     lo, hi, X = _box(3, seed=7)

@@ -75,12 +75,6 @@ def test_the_error_bounds_fresh_pairs(quarter_car_set):
     assert guess.error <= 4 * quarter_car_set.fit.conjugacy.segments[0].guess_error
 
 
-def _settles(S: kr.Set):
-    """The `settles` of `PullbackGuess.cheapest` for base set S (``contains``'s rule)."""
-    safety = kr.config.defaults["query.guess_safety"]
-    return lambda G, error: np.abs(S.level(G)) > S.level_slack(G, safety * error)
-
-
 def test_the_cheapest_guess_has_the_least_expected_cost(quarter_car_set):
     """`cheapest` is the argmin of ``M_d + (1 − s_d)·FALLBACK_COST·M`` over the degrees.
 
@@ -92,7 +86,11 @@ def test_the_cheapest_guess_has_the_least_expected_cost(quarter_car_set):
     rng = np.random.default_rng(0)
     pairs, held = (R._pairs(initial_states(R.base_set, k, rng)) for k in (2016, 1008))
     basis = R.fit.conjugacy.segments[0].ef.basis
-    settles = _settles(R.base_set)
+    settle = R._settle()  # contains's rule
+
+    def settles(G, error):
+        return settle(G, error)[0]
+
     costs = {}
     for d in range(1, basis.degree + 1):
         guess = PullbackGuess.fit(type(basis), d, pairs, held)

@@ -106,14 +106,14 @@ def test_union_over_one_interval_matches_the_exact_union(reach):
 
 
 def test_a_union_query_shows_its_progress_unless_asked_not_to(reach, capsys):
-    """``forward(..., progress=False)`` draws no bar; the default draws one per round."""
+    """``progress=False`` (forward, backward, fit) draws no bar; the default draws one."""
     U = reach.forward(S0, T, params={"w": W}, progress=False)
+    reach.fit(S0, T, "backward", params={"w": W}, progress=False)
     assert capsys.readouterr().err == ""
-    again = reach.backward(S0, T, params={"w": W})
+    again = reach.forward(S0, T, params={"w": W})
     assert "union over w" in capsys.readouterr().err
     X = _near_boundary(U)
-    assert np.array_equal(U.contains(X), reach.forward(S0, T, params={"w": W}).contains(X))
-    assert isinstance(again, kr.ParametricUnion)
+    assert np.array_equal(U.contains(X), again.contains(X))
 
 
 def test_union_backward(reach):

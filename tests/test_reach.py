@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import control as ct
@@ -327,11 +328,14 @@ def test_a_backward_set_around_a_stable_point_gets_that_point_not_the_source():
     set holds the stable point, whose repelling basin (under −f) its tube
     never leaves: the equilibrium within its bounds is its own.  Before: the
     source, 77.7 % of 3001 states in [0, 3] and an AccuracyWarning; now
-    agreement with DOP853 on at least 99.9 % of a ±5 % shell, no warning.
+    agreement with DOP853 on at least 99.9 % of a ±5 % shell, no warning
+    (the suite turns one into an error; checked here all the same).
     """
     sys = ct.nlsys(_logistic, states=1, inputs=0, name="logistic")
     reach = kr.KoopmanReach(sys)
-    R = reach.backward(kr.Ball([1.0], 0.2), 1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kr.AccuracyWarning)
+        R = reach.backward(kr.Ball([1.0], 0.2), 1.0)
     np.testing.assert_allclose(reach.xeq_, [1.0], atol=1e-12)
     assert agreement([R], vector_field(sys), np.array([1.0]), 0.2, [1.0], "backward",
                      n=4000)[0] >= 0.999
@@ -369,6 +373,27 @@ def test_contains_answers_as_level_where_chord_steps_diverge(f, center, radius, 
     np.testing.assert_array_equal(R.contains(X), R.level(X) <= 0)
     assert agreement([R], vector_field(sys), np.array(center), radius, [t], "forward",
                      n=4000)[0] >= 0.998
+
+
+def test_newton_starts_from_the_guess_after_chord_steps_that_seemed_to_help():
+    """Chord steps whose held-out errors shrink, but which diverge on some rows.
+
+    The saddle set of the test above, its segments' chord errors set to
+    shrink (half, then a quarter of the guess error), so the chord steps are
+    taken: rows they leave undecided must still be polished from the
+    inverse guess, not from where the steps took them.  Every answer is the
+    level's (starting Newton's method from the last chord step, 116 of 4000
+    were not).
+    """
+    sys = ct.nlsys(_saddle, states=2, inputs=0)
+    R = kr.KoopmanReach(sys).forward(kr.Ball([0.0, 0.5], 0.2), 1.0)
+    conj = R._fit.conjugacy
+    segments = tuple(dataclasses.replace(s, chord_errors=(s.guess_error / 2, s.guess_error / 4))
+                     for s in conj.segments)
+    R._fit = dataclasses.replace(R._fit, conjugacy=dataclasses.replace(conj, segments=segments))
+    X0, _ = shell(np.array([0.0, 0.5]), 0.2, 4000)
+    X = accurate_flow(vector_field(sys), X0, [1.0])[0]
+    np.testing.assert_array_equal(R.contains(X), R.level(X) <= 0)
 
 
 class _Field:

@@ -243,7 +243,7 @@ def _default_equilibrium(sys: ct.NonlinearIOSystem, F: VectorField, ueq: FloatAr
     # (a set around a saddle): kept, or found by Newton's method from the
     # centre, first (the logistic x' = x(1 − x) has a source at 0 and a
     # backward set around its stable point 1, which the source's
-    # eigenfunctions cannot reach: 78 % with a warning).  Outside the bounds
+    # eigenfunctions cannot reach: 77.7 % with a warning).  Outside the bounds
     # a stable equilibrium is kept for either direction (its basin holds the
     # backward tube too), and a source for backward sets (whose tube runs
     # into it).  Elsewhere a saddle's eigenfunctions do not reach the set.

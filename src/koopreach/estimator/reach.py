@@ -240,7 +240,8 @@ class KoopmanReach:
                           self.seed)
 
     def fit(self, initial_set: Set, t: float | Sequence[float], direction: str = "forward",
-            params: Mapping[str, float] | None = None) -> KoopmanReach:
+            params: Mapping[str, float] | None = None, progress: bool = True
+            ) -> KoopmanReach:
         """Fit the eigenfunctions for reachable sets of `initial_set` up to time t.
 
         Queries call this themselves; calling it first only moves the cost.
@@ -255,12 +256,14 @@ class KoopmanReach:
         params : dict, optional
             Parameter values for this fit (override the constructor's); a
             `koopreach.Interval` value fits every member of the union.
+        progress : bool, optional
+            Show a progress bar over a union's refinement rounds.  Default True.
 
         Returns
         -------
         self
         """
-        self._query(initial_set, t, check_sign(direction), params)
+        self._query(initial_set, t, check_sign(direction), params, progress=progress)
         return self
 
     def _get_fit(self, S: Set, ts: FloatArray, sign: int, merged: Mapping[str, float]

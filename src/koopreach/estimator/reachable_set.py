@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
+from .._blas import one_blas_thread
 from .._typing import FloatArray, SeedLike, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
@@ -240,16 +241,7 @@ class ReachableSet(Set):
         X = self._check_points(X)
         if self.method == "modes":
             return self.level(X) <= 0.0
-        safety = float(defaults["query.guess_safety"])
-        base = self.base_set
-        settle = None
-        if safety > 0 and base.level_slack(X[:0], 0.0) is not None:
-            def settle(Y: FloatArray, radius: float) -> tuple[NDArray, NDArray]:
-                # NaN guesses are polished; huge ones (far states) overflow to inf.
-                with np.errstate(invalid="ignore", over="ignore"):
-                    g = base.level(Y)
-                    return np.abs(g) > base.level_slack(Y, safety * radius), g <= 0.0
-
+        settle = self._settle()
         guess = None if settle is None else self._pullback_guess(X.shape[0], settle)
         if guess is None:
             p = self._fit.conjugacy.trace(X, self.t, settle=settle, inside=self._inside)
@@ -259,19 +251,41 @@ class ReachableSet(Set):
         # an "inside" guess is also verified (see `PullbackGuess`).
         g, ok = np.empty(X.shape[0]), np.ones(X.shape[0], bool)
         rest = np.ones(X.shape[0], bool)
-        for a in range(0, X.shape[0], CHUNK_ROWS):  # temporaries of a chunk, as `trace`'s
-            part = X[a:a + CHUNK_ROWS]
-            X0, boxed = guess(part)
-            rows = np.flatnonzero(boxed)
-            decided, inside = settle(X0[rows], guess.error)
-            check = np.flatnonzero(decided & inside)
-            decided[check] = guess.verified(part[rows[check]], X0[rows[check]])
-            done = rows[decided]
-            g[a + done], rest[a + done] = self._base_level(X0[done]), False
+        with one_blas_thread():  # once, not per polynomial evaluation
+            for a in range(0, X.shape[0], CHUNK_ROWS):  # temporaries of a chunk, as `trace`'s
+                part = X[a:a + CHUNK_ROWS]
+                X0, boxed = guess(part)
+                rows = np.flatnonzero(boxed)
+                decided, inside = settle(X0[rows], guess.error)
+                check = np.flatnonzero(decided & inside)
+                decided[check] = guess.verified(part[rows[check]], X0[rows[check]])
+                done = rows[decided]
+                g[a + done], rest[a + done] = self._base_level(X0[done]), False
         p = self._fit.conjugacy.trace(X[rest], self.t, settle=settle, inside=self._inside)
         folded = np.zeros(X.shape[0], bool)
         g[rest], ok[rest], folded[rest] = self._base_level(p.states), p.ok, p.folded
         return self._finish(X, g, ok, folded, stacklevel=3) <= 0.0
+
+    def _settle(self) -> Settle | None:
+        """``contains``'s rule: rows decided from pre-images known to within a radius.
+
+        ``settle(Y, radius)`` gives the rows of pre-images Y whose base-set
+        level is farther from 0 than `Set.level_slack` of ``query.guess_safety``
+        times the radius, and which of them are inside; None without a slack
+        (or with the safety 0): every row is polished.
+        """
+        safety = float(defaults["query.guess_safety"])
+        base = self.base_set
+        if not (safety > 0 and base.level_slack(np.zeros((0, base.ndim)), 0.0) is not None):
+            return None
+
+        def settle(Y: FloatArray, radius: float) -> tuple[NDArray, NDArray]:
+            # NaN guesses are polished; huge ones (far states) overflow to inf.
+            with np.errstate(invalid="ignore", over="ignore"):
+                g = base.level(Y)
+                return np.abs(g) > base.level_slack(Y, safety * radius), g <= 0.0
+
+        return settle
 
     def _pullback_guess(self, n_states: int, settle: Settle) -> PullbackGuess | None:
         """The set's `PullbackGuess` for a query of `n_states` states, or None.
@@ -300,7 +314,6 @@ class ReachableSet(Set):
         pairs, held = (self._pairs(initial_states(self.base_set, k, rng)) for k in (n_fit, n_held))
         guess = None
         if min(len(pairs[0]) / n_fit, len(held[0]) / n_held) >= 0.5:
-            # NaN guesses outside the box do not settle.
             guess = PullbackGuess.cheapest(type(segments[0].ef.basis),
                                            max(seg.ef.basis.degree for seg in segments),
                                            pairs, held, lambda G, e: settle(G, e)[0])

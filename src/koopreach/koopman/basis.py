@@ -515,7 +515,8 @@ class Polynomial:
         products a_u of degree e meet only the b_v of degree ``<= d − e``:
         with the b_v sorted by degree (as ``_u[1]`` is) these are a prefix of
         length L_e.  Returns ``[(rows_e, L_e, T_e)]`` with rows_e the a_u of
-        degree e and ``T_e`` (k·|rows_e|, L_e) the coefficients, so the
+        degree e and ``T_e`` (k·|rows_e|, L_e) the coefficients (a zero row
+        appended where that is odd), so the
         contraction costs k·M multiply-adds per row instead of k·U₁·U₂.
         """
         u1, u2 = self._u
@@ -526,8 +527,10 @@ class Polynomial:
         for e in np.unique(d1):
             rows = np.flatnonzero(d1 == e)
             L = int(np.sum(d2 <= self.basis.degree - e))
-            T = np.ascontiguousarray(C[:L][:, :, rows].transpose(1, 2, 0).reshape(-1, L))
-            blocks.append((rows, L, T))
+            T = C[:L][:, :, rows].transpose(1, 2, 0).reshape(-1, L)
+            # An even number of rows, for the BLAS kernels (`__call__`).
+            T = np.vstack([T, np.zeros((T.shape[0] % 2, L))])
+            blocks.append((rows, L, np.ascontiguousarray(T)))
         return blocks
 
     def __call__(self, X: np.ndarray, jacobian: bool = False, chunk: int = 2048
@@ -539,10 +542,12 @@ class Polynomial:
         cache), by `_blocks` (k·M multiply-adds per row and value).  The
         inner sums are BLAS products on one thread (threads on these small
         products are up to 100× slower on a loaded machine), with the rows
-        as the product's columns: OpenBLAS sums each column in the same
-        order whatever the width, except a one-column product, which takes
-        another kernel (1e-15 apart), so `_contract` gives a one-row chunk
-        two copies of it: a row's value does not depend on the other rows of X.
+        as the product's columns.  OpenBLAS sums each column in the same
+        order whatever the width only for a left factor of an even number
+        of rows and more than one column (otherwise other kernels take some
+        columns, 1e-15 apart), so `_blocks` pads each block's coefficients to
+        an even number of rows and `_contract` gives a one-row chunk two
+        copies of it: a row's value does not depend on the other rows of X.
         """
         with one_blas_thread():
             return self._evaluate(X, jacobian, chunk)
@@ -585,7 +590,7 @@ def _contract(blocks: list[tuple[np.ndarray, int, np.ndarray]], A2: np.ndarray,
     out = np.zeros((len(A1s), k, c))
     wide = np.repeat(A2, 2, axis=1) if c == 1 else A2  # see `Polynomial.__call__`
     for rows, L, T in blocks:
-        B = (T @ wide[:L])[:, :c].reshape(k, rows.size, c)
+        B = (T @ wide[:L])[:k * rows.size, :c].reshape(k, rows.size, c)
         for q, A1 in enumerate(A1s):
             out[q] += np.einsum("kuc,uc->kc", B, A1[rows])
     return out.transpose(0, 2, 1)

@@ -83,7 +83,8 @@ class Segment:
         The same after each of up to `SETTLE_CHORDS` chord steps from the
         guess (``y ← y − (Φ(y) − p) chordᵀ``), measured alike: rows a caller
         cannot settle from the guess get these steps and a second (third)
-        chance before Newton's method.
+        chance, while the error shrinks, before Newton's method (which starts
+        from the guess).
     guess_residuals : tuple of float
         The largest relative residual of Φ (`Eigenfunctions.mismatch`) at
         the guess, then after each chord step, on the same held-out states.
@@ -242,8 +243,8 @@ class Segment:
             # while the held-out error shrinks along them.  Newton's method
             # starts from the inverse guess all the same, as it does without
             # `settle`: chord steps that diverge (held-out errors growing from
-            # 0.3 to 0.6 on a saddle's basin boundary) led it to another root
-            # of Φ(y) = p, answered outside although `level` said inside.
+            # 0.27 to 0.58 across a saddle's stable manifold) led it to another
+            # root of Φ(y) = p, answered outside although `level` said inside.
             start = Y.copy()
             with np.errstate(all="ignore"):
                 if tight:  # `spread` was measured in the start box
@@ -369,7 +370,10 @@ class Conjugacy:
         `Segment.guess_error` of the polished pre-image (as measured on
         held-out states; the caller adds its own safety factor); the others
         get up to `SETTLE_CHORDS` chord steps, each followed by
-        ``settle(Y, chord_errors[k])``, before Newton's method.
+        ``settle(Y, chord_errors[k])``, while those errors shrink; the rest
+        are polished by Newton's method from the guess, as without `settle`
+        (from a chord step that diverged it can converge to another root of
+        Φ(y) = p).
 
         The held-out error holds near the data only.  A target away from the
         data can have a guess that lands in the base set although its

@@ -129,25 +129,28 @@ class PullbackGuess:
         Returns
         -------
         PullbackGuess or None
-            None when no candidate fits or the cheapest settles fewer than
-            half of the held-out states (then none pays for itself).
+            The cheapest candidate that settles at least half of the
+            held-out states and whose forward map can be measured; None
+            when there is none (then no guess pays for itself).
         """
         full = family.count(pairs[0].shape[1], degree)
-        best, least, settled = None, np.inf, 0.0
+        tried = []  # (cost, degree, candidate) of the candidates that settle half
         with np.errstate(all="ignore"), one_blas_thread():  # as in `fit`
             for d in range(1, degree + 1):
-                if family.count(pairs[0].shape[1], d) >= least:
+                if family.count(pairs[0].shape[1], d) >= min(tried, default=(np.inf,))[0]:
                     break
                 candidate = _Candidate.fit(family, d, pairs, held)
                 if candidate is None:
                     continue
                 share = float(np.mean(settles(candidate.guesses, candidate.error)))
-                cost = candidate.polynomial.basis.size + (1.0 - share) * FALLBACK_COST * full
-                if cost < least:
-                    best, least, settled = candidate, cost, share
-            if best is None or settled < 0.5:
-                return None
-            return best.completed(pairs, held)
+                if share >= 0.5:
+                    size = candidate.polynomial.basis.size
+                    tried.append((size + (1.0 - share) * FALLBACK_COST * full, d, candidate))
+            for _, _, candidate in sorted(tried, key=lambda item: item[:2]):
+                guess = candidate.completed(pairs, held)
+                if guess is not None:
+                    return guess
+        return None
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Guesses (N, n) for states X (N, n), and the rows inside the box (others NaN)."""
@@ -175,7 +178,6 @@ class PullbackGuess:
 class _Candidate:
     """A guess polynomial of one degree with its held-out guesses and error, no forward map."""
 
-    degree: int
     polynomial: Polynomial
     error: float
     guesses: np.ndarray
@@ -193,13 +195,14 @@ class _Candidate:
         guesses = np.full(held[0].shape, np.nan)
         guesses[boxed] = polynomial(held[0][boxed])[0]
         error = float(np.max(row_norm(guesses[boxed] - held[1][boxed])))
-        return cls(degree, polynomial, error, guesses, boxed) if np.isfinite(error) else None
+        return cls(polynomial, error, guesses, boxed) if np.isfinite(error) else None
 
     def completed(self, pairs: tuple[np.ndarray, np.ndarray],
                   held: tuple[np.ndarray, np.ndarray]) -> PullbackGuess | None:
         """The `PullbackGuess` with its forward map fitted at the same degree, and measured."""
         X, X0 = pairs
-        forward = type(self.polynomial.basis).on_data(X0, self.degree).least_squares(X0, X)
+        basis = self.polynomial.basis
+        forward = type(basis).on_data(X0, basis.degree).least_squares(X0, X)
         guess = PullbackGuess(self.polynomial, self.error, forward, np.nan)
         back = self.boxed & (forward.basis.extent(self.guesses) <= 1.0)
         if not back.any():
