@@ -167,20 +167,27 @@ def test_pullback_guess_verifies_by_its_forward_map():
     """`PullbackGuess.verified`: true guesses pass, guesses moved by 10 errors fail.
 
     On the forward set's own pairs (held out from the guess's fit), and
-    guesses outside the forward map's box never pass.
+    guesses outside the forward map's box never pass; at every degree from
+    2 to the conjugacy's (`PullbackGuess.cheapest` may choose any).  The
+    check resolves what the forward map resolves: where its round trip is
+    larger than the guess's error (degree 4 here: 1.6e-4 against 3.4e-5, and
+    9 % of the guesses moved by 10 errors passed), the guesses are moved by
+    10 round trips.
     """
     R = kr.KoopmanReach(DUFFING).forward(kr.Ball([1.0, 0.5], 0.3), 1.0)
     rng = np.random.default_rng(2)
     fit, held = (R._pairs(kr.Ball([1.0, 0.5], 0.3).sample(k, seed=rng)) for k in (2000, 1000))
     seg = R.fit.conjugacy.segments[0]
-    guess = PullbackGuess.fit(type(seg.ef.basis), seg.ef.basis.degree, fit, held)
     X, X0 = held
-    G = guess(X)[0]
-    assert guess.verified(X, G).mean() == 1.0
     direction = rng.normal(size=X.shape)
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    assert not guess.verified(X, G + 10 * guess.error * direction).any()
-    assert not guess.verified(X, np.full_like(G, 1e3)).any()
+    for degree in range(2, seg.ef.basis.degree + 1):
+        guess = PullbackGuess.fit(type(seg.ef.basis), degree, fit, held)
+        G = guess(X)[0]
+        assert guess.verified(X, G).mean() == 1.0
+        moved = G + 10 * max(guess.error, guess.round_trip) * direction
+        assert not guess.verified(X, moved).any()
+        assert not guess.verified(X, np.full_like(G, 1e3)).any()
 
 
 def _cubic_damping(t, x, u, p):
