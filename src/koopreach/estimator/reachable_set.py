@@ -116,7 +116,11 @@ class ReachableSet(Set):
         return self._fit
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
-        """Box holding the set: the data trajectories' extent at time t, padded."""
+        """Box around the set: the data trajectories' extent at time t, padded.
+
+        A sample's extent (``query.bounds_pad`` of it on each side), not a
+        bound: it can miss a sliver of the set (docs/limitations.md).
+        """
         times, slices = self._fit.times, self._fit.slices
         k = np.searchsorted(times, self.t)
         ks = sorted({max(k - 1, 0), min(k, times.size - 1)})
