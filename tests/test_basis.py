@@ -8,6 +8,7 @@ from math import comb
 import numpy as np
 import pytest
 from numpy.polynomial import legendre
+from threadpoolctl import threadpool_info
 
 import koopreach.koopman.basis as basis_mod
 from koopreach._rows import row_max, row_norm, row_sumsq
@@ -171,6 +172,11 @@ def test_polynomial_evaluator_matches_basis_times_coef(family, n):
                                rtol=1e-10, atol=1e-10)
 
 
+def _blas_architectures() -> set[str]:
+    """The OpenBLAS kernel families numpy and scipy run on (threadpoolctl)."""
+    return {str(i.get("architecture")) for i in threadpool_info() if i["user_api"] == "blas"}
+
+
 @pytest.mark.parametrize("n, degree, k", [(1, 9, 1), (2, 7, 2), (3, 7, 3), (4, 5, 4),
                                            (5, 3, 5), (7, 3, 7), (5, 3, 2), (8, 3, 8)])
 def test_a_rows_value_does_not_depend_on_the_batch(n, degree, k):
@@ -180,8 +186,16 @@ def test_a_rows_value_does_not_depend_on_the_batch(n, degree, k):
     product and for a left factor of an odd number of rows (found by review:
     odd state dimensions gave last-bit differences at batch sizes 2, 3, 5,
     9, 33 and 2049).  Against the whole batch of 3000 rows: single rows,
-    small batches, a shuffled batch, chunks of 1, 7 and 2049.
+    small batches, a shuffled batch, chunks of 1, 7 and 2049.  Bit for bit
+    on the OpenBLAS kernels this was measured on (Haswell, which OpenBLAS
+    also runs on AMD Zen); to 1e-13 on others, whose kernels for small
+    products may sum in another order.
     """
+    if _blas_architectures() <= {"Haswell", "Zen"}:
+        same = np.array_equal
+    else:
+        def same(a, b):
+            return np.allclose(a, b, rtol=1e-13, atol=1e-13)
     lo, hi, X = _box(n, seed=7)
     X = np.vstack([X] * (3000 // X.shape[0] + 1))[:3000] * np.linspace(0.9, 1.0, 3000)[:, None]
     B = LegendreBasis(lo, hi, degree)
@@ -190,13 +204,13 @@ def test_a_rows_value_does_not_depend_on_the_batch(n, degree, k):
     for size in (1, 2, 3, 5, 9, 33, 2049):
         for a in (0, 1, 1000):
             v, J = poly(X[a:a + size], jacobian=True)
-            assert np.array_equal(v, ref[a:a + size]) and np.array_equal(J, jac[a:a + size])
+            assert same(v, ref[a:a + size]) and same(J, jac[a:a + size])
     order = np.random.default_rng(9).permutation(3000)
     v, J = poly(X[order], jacobian=True)
-    assert np.array_equal(v, ref[order]) and np.array_equal(J, jac[order])
+    assert same(v, ref[order]) and same(J, jac[order])
     for chunk in (1, 7, 2049):
         v, J = poly(X, jacobian=True, chunk=chunk)
-        assert np.array_equal(v, ref) and np.array_equal(J, jac)
+        assert same(v, ref) and same(J, jac)
 
 
 @pytest.mark.parametrize("family", FAMILIES)

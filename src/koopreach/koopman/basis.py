@@ -547,7 +547,9 @@ class Polynomial:
         of rows and more than one column (otherwise other kernels take some
         columns, 1e-15 apart), so `_blocks` pads each block's coefficients to
         an even number of rows and `_contract` gives a one-row chunk two
-        copies of it: a row's value does not depend on the other rows of X.
+        copies of it: a row's value does not depend on the other rows of X
+        (bit for bit on OpenBLAS's Haswell kernels, measured; other kernels
+        for small products may differ in the last bits).
         """
         with one_blas_thread():
             return self._evaluate(X, jacobian, chunk)
