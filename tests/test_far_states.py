@@ -306,3 +306,31 @@ def test_union_answers_a_state_folded_in_a_member_outside():
         finite = np.all(np.isfinite(Y), axis=1)
         truth[finite] |= Un.base_set.contains(Y[finite])
     np.testing.assert_array_equal(got, truth)
+
+
+def _duffing_soft(t, x, u, p):
+    return np.array([x[1], -0.5 * x[0] - 0.5 * x[1] - x[0] ** 3])
+
+
+def test_an_untrusted_inside_answer_warns_wherever_it_is():
+    """Inside answers far outside the set come with a warning, also beyond `bounds()`.
+
+    Found by review: a Duffing oscillator's forward set at 0.5 s (fit error
+    1.9e-5, no warning) answered 4 of 6000 states around it inside, 2 to 6.7
+    radii out (401 at 1 s, up to 4.4 radii).  Their evaluations were flagged
+    (outside the fitted region), but the query's warning counted only
+    flagged states within `bounds()`, which is a sample's extent: the query
+    said nothing.  Now every flagged inside answer counts.
+    """
+    t = 0.5
+    sys = ct.nlsys(_duffing_soft, states=2, inputs=0, name="duffing")
+    R = kr.KoopmanReach(sys).forward(kr.Ball([1.0, 0.0], 0.3), t)
+    rng = np.random.default_rng(14)
+    U = np.c_[rng.uniform(-0.2, 1.2, 6000), rng.uniform(-1.8, -0.2, 6000)]
+    pre = _flowed(vector_field(sys), U, -t)
+    far = ~(np.linalg.norm(pre - [1.0, 0.0], axis=1) <= 0.3 * 1.05)  # NaN: escaped, far
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", kr.AccuracyWarning)
+        wrong = R.contains(U) & far
+    assert wrong.any()  # the case the review found (measured 4)
+    assert any("extrapolated" in str(w.message) for w in caught)

@@ -170,13 +170,17 @@ class Set(abc.ABC):
 
     def _untrusted_near(self, X: FloatArray, g: FloatArray, ok: NDArray[np.bool_]
                         ) -> NDArray[np.bool_]:
-        """Rows of X at or near the set (level <= ``query.trust_level``, inside `bounds`) not `ok`.
+        """Rows of X not `ok` answered inside, or at or near the set inside `bounds`.
 
-        Where a fitted set's level decides membership but rests on an
-        untrusted evaluation: the states its `AccuracyWarning` counts.
+        Near: level <= ``query.trust_level``.  Where a fitted set's level
+        decides membership but rests on an untrusted evaluation: the states
+        its `AccuracyWarning` counts.  An untrusted inside answer counts
+        wherever it is (`bounds` is a sample's extent, not a bound).
         """
         lo, hi = self.bounds()
-        near = (g <= defaults["query.trust_level"]) & np.all((X >= lo) & (X <= hi), axis=1)
+        with np.errstate(invalid="ignore"):
+            near = (g <= 0.0) | ((g <= defaults["query.trust_level"])
+                                 & np.all((X >= lo) & (X <= hi), axis=1))
         return near & ~ok
 
     def contains(self, X: ArrayLike) -> NDArray[np.bool_]:
