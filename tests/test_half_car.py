@@ -131,6 +131,8 @@ def test_linearization_is_the_analytic_a():
     ({"Kf3": -1.0}, "parameter Kf3 must be non-negative"),
     ({"Cr": np.inf}, "parameter Cr must be finite"),
     ({"Ktf": "stiff"}, "parameter Ktf must be a real number"),
+    ({"M": True}, "parameter M must be a real number"),
+    ({"M": [900.0, 1000.0]}, "parameter M of a half-car model must be one number"),
     ({"Kt": 1.0}, r"unknown half-car parameter\(s\) \['Kt'\]"),
 ])
 def test_bad_params(params, match):

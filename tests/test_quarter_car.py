@@ -160,6 +160,8 @@ def test_eigenvalues_table2_and_paper_discrepancies():
     ({"Ks2": float("nan")}, "Ks2"),
     ({"Kt": -1.0}, "Kt"),
     ({"C": "stiff"}, "C.*stiff"),
+    ({"Ms": True}, "Ms must be a real number"),
+    ({"Ms": [466.5, 500.0]}, "Ms of a quarter-car model must be one number"),
 ])
 def test_bad_params(params, match):
     with pytest.raises(ValueError, match=match):

@@ -493,6 +493,17 @@ def test_bad_linearizations(A, match):
         kr.KoopmanReach(sys).forward(kr.Ball([1.0, 0.0], 0.1), 1.0)
 
 
+@pytest.mark.parametrize("ueq, match", [
+    ([np.nan], r"ueq must be finite, got \[nan\]"),
+    ("x", "ueq must be real numbers, got 'x'"),
+    ([0.0, 1.0], r"ueq must have shape \(1,\)"),
+])
+def test_bad_ueq_is_named(ueq, match):
+    """Review: ``ueq=[nan]`` said no equilibrium was found, ``ueq="x"`` a bare float error."""
+    with pytest.raises(ValueError, match=match):
+        kr.KoopmanReach(kr.quarter_car(), ueq=ueq).forward(PAPER_BALL, 0.1)
+
+
 def test_not_an_equilibrium():
     with pytest.raises(ValueError, match="not an equilibrium"):
         kr.KoopmanReach(kr.quarter_car(), xeq=[0.1, 0, 0, 0]).forward(PAPER_BALL, 0.1)

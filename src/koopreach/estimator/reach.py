@@ -215,7 +215,7 @@ class KoopmanReach:
         def frozen(a: Any) -> tuple | None:
             return None if a is None else tuple(np.asarray(a, float).reshape(-1).tolist())
 
-        return params_key(merged), frozen(self.xeq), frozen(self.ueq)
+        return params_key(merged), frozen(self.xeq), frozen(self._ueq())
 
     def _model(self, merged: Mapping[str, float],
                bounds: tuple[FloatArray, FloatArray] | None = None, sign: int = 1) -> Model:
@@ -226,12 +226,23 @@ class KoopmanReach:
         if self.xeq is None and bounds is not None:
             key = (*key, sign, tuple(np.concatenate(bounds).tolist()))
         if key not in self._models:
-            ueq = np.zeros(self.sys.ninputs) if self.ueq is None else np.asarray(self.ueq,
-                                                                                float)
-            if ueq.shape != (self.sys.ninputs,):
-                raise ValueError(f"ueq must have shape ({self.sys.ninputs},), got {ueq.shape}")
-            self._models[key] = make_model(self.sys, self.xeq, ueq, merged, bounds, sign)
+            self._models[key] = make_model(self.sys, self.xeq, self._ueq(), merged, bounds,
+                                           sign)
         return self._models[key]
+
+    def _ueq(self) -> FloatArray:
+        """The constant input `ueq` (zeros by default), validated."""
+        if self.ueq is None:
+            return np.zeros(self.sys.ninputs)
+        try:
+            ueq = np.asarray(self.ueq, float)
+        except (TypeError, ValueError):
+            raise ValueError(f"ueq must be real numbers, got {self.ueq!r}") from None
+        if ueq.shape != (self.sys.ninputs,):
+            raise ValueError(f"ueq must have shape ({self.sys.ninputs},), got {ueq.shape}")
+        if not np.all(np.isfinite(ueq)):
+            raise ValueError(f"ueq must be finite, got {ueq.tolist()}")
+        return ueq
 
     # -- fitting ---------------------------------------------------------------
     def _options(self) -> FitOptions:
@@ -316,7 +327,7 @@ class KoopmanReach:
         # Estimators pickled before the equilibrium depended on the set have
         # no _last_query: their model is the parameters' alone.
         model = self._model(merged, *getattr(self, "_last_query", ()))
-        ueq = np.zeros(self.sys.ninputs) if self.ueq is None else np.asarray(self.ueq, float)
+        ueq = self._ueq()
         if self.sys.nstates == 1 and self.sys.ninputs == 0:
             n = self.sys.noutputs
             C = model.field.output(model.xeq[:, None] + np.array([[1e-6, -1e-6]]))

@@ -60,7 +60,9 @@ def _check(values: tuple[object, ...], names: tuple[str, ...],
     nouns = dict(positive)
     out: list[object] = []
     for name, value in zip(names, values, strict=True):
-        if isinstance(value, numbers.Real) and not isinstance(value, bool):
+        if isinstance(value, (bool, np.bool_)):  # a real number to numpy, not to a user
+            raise ValueError(f"parameter {name} must be a real number, got {value!r}")
+        if isinstance(value, numbers.Real):
             v: object = float(value)
             finite, is_positive, non_negative = math.isfinite(v), v > 0.0, v >= 0.0
         else:
@@ -114,4 +116,9 @@ def check_params(params: Mapping[str, object] | None, defaults: Mapping[str, flo
     if unknown:
         raise ValueError(
             f"unknown {model} parameter(s) {unknown}; known: {sorted(defaults)}")
-    return check_values({**defaults, **params}, defaults, positive)
+    checked = check_values({**defaults, **params}, defaults, positive)
+    for name, value in checked.items():
+        if np.ndim(value) != 0:  # arrays (one value per state) belong to a query's params=
+            raise ValueError(f"parameter {name} of a {model} model must be one number, got "
+                             f"{params[name]!r}; pass values per state as a query's params=")
+    return checked
