@@ -245,19 +245,20 @@ class Segment:
             # `settle`: chord steps that diverge (held-out errors growing from
             # 0.27 to 0.58 across a saddle's stable manifold) led it to another
             # root of Φ(y) = p, answered outside although `level` said inside.
-            start = Y.copy()
+            # So the steps go to Yr; only the rows they settle keep them.
             with np.errstate(all="ignore"):
                 if tight:  # `spread` was measured in the start box
                     spread = self.inverse.basis.extent(Pt)
                 rows = np.flatnonzero(solve & reached & (spread <= 1.0))
+                Yr = Y[rows]
                 radii = (self.guess_error, *self.chord_errors)
                 for k, radius in enumerate(radii):
                     if k and not radius < radii[k - 1]:
                         break
                     if k:
-                        Y[rows] = self._chord(Y[rows], Pt[rows])
-                    boxed = self.ef.basis.extent(Y[rows]) <= 1.0
-                    decided, inside = settle(Y[rows], radius)
+                        Yr = self._chord(Yr, Pt[rows])
+                    boxed = self.ef.basis.extent(Yr) <= 1.0
+                    decided, inside = settle(Yr, radius)
                     done = boxed & np.asarray(decided, bool)
                     # An "inside" guess may be an extrapolation of the inverse
                     # away from the data (whose held-out error says nothing of
@@ -267,13 +268,12 @@ class Segment:
                     if check.size:
                         limit = (self.guess_residuals[k] if k < len(self.guess_residuals)
                                  else -np.inf)
-                        done[check] = self.ef.mismatch(Y[rows[check]],
-                                                       Pt[rows[check]]) <= limit
+                        done[check] = self.ef.mismatch(Yr[check], Pt[rows[check]]) <= limit
+                    Y[rows[done]] = Yr[done]
                     ok[rows[done]], solve[rows[done]] = True, False
-                    rows = rows[~done]
+                    rows, Yr = rows[~done], Yr[~done]
                     if rows.size == 0:
                         break
-            Y[solve] = start[solve]
         if solve.any():
             Y[solve], ok[solve] = self.ef.inverse(Pt[solve], Y[solve], chord=self.chord)
         ok &= (reached if tight else in_x) & self.in_region(Y)
