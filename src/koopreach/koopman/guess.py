@@ -154,10 +154,7 @@ class PullbackGuess:
 
     def __call__(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Guesses (N, n) for states X (N, n), and the rows inside the box (others NaN)."""
-        boxed = self.polynomial.basis.extent(X) <= 1.0
-        G = np.full(X.shape, np.nan)
-        G[boxed] = self.polynomial(X[boxed])[0]
-        return G, boxed
+        return _boxed_values(self.polynomial, X)
 
     def verified(self, X: np.ndarray, G: np.ndarray) -> np.ndarray:
         """Rows of guesses G (N, n) of states X (N, n) that `forward` takes back to X.
@@ -189,11 +186,9 @@ class _Candidate:
         """Least squares on `pairs`, measured on `held` (None: none boxed, or not finite)."""
         X, X0 = pairs
         polynomial = family.on_data(X, degree).least_squares(X, X0)
-        boxed = polynomial.basis.extent(held[0]) <= 1.0
+        guesses, boxed = _boxed_values(polynomial, held[0])
         if not boxed.any():
             return None
-        guesses = np.full(held[0].shape, np.nan)
-        guesses[boxed] = polynomial(held[0][boxed])[0]
         error = float(np.max(row_norm(guesses[boxed] - held[1][boxed])))
         return cls(polynomial, error, guesses, boxed) if np.isfinite(error) else None
 
@@ -209,3 +204,11 @@ class _Candidate:
             return None
         trip = float(np.max(guess._round_trip(held[0][back], self.guesses[back])))
         return dataclasses.replace(guess, round_trip=trip) if np.isfinite(trip) else None
+
+
+def _boxed_values(polynomial: Polynomial, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`polynomial` at the rows of X inside its basis box (others NaN), and those rows."""
+    boxed = polynomial.basis.extent(X) <= 1.0
+    values = np.full((X.shape[0], polynomial.coef.shape[1]), np.nan)
+    values[boxed] = polynomial(X[boxed])[0]
+    return values, boxed
