@@ -15,9 +15,12 @@ fail it by far.
 
 from __future__ import annotations
 
+import warnings
+
 import control as ct
 import numpy as np
 import pytest
+from truth import accurate_flow
 
 import koopreach as kr
 
@@ -173,8 +176,8 @@ def test_a_failed_pre_image_spoils_only_its_stencils(reach, monkeypatch):
     bad = U.members[0]
     real = type(bad).pullback
 
-    def nan_pullback(self, Y, jacobian=False):
-        out = real(self, Y, jacobian)
+    def nan_pullback(self, Y, jacobian=False, **kw):
+        out = real(self, Y, jacobian, **kw)
         if self is bad:
             out = (np.full_like(out[0], np.nan), np.zeros_like(out[1]), *out[2:])
         return out
@@ -195,12 +198,44 @@ def test_untrusted_cells_answer_no_state_inside(reach, monkeypatch):
     assert U.contains(X).all()
     real = type(U.members[0]).pullback
 
-    def untrusted(self, Y, jacobian=False):
-        out = real(self, Y, jacobian)
+    def untrusted(self, Y, jacobian=False, **kw):
+        out = real(self, Y, jacobian, **kw)
         return (out[0], np.zeros_like(out[1]), *out[2:])
 
     monkeypatch.setattr(type(U.members[0]), "pullback", untrusted)
     assert np.all(U.level(X) == np.inf)
+
+
+def _duffing(t, x, u, p):
+    return np.array([x[1], -p["k"] * x[0] - x[0] ** 3 - 0.3 * x[1]])
+
+
+def test_folded_pre_images_do_not_interpolate_to_inside():
+    """Review: on a Duffing oscillator's union over k at 3 s, members' pre-images of
+    states far outside were wrong roots of Φ(y) = p (folds; not checked, being
+    outside the ball), and interpolating two of them landed inside the ball: 27 of
+    4000 states around the set, all more than 1.1 radii out for every k, answered
+    inside with no warning.  Every chain of a union's pullback is now fold-checked.
+    Truth: DOP853 at rtol 1e-10 for 11 values of k; the states checked are those
+    whose pre-image misses the ball by 10 % of its radius for all of them (a union
+    of pre-images between grid values moves by less than that)."""
+    S = kr.Ball([1.0, 0.0], 0.3)
+    k = kr.Interval(0.5, 0.6)
+    U = kr.KoopmanReach(ct.nlsys(_duffing, states=2, inputs=0, params={"k": 1.0})).forward(
+        S, 3.0, params={"k": k}, progress=False)
+    X = np.array([-0.95, -0.37]) + np.array([1.27, 1.77]) * np.random.default_rng(1).random(
+        (4000, 2))
+    near = np.inf
+    for value in np.linspace(k.lo, k.hi, 11):
+        def f(Y, value=value):
+            return _duffing(0.0, Y, None, {"k": value})
+        X0 = accurate_flow(f, X, [-3.0])[0]
+        near = np.minimum(near, np.linalg.norm(X0 - S.center, axis=1))
+    far = near > 1.1 * S.radius
+    assert 2000 < far.sum() < 4000
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kr.AccuracyWarning)
+        assert not U.contains(X[far]).any()
 
 
 def test_parameters_at_names_the_shape_it_needs(reach):

@@ -240,16 +240,27 @@ class ParametricUnion(UnionSet):
         return np.einsum("nq,nqd->nd", W, terms), trusted
 
     def pullback(self, X: ArrayLike) -> tuple[FloatArray, np.ndarray]:
-        """Every member's pre-images of X: ``(P, ok)``, shapes (M, N, n) and (M, N)."""
+        """Every member's pre-images of X: ``(P, ok)``, shapes (M, N, n) and (M, N).
+
+        Every row's chain is checked for folds, not only those of pre-images
+        in the base set: two folded pre-images outside it can interpolate to
+        one inside (seen on a Duffing union over k at 3 s: 26 of 3000 states
+        of its bounds, up to 3.5 radii out, answered inside).
+        """
         X = self._check_points(X)
-        pairs = [m.pullback(X) for m in self.members]
+        pairs = [m.pullback(X, check_all=True) for m in self.members]
         return np.stack([p for p, _ in pairs]), np.stack([ok for _, ok in pairs])
 
     def _base_level(self, Y: FloatArray) -> FloatArray:
-        """The base set's level, +inf where the interpolated pre-image is not finite."""
+        """The base set's level, +inf where the interpolated pre-image is not finite.
+
+        Far states' pre-images can be huge: their level overflows to inf,
+        outside, without a warning.
+        """
         finite = np.all(np.isfinite(Y), axis=1)
         g = np.full(Y.shape[0], np.inf)
-        g[finite] = self.base_set.level(Y[finite])
+        with np.errstate(over="ignore", invalid="ignore"):
+            g[finite] = self.base_set.level(Y[finite])
         return g
 
     def _minimize(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray]

@@ -38,6 +38,11 @@ _MAX_PROPOSALS = 2**17
 _GUESS_PAIRS = (16, 8)
 
 
+def _every_row(X0: FloatArray) -> NDArray[np.bool_]:
+    """Every pre-image's chain is checked for folds (`ReachableSet.pullback`'s ``check_all``)."""
+    return np.ones(X0.shape[0], bool)
+
+
 class ReachableSet(Set):
     """A forward or backward reachable set ``{x : level(x) <= 0}``.
 
@@ -153,19 +158,26 @@ class ReachableSet(Set):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update({"_projections": {}, **state})  # older pickles have none
 
-    def pullback(self, X: ArrayLike, jacobian: bool = False) -> tuple[FloatArray, ...]:
+    def pullback(self, X: ArrayLike, jacobian: bool = False, *,
+                 check_all: bool = False) -> tuple[FloatArray, ...]:
         """States of the base set's time that flow to (or from) X.
 
         Returns ``(X0, ok)``: X0 (N, n) the image of X under ``s_{−t}``
         (forward) or ``s_t`` (backward); ok marks rows whose Newton solve
-        converged inside the fitted region and, for X0 in the base set,
-        whose chain passed only where the fit was validated; a row whose
-        chain folded (docs/method.md §4, "Folds") has X0 NaN and is not ok.
-        With ``jacobian=True``, ``(X0, ok, J)`` with J (N, n, n) the
-        derivative ``∂X0/∂X``.
+        converged inside the fitted region and, for X0 in the base set (for
+        every row with ``check_all=True``), whose chain passed only where
+        the fit was validated; a row whose chain folded (docs/method.md §4,
+        "Folds") has X0 NaN and is not ok.  With ``jacobian=True``,
+        ``(X0, ok, J)`` with J (N, n, n) the derivative ``∂X0/∂X``.
+
+        ``check_all`` is for callers that combine pre-images: two folded
+        pre-images outside the base set can interpolate to one inside it
+        (`ParametricUnion`).  It costs one evaluation of each segment's
+        inverse guess per row.
         """
         X = self._check_points(X)
-        p = self._fit.conjugacy.trace(X, self.t, jacobian=jacobian, inside=self._inside)
+        inside = _every_row if check_all else self._inside
+        p = self._fit.conjugacy.trace(X, self.t, jacobian=jacobian, inside=inside)
         X0 = p.states
         X0[p.folded] = np.nan  # a union interpolating pre-images must not see them inside
         return (X0, p.ok, p.jacobian) if jacobian else (X0, p.ok)

@@ -128,8 +128,9 @@ def _loo_error(sets: Mapping[tuple[float, ...], list[Any]], grid: Sequence[int],
             Y, B = Y[ok], boundary0[ok]
             if not len(Y):
                 return np.inf
-            Q = sum(w * sets[u][k].pullback(Y)[0] for w, u in zip(W[0], line, strict=True))
-            err = np.linalg.norm(Q - B, axis=1)
+            with np.errstate(over="ignore", invalid="ignore"):  # far pre-images: inf
+                Q = sum(w * sets[u][k].pullback(Y)[0] for w, u in zip(W[0], line, strict=True))
+                err = np.linalg.norm(Q - B, axis=1)
             worst = max(worst, float(np.max(np.where(np.isfinite(err), err, np.inf))))
     return worst
 
