@@ -159,6 +159,18 @@ def test_union_budget_warns():
         U = kr.reach_union(reach, S0, 0.5, {"Ks1": kr.Interval(4000, 7000)}, max_members=5,
                            tol=1e-6, progress=False)
     assert not U.diagnostics["converged"] and U.diagnostics["n_members"] == 5
+    # Its queries warn again, for the states at or near it (review: a Duffing union
+    # whose quoted error was ~400x too small answered 47 of 600 of its own samples
+    # up to 1.78 radii out inside, and its queries did not warn).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kr.AccuracyWarning)  # its projection queries too
+        X = U.sample_boundary(50, seed=1)
+    with pytest.warns(kr.AccuracyWarning, match=r"50 of 50 query states .* did not converge"):
+        U.contains(X)
+    far = U.members[0].bounds()[1] + 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kr.AccuracyWarning)
+        assert not U.contains(far[None]).any()
 
 
 def _truth_union(sys, X, t, name, grid, sign):

@@ -429,7 +429,8 @@ class ParametricUnion(UnionSet):
         return g, self._gradient_at(X, idx, W)
 
     def _check_trust(self, X: FloatArray, g: FloatArray, trusted: NDArray[np.bool_]) -> None:
-        """Warn for states at or near the set whose level rests on an untrusted pre-image."""
+        """Warn for states at or near the set whose level rests on an untrusted pre-image,
+        and for every state at or near a union whose grid did not converge."""
         bad = self._untrusted_near(X, g, trusted)
         if bad.any():
             warnings.warn(
@@ -437,6 +438,23 @@ class ParametricUnion(UnionSet):
                 f"union (t={self.t:g}) rest on a pre-image outside a member's fitted region; "
                 "their level values are extrapolated.  Narrow the interval or query closer to "
                 "the set (see docs/limitations.md)", AccuracyWarning, stacklevel=3)
+        if self.diagnostics.get("converged", True):
+            return
+        # The leave-one-out error that stopped the grid can understate the
+        # interpolation's error between nodes by far (a Duffing union over
+        # k ∈ [0.5, 2] at 1 s: "3.86e-3", with samples 1.78 radii out), so
+        # every answer near the set is unchecked, not only the untrusted ones.
+        near = self._untrusted_near(X, g, np.zeros(X.shape[0], bool))
+        if near.any():
+            warnings.warn(
+                f"{int(near.sum())} of {X.shape[0]} query states at or near the "
+                f"{self.direction} union (t={self.t:g}) are answered by an interpolation "
+                f"between {len(self.members)} members that did not converge (leave-one-out "
+                f"error {self.diagnostics.get('error', np.inf):.3g} of the base set's size, "
+                f"tol {self.diagnostics.get('tol', np.nan):g}; between the members it can be "
+                "far larger): they may be misclassified.  Narrow the interval, raise "
+                "max_members=, or ask for guarantee= (see docs/limitations.md)",
+                AccuracyWarning, stacklevel=3)
 
     def _gradient_at(self, X: FloatArray, idx: NDArray[np.intp], W: FloatArray) -> FloatArray:
         """``∇g(P*)ᵀ Σ_j w_j ∂s^{θ_j}/∂x`` from the stencils (idx, W) of `_solve`."""
