@@ -216,10 +216,12 @@ def test_folds_past_the_query_state_are_found():
     """Cubic damping, backward set at 1.5 s of a box (five segments): folds along the chain.
 
     About half of its folded states pass the check at the query state and
-    fold at a later segment's start (measured 791 folded, none truly
-    inside; 380 at the query state alone).  40 answers of 5000 stay wrong,
-    24 of them warned as untrusted and 16 silent: fit error inside the
-    fitted region, not a fold (docs/limitations.md); there were 832.
+    fold at a later segment's start (measured 688-791 folded, none truly
+    inside; 380 at the query state alone; rows whose Newton iterates leave
+    the basis box are not ok before any fold check).  11 answers of 5000
+    stay wrong, 9 of them silent: fit error inside the fitted region, not a
+    fold (docs/limitations.md); there were 832, and 33-40 before Newton's
+    method dropped far rows (`NEWTON_EXTENT`).
     """
     R = kr.KoopmanReach(CUBIC).backward(kr.Box([0.2, -0.2], [0.6, 0.2]), 1.5)
     U, truth = _box_truth(R, field=CUBIC)
@@ -228,8 +230,8 @@ def test_folds_past_the_query_state_are_found():
         got = R.contains(U)
     assert any("fold" in str(w.message) for w in seen)
     folded = R.fit.conjugacy.trace(U, R.t, inside=R._inside).folded
-    assert folded.sum() >= 700 and not np.any(folded & truth)
-    assert np.sum(got != truth) <= 45
+    assert folded.sum() >= 650 and not np.any(folded & truth)
+    assert np.sum(got != truth) <= 20
 
 
 def test_states_of_the_set_sit_well_inside_the_fold_radius():
@@ -312,7 +314,7 @@ def _duffing_soft(t, x, u, p):
     return np.array([x[1], -0.5 * x[0] - 0.5 * x[1] - x[0] ** 3])
 
 
-def test_an_untrusted_inside_answer_warns_wherever_it_is():
+def test_an_untrusted_inside_answer_warns_wherever_it_is(monkeypatch):
     """Inside answers far outside the set come with a warning, also beyond `bounds()`.
 
     Found by review: a Duffing oscillator's forward set at 0.5 s (fit error
@@ -320,8 +322,13 @@ def test_an_untrusted_inside_answer_warns_wherever_it_is():
     radii out (401 at 1 s, up to 4.4 radii).  Their evaluations were flagged
     (outside the fitted region), but the query's warning counted only
     flagged states within `bounds()`, which is a sample's extent: the query
-    said nothing.  Now every flagged inside answer counts.
+    said nothing.  Now every flagged inside answer counts.  Since Newton's
+    method drops rows whose iterates leave the basis box (`NEWTON_EXTENT`)
+    these states are answered outside; without that exit the warning is
+    checked on them.
     """
+    from koopreach.koopman import eigenfunctions
+
     t = 0.5
     sys = ct.nlsys(_duffing_soft, states=2, inputs=0, name="duffing")
     R = kr.KoopmanReach(sys).forward(kr.Ball([1.0, 0.0], 0.3), t)
@@ -331,6 +338,49 @@ def test_an_untrusted_inside_answer_warns_wherever_it_is():
     far = ~(np.linalg.norm(pre - [1.0, 0.0], axis=1) <= 0.3 * 1.05)  # NaN: escaped, far
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", kr.AccuracyWarning)
-        wrong = R.contains(U) & far
+        assert not (R.contains(U) & far).any()
+    with monkeypatch.context() as m:
+        m.setattr(eigenfunctions, "NEWTON_EXTENT", np.inf)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", kr.AccuracyWarning)
+            wrong = R.contains(U) & far
     assert wrong.any()  # the case the review found (measured 4)
     assert any("extrapolated" in str(w.message) for w in caught)
+
+
+def test_newton_leaves_far_rows_alone(monkeypatch):
+    """Newton's method drops rows whose iterate is far outside the basis box
+    (`NEWTON_EXTENT`): a pendulum's 3000 states around its set at 1 s took 1.3 s, most
+    of it rows crawling outward for all 30 steps.  Two routes, with and without the
+    exit: the same pre-images on every `ok` row, at most 1 in 1000 rows losing `ok`, and
+    every answer that changes matching DOP853 (at rtol 1e-10); fewer evaluations of Φ."""
+    from koopreach.koopman import eigenfunctions
+
+    pendulum = ct.nlsys(lambda t, x, u, p: np.array([x[1], -np.sin(x[0]) - 0.4 * x[1]]),
+                        states=2, inputs=0)
+    R = kr.KoopmanReach(pendulum).forward(kr.Ball([2.5, 0.0], 0.4), 1.0)
+    lo, hi = R.bounds()
+    X = np.random.default_rng(3).uniform(lo - (hi - lo) / 4, hi + (hi - lo) / 4, (3000, 2))
+    rows = []
+    real = eigenfunctions.Eigenfunctions.values_and_jacobian
+
+    def counted(self, Y):
+        rows.append(len(Y))
+        return real(self, Y)
+
+    monkeypatch.setattr(eigenfunctions.Eigenfunctions, "values_and_jacobian", counted)
+    out = {}
+    for limit in (np.inf, eigenfunctions.NEWTON_EXTENT):
+        monkeypatch.setattr(eigenfunctions, "NEWTON_EXTENT", limit)
+        rows.clear()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", kr.AccuracyWarning)
+            out[limit] = (*R.pullback(X), R.contains(X), sum(rows))
+    (Y0, ok0, a0, n0), (Y1, ok1, a1, n1) = out.values()
+    both = ok0 & ok1
+    np.testing.assert_array_equal(Y0[both], Y1[both])
+    assert np.sum(ok0 & ~ok1) <= 3 and not np.any(ok1 & ~ok0)
+    changed = np.flatnonzero(a0 != a1)
+    truth = R.base_set.contains(_flowed(vector_field(pendulum), X[changed], -1.0))
+    np.testing.assert_array_equal(a1[changed], truth)
+    assert n1 < 0.8 * n0

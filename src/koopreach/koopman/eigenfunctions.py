@@ -66,6 +66,12 @@ RESIDUAL_FLOOR = 1e-7
 QP_EPS = 1e-6
 #: A member counts as kept by the QP when |c̃_k| exceeds this fraction of max |c̃|.
 KEEP_THRESHOLD = 1e-7
+#: Newton's method in `Eigenfunctions.inverse` drops a row whose iterate lies
+#: beyond this scaled distance from the basis box's centre (the box is ±1):
+#: a pre-image there is no answer (the fitted region ends at 1.25), and such
+#: rows, targets without a root near the data, crawled on for all 30 steps
+#: (a Duffing set's 3000 far states: 0.68 s, a third of the rows at step 30).
+NEWTON_EXTENT = 4.0
 
 
 @dataclass(frozen=True)
@@ -355,7 +361,10 @@ class Eigenfunctions:
         From a good `guess`, a few chord steps ``y ← y − (Φ(y) − p) J̄⁻ᵀ`` with
         a fixed matrix (``chord`` = J̄⁻¹, e.g. the inverse of the mean Jacobian
         on the data) converge at the cost of evaluating Φ only; rows they do
-        not settle get full Newton steps.
+        not settle get full Newton steps.  A row leaves the iteration when a
+        step does not lower its residual, or when its iterate lies beyond
+        `NEWTON_EXTENT` in the basis box's scaled coordinates (no answer:
+        the fitted region ends at 1.25).
 
         Every row is solved on its own: its tolerance is relative to its own
         scale ``max(max_i |p_i|, φ̄)``, with φ̄ the largest change of a
@@ -429,10 +438,12 @@ class Eigenfunctions:
                 damp[todo] *= 0.5
             Y[idx], r[idx] = Yn, rn
             # A row that did not improve would repeat the same step: it has
-            # stalled and leaves the iteration (decided per row).
+            # stalled and leaves the iteration (decided per row).  So does a
+            # row whose iterate is far outside the basis box: its target has
+            # no root near the data, and it would crawl on for every step.
             moved = np.ones(idx.size, bool)
             moved[todo] = False
-            keep = moved & (rn > tol)
+            keep = moved & (rn > tol) & (self.basis.extent(Yn) <= NEWTON_EXTENT)
             idx, Pk, Dk = idx[keep], Pn[keep], Dn[keep]
         return Y, (r <= tol * 10) & np.all(np.isfinite(Y), axis=1)
 
