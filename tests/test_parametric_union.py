@@ -206,6 +206,32 @@ def test_untrusted_cells_answer_no_state_inside(reach, monkeypatch):
     assert np.all(U.level(X) == np.inf)
 
 
+def test_a_state_a_trusted_member_holds_is_in_the_union(reach, monkeypatch):
+    """Review: a pendulum union over k and c that did not converge answered 270 of 2860
+    states outside, up to 0.81 radii deep in the base set; 269 of them were held by a
+    member alone, but every stencil of that member's cells rested on another member's
+    untrusted pre-image.  With every member but one untrusted, the union holds exactly
+    what that member holds (all its cells are untrusted: the minimum over the
+    parameters alone answers +inf everywhere)."""
+    U = reach.forward(S0, T, params={"w": W})
+    keep = U.members[4]
+    X = np.vstack([keep.sample(150, seed=2), _near_boundary(U, n=300)])
+    expected = keep.contains(X)
+    real = type(keep).pullback
+
+    def others_untrusted(self, Y, jacobian=False, **kw):
+        out = real(self, Y, jacobian, **kw)
+        return out if self is keep else (out[0], np.zeros_like(out[1]), *out[2:])
+
+    monkeypatch.setattr(type(keep), "pullback", others_untrusted)
+    assert 100 < expected.sum() < len(X)
+    g = U.level(X)
+    np.testing.assert_array_equal(g <= 0, expected)
+    np.testing.assert_allclose(g[expected], keep.level(X[expected]), rtol=0, atol=1e-12)
+    G = U.gradient(X[expected])
+    np.testing.assert_allclose(G, keep.gradient(X[expected]), rtol=0, atol=1e-9)
+
+
 def _duffing(t, x, u, p):
     return np.array([x[1], -p["k"] * x[0] - x[0] ** 3 - 0.3 * x[1]])
 

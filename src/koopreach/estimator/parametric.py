@@ -396,7 +396,30 @@ class ParametricUnion(UnionSet):
             plan = self._plan(ok)
             g[sl], U = self._minimize(P, plan)
             idx[sl], W[sl], trusted[sl] = self._stencil(U, plan)
+            self._members_floor(P, ok, g[sl], idx[sl], W[sl], trusted[sl])
         return g, trusted, idx, W
+
+    def _members_floor(self, P: FloatArray, ok: NDArray[np.bool_], g: FloatArray,
+                       idx: NDArray[np.intp], W: FloatArray, trusted: NDArray[np.bool_]) -> None:
+        """Lower the levels g (N,) to the members' own, where a member's pre-image is trusted.
+
+        A state that a member holds is in the union, but the minimum over the
+        parameters misses it where every stencil of the member's cells rests
+        on another member's untrusted pre-image (review: a pendulum union
+        over k and c that did not converge answered 270 of 2860 states
+        outside, up to 0.81 radii deep in the base set, 269 of them held by a
+        member).  Such rows take that member alone: its stencil (idx, W) and
+        trust, in place.
+        """
+        M, N, n = P.shape
+        own = np.full((M, N), np.inf)
+        own[ok] = self._base_level(P[ok])
+        j = own.argmin(axis=0)
+        rows = np.flatnonzero(own[j, np.arange(N)] < g)
+        g[rows] = own[j[rows], rows]
+        idx[rows], W[rows] = 0, 0.0
+        idx[rows, 0], W[rows, 0] = j[rows], 1.0
+        trusted[rows] = True
 
     def level(self, X: ArrayLike) -> FloatArray:
         """Evaluate ``min_u g(P(x, u))``, the interpolated union's level; see `Set.level`.
