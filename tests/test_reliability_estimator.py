@@ -190,6 +190,16 @@ def test_blow_up_during_the_fit_names_the_fit():
                                                                     3.0)
 
 
+def test_blow_up_in_a_union_member_names_its_parameters():
+    """Review: a union whose member's fit blew up did not say which parameter value."""
+    sys = ct.nlsys(lambda t, x, u, p: np.stack([-x[0] + p["a"] * x[0] ** 3]), None,
+                   states=1, inputs=0, params={"a": 1.0})
+    with pytest.raises(kr.IntegrationError, match=r"the union's member at \{'a': [0-9.]+\}: "
+                       r".*forward fit"):
+        kr.KoopmanReach(sys).forward(kr.Ball([0.8], 0.2), 5.0,
+                                     params={"a": kr.Interval(0.5, 1.5)}, progress=False)
+
+
 def test_changed_equilibrium_is_not_served_from_the_cache():
     reach = kr.KoopmanReach(kr.quarter_car())
     reach.forward(PAPER_BALL, 0.1)

@@ -64,6 +64,7 @@ from .._typing import FloatArray, check_count, check_sign, check_times
 from .._warnings import AccuracyWarning
 from ..config import defaults
 from ..executors import run_tasks
+from ..koopman.flow import IntegrationError
 from ..sets.union import UnionSet
 from .fitting import set_size
 from .parameters import split_params
@@ -91,7 +92,11 @@ def _member(reach: Any, S: Any, ts: FloatArray, sign: int, value: dict[str, floa
     empty list otherwise).
     """
     query = reach.forward if sign > 0 else reach.backward
-    sets = query(S, ts, params=value)
+    try:
+        sets = query(S, ts, params=value)
+    except IntegrationError as err:  # say which member of the union failed
+        raise IntegrationError(f"the union's member at {value}: {err}", err.t,
+                               err.trajectories) from err
     if directions is None:
         return sets, []
     return sets, [[R.support(c, return_state=True) for c in directions] for R in sets]
