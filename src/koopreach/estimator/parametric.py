@@ -245,10 +245,12 @@ class ParametricUnion(UnionSet):
         Every row's chain is checked for folds, not only those of pre-images
         in the base set: two folded pre-images outside it can interpolate to
         one inside (seen on a Duffing union over k at 3 s: 26 of 3000 states
-        of its bounds, up to 3.5 radii out, answered inside).
+        of its bounds, up to 3.5 radii out, answered inside).  Only the
+        pre-images of ok rows are used, so rows outside a member's fitted
+        region are not solved (NaN; `ReachableSet.pullback`'s ``trusted_only``).
         """
         X = self._check_points(X)
-        pairs = [m.pullback(X, check_all=True) for m in self.members]
+        pairs = [m.pullback(X, trusted_only=True) for m in self.members]
         return np.stack([p for p, _ in pairs]), np.stack([ok for _, ok in pairs])
 
     def _base_level(self, Y: FloatArray) -> FloatArray:

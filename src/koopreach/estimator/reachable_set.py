@@ -39,7 +39,7 @@ _GUESS_PAIRS = (16, 8)
 
 
 def _every_row(X0: FloatArray) -> NDArray[np.bool_]:
-    """Every pre-image's chain is checked for folds (`ReachableSet.pullback`'s ``check_all``)."""
+    """Every pre-image's chain is fold-checked (`ReachableSet.pullback`'s ``trusted_only``)."""
     return np.ones(X0.shape[0], bool)
 
 
@@ -159,25 +159,28 @@ class ReachableSet(Set):
         self.__dict__.update({"_projections": {}, **state})  # older pickles have none
 
     def pullback(self, X: ArrayLike, jacobian: bool = False, *,
-                 check_all: bool = False) -> tuple[FloatArray, ...]:
+                 trusted_only: bool = False) -> tuple[FloatArray, ...]:
         """States of the base set's time that flow to (or from) X.
 
         Returns ``(X0, ok)``: X0 (N, n) the image of X under ``s_{−t}``
         (forward) or ``s_t`` (backward); ok marks rows whose Newton solve
         converged inside the fitted region and, for X0 in the base set (for
-        every row with ``check_all=True``), whose chain passed only where
+        every row with ``trusted_only=True``), whose chain passed only where
         the fit was validated; a row whose chain folded (docs/method.md §4,
         "Folds") has X0 NaN and is not ok.  With ``jacobian=True``,
         ``(X0, ok, J)`` with J (N, n, n) the derivative ``∂X0/∂X``.
 
-        ``check_all`` is for callers that combine pre-images: two folded
-        pre-images outside the base set can interpolate to one inside it
-        (`ParametricUnion`).  It costs one evaluation of each segment's
-        inverse guess per row.
+        ``trusted_only`` is for callers that combine the pre-images of ok
+        rows (`ParametricUnion`): every chain is checked for folds (two
+        folded pre-images outside the base set can interpolate to one inside
+        it; one evaluation of each segment's inverse guess per row), and a
+        row outside a segment's fitted region, never ok, is not solved
+        (NaN) instead of being extrapolated by Newton's method.
         """
         X = self._check_points(X)
-        inside = _every_row if check_all else self._inside
-        p = self._fit.conjugacy.trace(X, self.t, jacobian=jacobian, inside=inside)
+        inside = _every_row if trusted_only else self._inside
+        p = self._fit.conjugacy.trace(X, self.t, jacobian=jacobian, inside=inside,
+                                      region_only=trusted_only)
         X0 = p.states
         X0[p.folded] = np.nan  # a union interpolating pre-images must not see them inside
         return (X0, p.ok, p.jacobian) if jacobian else (X0, p.ok)

@@ -204,14 +204,15 @@ class Segment:
         return self._map(X, self.ef.evolution(tau), jacobian, to_start)[:4]
 
     def _map(self, X: np.ndarray, E: np.ndarray, jacobian: bool, to_start: bool,
-             settle: Settle | None = None
+             settle: Settle | None = None, region_only: bool = False
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
         """`map` with the evolution matrix E = E(τ) (n, n) given, or one per row (N, n, n).
 
         Returns `map`'s ``(Y, ok, reached, J)`` and Φ(X) (N, n).  With
         `settle` (and a known `guess_error`), the rows of the inverse guess Y
         that ``settle(Y, guess_error)`` decides keep the guess: they are not
-        polished by Newton's method (see `Conjugacy.trace`).
+        polished by Newton's method (see `Conjugacy.trace`).  With
+        `region_only`, rows outside the fitted region are not solved: NaN.
         """
         with np.errstate(all="ignore"):  # far rows overflow; they are flagged
             if jacobian:
@@ -233,7 +234,10 @@ class Segment:
         # the eigenfunctions extrapolate to (exact for a linear system), flagged.
         # The state region (not the Φ-box of a few hundred trajectories, which
         # in many dimensions misses states the region holds) decides trust.
-        solve = reached.copy() if tight else np.ones(X.shape[0], bool)
+        solve = reached.copy() if tight else in_x.copy() if region_only \
+            else np.ones(X.shape[0], bool)
+        if region_only and not tight:
+            Y[~in_x] = np.nan
         ok = np.zeros(X.shape[0], bool)
         if settle is not None and self.guess_error is not None and not jacobian:
             # Only where the guess error was measured: X in the fitted region
@@ -349,7 +353,8 @@ class Conjugacy:
 
     def trace(self, X: np.ndarray, t: float, jacobian: bool = False, *,
               chunk: int = CHUNK_ROWS, settle: Settle | None = None,
-              inside: Callable[[np.ndarray], np.ndarray] | None = None) -> Pullback:
+              inside: Callable[[np.ndarray], np.ndarray] | None = None,
+              region_only: bool = False) -> Pullback:
         """`pullback` with the rows that were not reached from the base set.
 
         A row is not reached when, at a segment with a `Segment.start_box`,
@@ -397,6 +402,11 @@ class Conjugacy:
         set although the state's true pre-image lies far outside (seen on a
         Duffing oscillator's forward set at 5 s, four segments: 3 of 5000
         states of its bounds).  Such rows are ``folded`` (and not ``ok``).
+
+        `region_only` is for callers that use the pre-images of ``ok`` rows
+        only (a union's interpolation): a row whose state lies outside a
+        segment's fitted region, which can never be ``ok``, is not solved by
+        Newton's method and gets a NaN pre-image.
         """
         self._check_time(t)
         if not isinstance(chunk, (int, np.integer)) or chunk < 1:
@@ -414,7 +424,7 @@ class Conjugacy:
             for a in range(0, N, chunk):
                 sl = slice(a, a + chunk)
                 Y, ok, J, reached, folded = self._pullback(X[sl], steps, jacobian, settle,
-                                                           inside)
+                                                           inside, region_only)
                 out.states[sl], out.ok[sl], out.reached[sl] = Y, ok, reached
                 out.folded[sl] = folded
                 if jacobian:
@@ -469,13 +479,14 @@ class Conjugacy:
     @staticmethod
     def _pullback(X: np.ndarray, steps: list[tuple[Segment, np.ndarray]], jacobian: bool,
                   settle: Settle | None = None,
-                  inside: Callable[[np.ndarray], np.ndarray] | None = None
+                  inside: Callable[[np.ndarray], np.ndarray] | None = None,
+                  region_only: bool = False
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
         """Compose the segments' maps, latest first, over the (segment, E) `steps`.
 
         `settle` applies to the last map only: the earlier ones feed the next
         segment and are always polished.  Returns ``(Y, ok, J, reached,
-        folded)``; see `Conjugacy.trace` for `inside`.
+        folded)``; see `Conjugacy.trace` for `inside` and `region_only`.
         """
         N, n = X.shape
         Y = X.copy()
@@ -486,7 +497,8 @@ class Conjugacy:
         for i, (seg, E) in enumerate(steps):
             live = np.flatnonzero(reached)  # rows a start box rejected are settled: outside
             Yk, ok_k, reached_k, Jk, Pk = seg._map(Y[live], E, jacobian, True,
-                                                   settle if i + 1 == len(steps) else None)
+                                                   settle if i + 1 == len(steps) else None,
+                                                   region_only)
             if inside is not None:
                 chain.append((seg, live, Y[live], Pk))
             Y[live] = Yk
