@@ -169,7 +169,7 @@ def test_a_failed_pre_image_spoils_only_its_stencils(reach, monkeypatch):
     U = reach.forward(S0, T, params={"w": W})
     X = _near_boundary(U, n=400)
     before = U.level(X)
-    _, _, idx, weights = U._solve(X)
+    _, _, idx, weights, _ = U._solve(X)
     # Minimizers in the upper half (of 9 nodes): their stencils hold nodes >= 3 only,
     # and no cubic stencil of the cells there holds node 0.
     far = np.all((idx >= 3) | (weights == 0), axis=1)
@@ -225,7 +225,12 @@ def test_a_state_a_trusted_member_holds_is_in_the_union(reach, monkeypatch):
 
     monkeypatch.setattr(type(keep), "pullback", others_untrusted)
     assert 100 < expected.sum() < len(X)
-    g = U.level(X)
+    # The member's "outside" answers near the set stay uncertain (every cell is
+    # untrusted) and are warned; its "inside" answers are not in doubt.
+    with pytest.warns(kr.AccuracyWarning, match="rest on a pre-image outside") as caught:
+        g = U.level(X)
+    assert f"{np.sum(~expected & (g <= kr.config.defaults['query.trust_level']))} of" in str(
+        caught[0].message)
     np.testing.assert_array_equal(g <= 0, expected)
     np.testing.assert_allclose(g[expected], keep.level(X[expected]), rtol=0, atol=1e-12)
     G = U.gradient(X[expected])

@@ -165,12 +165,21 @@ def test_union_budget_warns():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", kr.AccuracyWarning)  # its projection queries too
         X = U.sample_boundary(50, seed=1)
-    with pytest.warns(kr.AccuracyWarning, match=r"50 of 50 query states .* did not converge"):
+    with pytest.warns(kr.AccuracyWarning,
+                      match=r"query states at or near the forward union .* did not converge"):
         U.contains(X)
     far = U.members[0].bounds()[1] + 1.0
     with warnings.catch_warnings():
         warnings.simplefilter("error", kr.AccuracyWarning)
         assert not U.contains(far[None]).any()
+    # Review: a calibrated set around it repeated the warning (and its advice to
+    # ask for guarantee=) at every query; its margin covers that error.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", kr.AccuracyWarning)
+        C = kr.calibrate(reach, U, epsilon=0.05, delta=1e-2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", kr.AccuracyWarning)
+        C.contains(X)
 
 
 def _truth_union(sys, X, t, name, grid, sign):

@@ -158,3 +158,12 @@ def test_per_trajectory_output_times_match_solve_ivp():
         flow(field, X0, times[:, ::-1])
     with pytest.raises(ValueError, match="one per trajectory"):
         flow(field, X0, times[:3])
+
+
+def test_integration_errors_survive_pickling():
+    """Review: a union member's IntegrationError raised in a process pool's worker reached
+    the caller as a BrokenProcessPool (its __init__ takes three arguments)."""
+    import pickle
+
+    err = pickle.loads(pickle.dumps(IntegrationError("blew up", 1.5, (3, 4))))
+    assert str(err) == "blew up" and err.t == 1.5 and err.trajectories == (3, 4)

@@ -43,15 +43,17 @@ distribution) may be missed.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import control as ct
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.stats import binom
 
 from .._typing import FloatArray
@@ -333,6 +335,15 @@ def statement(truth: TrueReach, t: float, *, epsilon: float, delta: float, n_sam
             f"{RTOL:g}).")
 
 
+@contextlib.contextmanager
+def _calibrated_inner() -> Iterator[None]:
+    """Silence an unconverged inner union's per-query warning (`CalibratedSet.level`)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="query states at or near the .* union .* did "
+                                "not converge", category=AccuracyWarning)
+        yield
+
+
 class CalibratedSet(LevelShift):
     """A calibrated outer reachable set ``{x : level(x) <= margin}``; see the module docstring.
 
@@ -394,6 +405,21 @@ class CalibratedSet(LevelShift):
     def __repr__(self) -> str:
         return (f"CalibratedSet({self.inner!r}, margin={self.margin:.3g}, "
                 f"guarantee=({self.epsilon:g}, {self.delta:g}), sample={self.sample!r})")
+
+    def level(self, X: ArrayLike) -> FloatArray:
+        """Evaluate the inner level minus the margin; see `LevelShift.level`.
+
+        An inner union whose grid did not converge warns at every query that
+        its answers may be misclassified; the calibration's margin covers
+        that error, so that warning is not repeated here.
+        """
+        with _calibrated_inner():
+            return super().level(X)
+
+    def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Both from the inner set's; see `level`."""
+        with _calibrated_inner():
+            return super().level_and_gradient(X)
 
     def bounds(self) -> tuple[FloatArray, FloatArray]:
         """Return the shifted inner bounds (`LevelShift.bounds`) grown to hold every draw."""

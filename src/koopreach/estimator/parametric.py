@@ -386,11 +386,12 @@ class ParametricUnion(UnionSet):
             Y[sel] = np.tensordot(W[0][used], P[idx[0][used]][:, sel], axes=1)
         return Y
 
-    def _solve(self, X: FloatArray) -> tuple[FloatArray, np.ndarray, FloatArray, np.ndarray]:
+    def _solve(self, X: FloatArray
+               ) -> tuple[FloatArray, np.ndarray, FloatArray, np.ndarray, np.ndarray]:
         """Level, trust flag and the stencil (members, weights) at the minimizing u of
         every row of X, chunk by chunk."""
         N, width = X.shape[0], 4 ** len(self.grid)
-        g, trusted = np.empty(N), np.empty(N, bool)
+        g, trusted, held = np.empty(N), np.empty(N, bool), np.empty(N, bool)
         idx, W = np.empty((N, width), int), np.empty((N, width))
         for a in range(0, N, CHUNK_ROWS):
             sl = slice(a, a + CHUNK_ROWS)
@@ -398,11 +399,12 @@ class ParametricUnion(UnionSet):
             plan = self._plan(ok)
             g[sl], U = self._minimize(P, plan)
             idx[sl], W[sl], trusted[sl] = self._stencil(U, plan)
-            self._members_floor(P, ok, g[sl], idx[sl], W[sl], trusted[sl])
-        return g, trusted, idx, W
+            held[sl] = self._members_floor(P, ok, g[sl], idx[sl], W[sl], trusted[sl])
+        return g, trusted, idx, W, held
 
     def _members_floor(self, P: FloatArray, ok: NDArray[np.bool_], g: FloatArray,
-                       idx: NDArray[np.intp], W: FloatArray, trusted: NDArray[np.bool_]) -> None:
+                       idx: NDArray[np.intp], W: FloatArray, trusted: NDArray[np.bool_]
+                       ) -> NDArray[np.bool_]:
         """Lower the levels g (N,) to the members' own, where a member's pre-image is trusted.
 
         A state that a member holds is in the union, but the minimum over the
@@ -410,8 +412,9 @@ class ParametricUnion(UnionSet):
         on another member's untrusted pre-image (review: a pendulum union
         over k and c that did not converge answered 270 of 2860 states
         outside, up to 0.81 radii deep in the base set, 269 of them held by a
-        member).  Such rows take that member alone: its stencil (idx, W) and
-        trust, in place.
+        member).  Such rows take that member alone as their stencil (idx, W),
+        in place; those it holds (level <= 0) are trusted, and returned: a
+        trusted member's inside answer is not in doubt, whatever the grid.
         """
         M, N, n = P.shape
         own = np.full((M, N), np.inf)
@@ -421,19 +424,25 @@ class ParametricUnion(UnionSet):
         g[rows] = own[j[rows], rows]
         idx[rows], W[rows] = 0, 0.0
         idx[rows, 0], W[rows, 0] = j[rows], 1.0
-        trusted[rows] = True
+        held = np.zeros(N, bool)
+        held[rows] = g[rows] <= 0.0
+        trusted[held] = True
+        return held
 
     def level(self, X: ArrayLike) -> FloatArray:
         """Evaluate ``min_u g(P(x, u))``, the interpolated union's level; see `Set.level`.
 
         The minimum runs over the parameter cells whose stencils the
-        members' pre-images of the state trust (`_minimize`): +inf (outside)
-        for a state with none.  Warns (`AccuracyWarning`) for states at or
-        near the set whose minimizing stencil is untrusted.
+        members' pre-images of the state trust (`_minimize`), and is floored
+        by the members' own levels where their pre-images are trusted: +inf
+        (outside) for a state with neither.  Warns (`AccuracyWarning`) for
+        states at or near the set whose minimizing stencil is untrusted, and,
+        when the grid did not converge, for every state answered inside or
+        near the set that no trusted member holds.
         """
         X = self._check_points(X)
-        g, trusted, _, _ = self._solve(X)
-        self._check_trust(X, g, trusted)
+        g, trusted, _, _, held = self._solve(X)
+        self._check_trust(X, g, trusted, held)
         return g
 
     def gradient(self, X: ArrayLike) -> FloatArray:
@@ -443,19 +452,25 @@ class ParametricUnion(UnionSet):
         with x does not contribute (at an interior minimum).
         """
         X = self._check_points(X)
-        _, _, idx, W = self._solve(X)
+        _, _, idx, W, _ = self._solve(X)
         return self._gradient_at(X, idx, W)
 
     def level_and_gradient(self, X: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Both from one search over the parameters; see `Set.level_and_gradient`."""
         X = self._check_points(X)
-        g, trusted, idx, W = self._solve(X)
-        self._check_trust(X, g, trusted)
+        g, trusted, idx, W, held = self._solve(X)
+        self._check_trust(X, g, trusted, held)
         return g, self._gradient_at(X, idx, W)
 
-    def _check_trust(self, X: FloatArray, g: FloatArray, trusted: NDArray[np.bool_]) -> None:
+    def _check_trust(self, X: FloatArray, g: FloatArray, trusted: NDArray[np.bool_],
+                     held: NDArray[np.bool_]) -> None:
         """Warn for states at or near the set whose level rests on an untrusted pre-image,
-        and for every state at or near a union whose grid did not converge."""
+        and, where the grid did not converge, for those a trusted member does not hold.
+
+        The second message carries no count: the same text from the same
+        line is shown once (`sample_boundary` and plots query the set many
+        times).
+        """
         bad = self._untrusted_near(X, g, trusted)
         if bad.any():
             warnings.warn(
@@ -469,17 +484,15 @@ class ParametricUnion(UnionSet):
         # interpolation's error between nodes by far (a Duffing union over
         # k ∈ [0.5, 2] at 1 s: "3.86e-3", with samples 1.78 radii out), so
         # every answer near the set is unchecked, not only the untrusted ones.
-        near = self._untrusted_near(X, g, np.zeros(X.shape[0], bool))
-        if near.any():
+        if self._untrusted_near(X, g, held).any():
             warnings.warn(
-                f"{int(near.sum())} of {X.shape[0]} query states at or near the "
-                f"{self.direction} union (t={self.t:g}) are answered by an interpolation "
-                f"between {len(self.members)} members that did not converge (leave-one-out "
-                f"error {self.diagnostics.get('error', np.inf):.3g} of the base set's size, "
-                f"tol {self.diagnostics.get('tol', np.nan):g}; between the members it can be "
-                "far larger): they may be misclassified.  Narrow the interval, raise "
-                "max_members=, or ask for guarantee= (see docs/limitations.md)",
-                AccuracyWarning, stacklevel=3)
+                f"query states at or near the {self.direction} union (t={self.t:g}) are "
+                f"answered by an interpolation between {len(self.members)} members that did "
+                f"not converge (leave-one-out error {self.diagnostics.get('error', np.inf):.3g} "
+                f"of the base set's size, tol {self.diagnostics.get('tol', np.nan):g}; between "
+                "the members it can be far larger): they may be misclassified.  Narrow the "
+                "interval, raise max_members=, or ask for guarantee= (see "
+                "docs/limitations.md)", AccuracyWarning, stacklevel=3)
 
     def _gradient_at(self, X: FloatArray, idx: NDArray[np.intp], W: FloatArray) -> FloatArray:
         """``∇g(P*)ᵀ Σ_j w_j ∂s^{θ_j}/∂x`` from the stencils (idx, W) of `_solve`."""

@@ -537,7 +537,8 @@ class Pullback(NamedTuple):
     Attributes
     ----------
     states : ndarray (N, n)
-        The pre-images (state units); extrapolated where not ``ok``.
+        The pre-images (state units); extrapolated where not ``ok`` (NaN, not
+        solved, where a `Conjugacy.trace` with ``region_only`` left them).
     ok : ndarray (N,) bool
         Rows whose every Newton solve converged inside the fitted region
         (for a row a `settle` accepted: whose guess lies inside it), and

@@ -72,6 +72,10 @@ KEEP_THRESHOLD = 1e-7
 #: rows, targets without a root near the data, crawled on for all 30 steps
 #: (a Duffing set's 3000 far states: 0.68 s, a third of the rows at step 30).
 NEWTON_EXTENT = 4.0
+#: Consecutive Newton steps beyond `NEWTON_EXTENT` after which a row is dropped
+#: (one wild step can come back: on a poor pendulum fit, 30 of 3000 rows that
+#: converged inside the fitted region were lost at one step).
+NEWTON_FAR_STEPS = 2
 
 
 @dataclass(frozen=True)
@@ -362,9 +366,10 @@ class Eigenfunctions:
         a fixed matrix (``chord`` = J̄⁻¹, e.g. the inverse of the mean Jacobian
         on the data) converge at the cost of evaluating Φ only; rows they do
         not settle get full Newton steps.  A row leaves the iteration when a
-        step does not lower its residual, or when its iterate lies beyond
-        `NEWTON_EXTENT` in the basis box's scaled coordinates (no answer:
-        the fitted region ends at 1.25).
+        step does not lower its residual, or when its iterates lie beyond
+        `NEWTON_EXTENT` in the basis box's scaled coordinates for
+        `NEWTON_FAR_STEPS` steps in a row (no answer there: the fitted region
+        ends at 1.25).
 
         Every row is solved on its own: its tolerance is relative to its own
         scale ``max(max_i |p_i|, φ̄)``, with φ̄ the largest change of a
@@ -418,6 +423,7 @@ class Eigenfunctions:
         idx = np.flatnonzero(~(r <= tol))
         if idx.size:
             Pk, Dk = self.values_and_jacobian(Y[idx])
+        far = np.zeros(Y.shape[0], int)  # consecutive steps beyond NEWTON_EXTENT
         for _ in range(max_iter):
             if idx.size == 0:
                 break
@@ -439,11 +445,12 @@ class Eigenfunctions:
             Y[idx], r[idx] = Yn, rn
             # A row that did not improve would repeat the same step: it has
             # stalled and leaves the iteration (decided per row).  So does a
-            # row whose iterate is far outside the basis box: its target has
-            # no root near the data, and it would crawl on for every step.
+            # row whose iterates stay far outside the basis box: its target
+            # has no root near the data, and it would crawl on for every step.
             moved = np.ones(idx.size, bool)
             moved[todo] = False
-            keep = moved & (rn > tol) & (self.basis.extent(Yn) <= NEWTON_EXTENT)
+            far[idx] = np.where(self.basis.extent(Yn) > NEWTON_EXTENT, far[idx] + 1, 0)
+            keep = moved & (rn > tol) & (far[idx] < NEWTON_FAR_STEPS)
             idx, Pk, Dk = idx[keep], Pn[keep], Dn[keep]
         return Y, (r <= tol * 10) & np.all(np.isfinite(Y), axis=1)
 

@@ -47,6 +47,11 @@ class IntegrationError(RuntimeError):
         self.t = t
         self.trajectories = trajectories
 
+    def __reduce__(self) -> tuple[type, tuple[str, float, tuple[int, ...]]]:
+        # Pickled with its attributes: a process pool's worker raising it
+        # would otherwise reach the caller as a BrokenProcessPool.
+        return type(self), (str(self), self.t, self.trajectories)
+
 
 def check_size(shape: tuple[int, ...], what: str, names: str, advice: str) -> None:
     """Refuse up front an output of float64 arrays above ``flow.max_output_bytes``.
