@@ -166,8 +166,13 @@ def test_union_budget_warns():
         warnings.simplefilter("ignore", kr.AccuracyWarning)  # its projection queries too
         X = U.sample_boundary(50, seed=1)
     with pytest.warns(kr.AccuracyWarning,
-                      match=r"query states at or near the forward union .* did not converge"):
+                      match=r"query states at or near the forward union .* did not converge"
+                      ) as caught:
         U.contains(X)
+    assert caught[0].filename == __file__  # the user's line, not koopreach's
+    with pytest.warns(kr.AccuracyWarning, match="did not converge") as caught:
+        U.level(X)
+    assert caught[0].filename == __file__
     far = U.members[0].bounds()[1] + 1.0
     with warnings.catch_warnings():
         warnings.simplefilter("error", kr.AccuracyWarning)

@@ -440,9 +440,20 @@ class ParametricUnion(UnionSet):
         when the grid did not converge, for every state answered inside or
         near the set that no trusted member holds.
         """
+        return self._level(X)
+
+    def contains(self, X: ArrayLike) -> NDArray[np.bool_]:
+        """Test membership, ``level(x) <= 0``; see `Set.contains`.
+
+        Its warnings point at the caller's line, as `level`'s do.
+        """
+        return self._level(X) <= 0.0
+
+    def _level(self, X: ArrayLike) -> FloatArray:
+        """`level`, warning at the frame of the caller of `level` or `contains`."""
         X = self._check_points(X)
         g, trusted, _, _, held = self._solve(X)
-        self._check_trust(X, g, trusted, held)
+        self._check_trust(X, g, trusted, held, stacklevel=4)
         return g
 
     def gradient(self, X: ArrayLike) -> FloatArray:
@@ -459,17 +470,17 @@ class ParametricUnion(UnionSet):
         """Both from one search over the parameters; see `Set.level_and_gradient`."""
         X = self._check_points(X)
         g, trusted, idx, W, held = self._solve(X)
-        self._check_trust(X, g, trusted, held)
+        self._check_trust(X, g, trusted, held, stacklevel=3)
         return g, self._gradient_at(X, idx, W)
 
     def _check_trust(self, X: FloatArray, g: FloatArray, trusted: NDArray[np.bool_],
-                     held: NDArray[np.bool_]) -> None:
+                     held: NDArray[np.bool_], stacklevel: int) -> None:
         """Warn for states at or near the set whose level rests on an untrusted pre-image,
         and, where the grid did not converge, for those a trusted member does not hold.
 
         The second message carries no count: the same text from the same
         line is shown once (`sample_boundary` and plots query the set many
-        times).
+        times).  `stacklevel` counts from the warning to the user's frame.
         """
         bad = self._untrusted_near(X, g, trusted)
         if bad.any():
@@ -477,7 +488,7 @@ class ParametricUnion(UnionSet):
                 f"{int(bad.sum())} of {X.shape[0]} query states at or near the {self.direction} "
                 f"union (t={self.t:g}) rest on a pre-image outside a member's fitted region; "
                 "their level values are extrapolated.  Narrow the interval or query closer to "
-                "the set (see docs/limitations.md)", AccuracyWarning, stacklevel=3)
+                "the set (see docs/limitations.md)", AccuracyWarning, stacklevel=stacklevel)
         if self.diagnostics.get("converged", True):
             return
         # The leave-one-out error that stopped the grid can understate the
@@ -492,7 +503,7 @@ class ParametricUnion(UnionSet):
                 f"of the base set's size, tol {self.diagnostics.get('tol', np.nan):g}; between "
                 "the members it can be far larger): they may be misclassified.  Narrow the "
                 "interval, raise max_members=, or ask for guarantee= (see "
-                "docs/limitations.md)", AccuracyWarning, stacklevel=3)
+                "docs/limitations.md)", AccuracyWarning, stacklevel=stacklevel)
 
     def _gradient_at(self, X: FloatArray, idx: NDArray[np.intp], W: FloatArray) -> FloatArray:
         """``∇g(P*)ᵀ Σ_j w_j ∂s^{θ_j}/∂x`` from the stencils (idx, W) of `_solve`."""
