@@ -63,6 +63,7 @@ from ..sets.base import Set
 from ..sets.shift import LevelShift
 from ..systems.dynamics import vector_field
 from .parameters import Interval, split_params
+from .parametric import UNCONVERGED_QUERY
 
 __all__ = ["CalibratedSet", "LevelShift", "TrueReach", "apply_guarantee", "calibrate",
            "check_guarantee", "sample_size"]
@@ -339,8 +340,7 @@ def statement(truth: TrueReach, t: float, *, epsilon: float, delta: float, n_sam
 def _calibrated_inner() -> Iterator[None]:
     """Silence an unconverged inner union's per-query warning (`CalibratedSet.level`)."""
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="query states at or near the .* union .* did "
-                                "not converge", category=AccuracyWarning)
+        warnings.filterwarnings("ignore", message=UNCONVERGED_QUERY, category=AccuracyWarning)
         yield
 
 

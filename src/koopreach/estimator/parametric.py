@@ -68,6 +68,9 @@ CLOSE_LEVEL = 1.0
 NEWTON_STEPS = 12
 #: Rows mapped at once (bounds the (members, rows, n) pre-image array).
 CHUNK_ROWS = 16384
+#: Start of the query warning of a union whose grid did not converge (a
+#: `warnings.filterwarnings` message pattern: `CalibratedSet` silences it).
+UNCONVERGED_QUERY = "query states at or near the .* union .* did not converge"
 
 
 def lagrange_weights(u: FloatArray, nodes: FloatArray, order: int = 4, shift: int = 0
