@@ -18,7 +18,7 @@ import math
 import control as ct
 import numpy as np
 import pytest
-from scipy.stats import binom
+from scipy.stats import binom, ks_2samp
 from truth import accurate_flow
 
 import koopreach as kr
@@ -103,7 +103,7 @@ def test_guarantee_keyword_calibrates_every_time(reach):
     # One set of draws flowed to both times.
     assert np.array_equal(sets[0].draws.initial, sets[1].draws.initial)
     for C in sets:
-        assert C.epsilon == EPS and C.delta == DELTA and C.sample == "boundary"
+        assert C.epsilon == EPS and C.delta == DELTA and C.sampling == "boundary"
         Y = accurate_flow(_field(1.0), S0.sample_boundary(5000, seed=3), [C.t])[-1]
         assert np.mean(~C.contains(Y)) <= EPS
     back = reach.backward(S0, T, guarantee=(EPS, DELTA))
@@ -273,3 +273,19 @@ def test_bad_calibration_arguments(reach, calibrated):
         kr.support(S0, lambda X: X)
     with pytest.raises(ValueError, match="slack needs a Bound"):
         _ = kr.support(calibrated, C_OUT, guarantee=(EPS, DELTA)).slack
+
+
+def test_a_calibrated_set_samples_and_projects(calibrated):
+    """Its `sample` was shadowed by the attribute naming how the calibration drew
+    (``C.sample == 'boundary'``: "'str' object is not callable" from `sample`,
+    `anchor_points` and projections).  Now `sampling` names that, and `sample` draws
+    from balls around the inner set's states: uniform like rejection in the bounds
+    (two-sample Kolmogorov–Smirnov per coordinate, p > 1e-3)."""
+    C = calibrated
+    assert C.sampling == "boundary" and C.calibration["sample"] == "boundary"
+    X = C.sample(2000, seed=1)
+    assert X.shape == (2000, 2) and C.contains(X).all()
+    Y = kr.Set.sample(C, 2000, seed=2)  # rejection in bounds: the reference
+    for j in range(2):
+        assert ks_2samp(X[:, j], Y[:, j]).pvalue > 1e-3
+    assert C.projection([0]).level(np.array([[C.inner.base_set.center[0]]])).shape == (1,)

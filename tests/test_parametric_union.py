@@ -20,6 +20,7 @@ import warnings
 import control as ct
 import numpy as np
 import pytest
+from scipy.stats import ks_2samp
 from truth import accurate_flow
 
 import koopreach as kr
@@ -288,3 +289,40 @@ def test_level_and_gradient_of_unions_is_level_and_gradient(reach):
     B = U.sample_boundary(50, seed=4)  # the Newton projection, now on level_and_gradient
     assert len(B) == 50
     np.testing.assert_allclose(U.level(B), 0.0, atol=1e-12)  # its tolerance, levels of order 1
+
+
+def _exact_band(n_proposals=400_000, seed=9):
+    """States uniform on the exact union over W (rejection from a box holding it)."""
+    X = np.random.default_rng(seed).uniform(-1.0, 1.0, (n_proposals, 2))
+    return X[_truth_interval(X, 0.5)]
+
+
+def _polar(X):
+    return np.arctan2(X[:, 1], X[:, 0]), np.linalg.norm(X, axis=1)
+
+
+def test_union_samples_are_uniform_on_the_exact_band(reach):
+    """`sample` proposes from balls around the union's images, not its bounds (a band
+    that fills a few per cent of them): its samples match states uniform on the exact
+    band in angle and radius (two-sample Kolmogorov–Smirnov, p > 1e-3)."""
+    U = reach.forward(S0, T, params={"w": W})
+    X = U.sample(2000, seed=2)
+    assert U.contains(X).all()
+    truth = _exact_band()
+    assert len(truth) > 5000
+    for got, want in zip(_polar(X), _polar(truth), strict=True):
+        assert ks_2samp(got, want).pvalue > 1e-3
+
+
+def test_union_samples_stay_uniform_when_the_candidates_miss_part_of_it(reach, monkeypatch):
+    """Candidates from a third of the parameter interval only: the union reaches past the
+    balls around them, which `covered_rejection` sees in its accepted states; it widens
+    them or falls back to the bounds, and the samples stay uniform on the whole band."""
+    U = reach.forward(S0, T, params={"w": W})
+    real = type(U)._parameter_points
+    monkeypatch.setattr(type(U), "_parameter_points",
+                        lambda self, n, rng: real(self, n, rng) / 3.0)
+    X = U.sample(2000, seed=2)
+    truth = _exact_band()
+    for got, want in zip(_polar(X), _polar(truth), strict=True):
+        assert ks_2samp(got, want).pvalue > 1e-3

@@ -497,3 +497,43 @@ def test_level_slack_of_a_redefined_level_or_a_huge_ball():
     huge = Ball([0.0, 0.0], 1e200)
     np.testing.assert_allclose(huge.level_slack(np.array([[1e200, 0.0]]), 1e198),
                                [2e-2 + 1e-4], rtol=1e-12)
+
+
+def _lens(r: float, d: float) -> float:
+    """Area shared by two discs of radius r whose centres are d apart (d < 2r)."""
+    return 2 * r**2 * np.arccos(d / (2 * r)) - 0.5 * d * np.sqrt(4 * r**2 - d**2)
+
+
+def test_union_samples_are_uniform_on_the_union() -> None:
+    """`UnionSet.sample` draws from balls around its members' states (`covered_rejection`),
+    not from its bounds: the share of samples in each part of a union of two overlapping
+    discs and a separate small one equals the part's exact share of the area (within
+    4.5 standard deviations of a binomial count, 8000 samples)."""
+    from koopreach import UnionSet
+
+    a, b, c = Ball([0.0, 0.0], 0.5), Ball([0.5, 0.0], 0.5), Ball([3.0, 2.0], 0.2)
+    U = UnionSet([a, b, c])
+    X = U.sample(8000, seed=4)
+    assert U.contains(X).all()
+    both = _lens(0.5, 0.5)
+    area = 2 * np.pi * 0.25 - both + np.pi * 0.04
+    ina, inb, inc = a.contains(X), b.contains(X), c.contains(X)
+    for share, exact in [((ina & inb).mean(), both / area),
+                         ((ina & ~inb).mean(), (np.pi * 0.25 - both) / area),
+                         (inc.mean(), np.pi * 0.04 / area)]:
+        assert abs(share - exact) <= 4.5 * np.sqrt(exact * (1 - exact) / len(X))
+    np.testing.assert_array_equal(U.sample(50, seed=4), U.sample(50, seed=4))
+    assert U.sample(0).shape == (0, 2)
+
+
+def test_covered_rejection_falls_back_without_enough_candidates() -> None:
+    """Too few candidates to make balls: None, and the union samples its bounds."""
+    from koopreach import UnionSet
+    from koopreach.sets.sampling import covered_rejection
+
+    rng = np.random.default_rng(0)
+    ball = Ball([0.0, 0.0], 1.0)
+    assert covered_rejection(10, np.zeros((3, 2)), ball.contains, ball.bounds(), rng,
+                             "ball") is None
+    X = UnionSet([ball])._candidates(10, rng)
+    assert ball.contains(X).all() and len(X) >= 10

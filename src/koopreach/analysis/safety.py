@@ -199,7 +199,7 @@ def _guaranteed(S: Set, out: Output, guarantee: Any,
     i = int(np.argmax(Z))
     upper = value + margin
     text = guarantee_statement(S.truth, S.t, epsilon=eps, delta=delta, n_samples=m,
-                               discard=k, sample=S.sample,
+                               discard=k, sample=S.sampling,
                                subject=f"has {out.label} <= {upper:.6g}")
     return GuaranteedBound(upper, value, margin, eps, delta, m, text, Y[i],
                            draws.initial[i], S.truth.params_at(draws.theta[i]), bound)

@@ -362,8 +362,9 @@ class CalibratedSet(LevelShift):
         Number of calibration draws m.
     discard : int
         Number k of largest levels discarded.
-    sample : {'boundary', 'uniform'}
-        How the base-set states were drawn.
+    sampling : {'boundary', 'uniform'}
+        How the base-set states were drawn (the ``sample`` argument; not
+        ``sample``, which is the set's `sample` method).
     statement : str
         The guarantee in one sentence.
     truth : TrueReach
@@ -385,7 +386,7 @@ class CalibratedSet(LevelShift):
         super().__init__(inner, margin)
         self.epsilon, self.delta = check_guarantee((epsilon, delta))
         self.discard = _check_discard(discard)
-        self.sample = sample
+        self.sampling = sample
         self.truth = truth
         self.draws = draws
         self.seed = seed
@@ -404,7 +405,7 @@ class CalibratedSet(LevelShift):
 
     def __repr__(self) -> str:
         return (f"CalibratedSet({self.inner!r}, margin={self.margin:.3g}, "
-                f"guarantee=({self.epsilon:g}, {self.delta:g}), sample={self.sample!r})")
+                f"guarantee=({self.epsilon:g}, {self.delta:g}), sample={self.sampling!r})")
 
     def level(self, X: ArrayLike) -> FloatArray:
         """Evaluate the inner level minus the margin; see `LevelShift.level`.
@@ -449,7 +450,7 @@ class CalibratedSet(LevelShift):
         if m <= self.n_samples:
             return Draws(d.initial[:m], d.theta[:m], d.states[:, :m])
         rng = np.random.default_rng([self.seed, STREAM, 1 + seed])
-        more = self.truth.draw(m - self.n_samples, self.sample, np.array([self.t]), rng)
+        more = self.truth.draw(m - self.n_samples, self.sampling, np.array([self.t]), rng)
         return Draws(np.vstack([d.initial, more.initial]), np.vstack([d.theta, more.theta]),
                      np.concatenate([d.states, more.states], axis=1))
 

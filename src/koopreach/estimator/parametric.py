@@ -545,6 +545,25 @@ class ParametricUnion(UnionSet):
         """Base-set states X0 carried to this set's time at parameter points U (interpolated)."""
         return self._at(self._pushforward(X0), U)[0]
 
+    def _candidates(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """n base-set states, half on its boundary, carried to time t at random parameters.
+
+        Parameter points as in `sample_boundary`: uniform in the box, a
+        quarter on its faces for several intervals.
+        """
+        base = self.base_set
+        X0 = np.vstack([base.sample_boundary(n // 2, seed=rng), base.sample(n - n // 2, seed=rng)])
+        return self._images(X0, self._parameter_points(n, rng))
+
+    def _parameter_points(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """n unit parameter points, uniform, a quarter on the box's faces when k > 1."""
+        k = len(self.grid)
+        U = rng.random((n, k))
+        if k > 1:  # a box's union bulges on its faces
+            face = rng.integers(k, size=n // 4)
+            U[np.arange(n // 4), face] = rng.integers(2, size=n // 4)
+        return U
+
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states on the union's boundary.
 
@@ -582,10 +601,7 @@ class ParametricUnion(UnionSet):
         for _ in range(10):
             if count >= n:
                 break
-            B, U = base.sample_boundary(batch, seed=rng), rng.random((batch, k))
-            if k > 1:  # a quarter on the box's faces, where a box's union bulges
-                face = rng.integers(k, size=batch // 4)
-                U[np.arange(batch // 4), face] = rng.integers(2, size=batch // 4)
+            B, U = base.sample_boundary(batch, seed=rng), self._parameter_points(batch, rng)
             if len(hits_u):  # half at the pairs that gave boundary states, u jittered
                 half = batch // 2
                 pick = rng.integers(len(hits_u), size=half)

@@ -31,7 +31,7 @@ from .._rows import row_norm
 from .._typing import FloatArray, SeedLike, check_count
 from ..config import defaults
 from .projection import HiddenMinimization
-from .sampling import rejection
+from .sampling import COVER_CANDIDATES, covered_rejection, rejection
 from .support import Output, as_output, maximize_output
 
 __all__ = ["Set", "ProjectedSet"]
@@ -537,6 +537,23 @@ class Set(abc.ABC):
             return X[self.contains(X)]
 
         return rejection(n, self.ndim, propose, f"{self!r} in its bounds()")
+
+    def _covered_sample(self, n: int, seed: SeedLike,
+                        candidates: Callable[[int, np.random.Generator], FloatArray]
+                        ) -> FloatArray:
+        """`sample` by rejection from balls around ``candidates(COVER_CANDIDATES, rng)``.
+
+        States spread over the set (`covered_rejection`); by rejection in
+        `bounds` (this class's `sample`) where those balls cannot be made to
+        cover it.
+        """
+        n = check_count(n)
+        if n == 0:
+            return np.empty((0, self.ndim))
+        rng = np.random.default_rng(seed)
+        found = covered_rejection(n, candidates(COVER_CANDIDATES, rng), self.contains,
+                                  self.bounds(), rng, repr(self))
+        return Set.sample(self, n, seed=rng) if found is None else found
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw points on the boundary ``g = 0``.

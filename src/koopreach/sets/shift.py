@@ -93,6 +93,26 @@ class LevelShift(Set):
         found = self.inner.maximize_shifted(out, self.margin)
         return found if found is not None else maximize_output(self, out)
 
+    def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
+        """Draw states uniformly from the set.
+
+        By rejection from balls around the inner set's `Set.anchor_points`
+        (`covered_rejection`: a reachable set fills about 1 % of its
+        bounds), or in `bounds` where those balls cannot be made to cover it.
+
+        Parameters
+        ----------
+        n : int
+            Number of states, ``>= 0``.
+        seed : int, numpy.random.Generator or None
+            Seed of the draws.
+
+        Returns
+        -------
+        ndarray, shape (n, ndim)
+        """
+        return self._covered_sample(n, seed, lambda k, rng: self.inner.anchor_points(k, seed=rng))
+
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states on the boundary ``S.level = margin``.
 

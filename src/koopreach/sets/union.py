@@ -133,6 +133,38 @@ class UnionSet(Set):
         boxes = [m.bounds() for m in self.members]
         return (np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
 
+    def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
+        """Draw states uniformly from the union.
+
+        By rejection from balls around `COVER_CANDIDATES` states spread over
+        the union (`covered_rejection`; `_candidates`), which cover a thin
+        union far more tightly than its `bounds`; by rejection in `bounds`
+        (`Set.sample`) where they cannot be made to cover it.
+
+        Parameters
+        ----------
+        n : int
+            Number of states, ``>= 0``.
+        seed : int, numpy.random.Generator or None
+            Seed of the draws.
+
+        Returns
+        -------
+        ndarray, shape (n, ndim)
+
+        Raises
+        ------
+        RuntimeError
+            If the union fills so little of its proposals that more than
+            ``max(1e7, 100 n)`` of them would be needed.
+        """
+        return self._covered_sample(n, seed, self._candidates)
+
+    def _candidates(self, n: int, rng: np.random.Generator) -> FloatArray:
+        """About n states in the union, spread over it: each member's `anchor_points`."""
+        per_member = max(64, math.ceil(n / len(self.members)))
+        return np.vstack([m.anchor_points(per_member, seed=rng) for m in self.members])
+
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states on the union's boundary.
 
