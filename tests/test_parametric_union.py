@@ -21,6 +21,7 @@ import control as ct
 import numpy as np
 import pytest
 from scipy.stats import ks_2samp
+from test_sets import covered_spy
 from truth import accurate_flow
 
 import koopreach as kr
@@ -301,28 +302,41 @@ def _polar(X):
     return np.arctan2(X[:, 1], X[:, 0]), np.linalg.norm(X, axis=1)
 
 
-def test_union_samples_are_uniform_on_the_exact_band(reach):
-    """`sample` proposes from balls around the union's images, not its bounds (a band
-    that fills a few per cent of them): its samples match states uniform on the exact
-    band in angle and radius (two-sample Kolmogorov–Smirnov, p > 1e-3)."""
+def test_union_samples_are_uniform_on_the_exact_band(reach, monkeypatch):
+    """`sample` proposes from balls around the union's images, not its bounds (made to:
+    the band fills more than `COVER_BELOW_FILL` of them): its samples match states
+    uniform on the exact band in angle and radius (two-sample Kolmogorov–Smirnov, p > 1e-3)."""
     U = reach.forward(S0, T, params={"w": W})
+    found = covered_spy(monkeypatch)
     X = U.sample(2000, seed=2)
-    assert U.contains(X).all()
+    assert found[0] is not None and U.contains(X).all()
     truth = _exact_band()
     assert len(truth) > 5000
     for got, want in zip(_polar(X), _polar(truth), strict=True):
         assert ks_2samp(got, want).pvalue > 1e-3
 
 
-def test_union_samples_stay_uniform_when_the_candidates_miss_part_of_it(reach, monkeypatch):
-    """Candidates from a third of the parameter interval only: the union reaches past the
-    balls around them, which `covered_rejection` sees in its accepted states; it widens
-    them or falls back to the bounds, and the samples stay uniform on the whole band."""
+@pytest.mark.parametrize("share", [0.97, 1 / 3])
+def test_union_samples_stay_uniform_when_the_candidates_miss_part_of_it(reach, monkeypatch,
+                                                                          share):
+    """Candidates from part of the parameter interval only: the union reaches past the
+    balls around them, which `covered_rejection` sees in its accepted states.  It widens
+    them (a net per try): with 97 % of the interval they come to cover the band; with a
+    third, three widenings do not, and the samples come from the bounds.  Either way
+    they stay uniform on the whole band."""
+    import koopreach.sets.sampling as sampling
+
     U = reach.forward(S0, T, params={"w": W})
     real = type(U)._parameter_points
     monkeypatch.setattr(type(U), "_parameter_points",
-                        lambda self, n, rng: real(self, n, rng) / 3.0)
+                        lambda self, n, rng: real(self, n, rng) * share)
+    found, nets, net = covered_spy(monkeypatch), [], sampling._net
+    monkeypatch.setattr(sampling, "_net", lambda *a: nets.append(1) or net(*a))
     X = U.sample(2000, seed=2)
+    if share > 0.5:
+        assert found[0] is not None and len(nets) >= 2
+    else:
+        assert found[0] is None and len(nets) == sampling._COVER_TRIES
     truth = _exact_band()
     for got, want in zip(_polar(X), _polar(truth), strict=True):
         assert ks_2samp(got, want).pvalue > 1e-3

@@ -504,16 +504,31 @@ def _lens(r: float, d: float) -> float:
     return 2 * r**2 * np.arccos(d / (2 * r)) - 0.5 * d * np.sqrt(4 * r**2 - d**2)
 
 
-def test_union_samples_are_uniform_on_the_union() -> None:
-    """`UnionSet.sample` draws from balls around its members' states (`covered_rejection`),
-    not from its bounds: the share of samples in each part of a union of two overlapping
-    discs and a separate small one equals the part's exact share of the area (within
-    4.5 standard deviations of a binomial count, 8000 samples)."""
+def covered_spy(monkeypatch: pytest.MonkeyPatch, fill: float = 1.0) -> list:
+    """Record what `covered_rejection` returns to `Set._covered_sample`, which uses it
+    for every set filling less than `fill` of its bounds (1: always)."""
+    import koopreach.sets.base as base
+
+    found, real = [], base.covered_rejection
+    monkeypatch.setattr(base, "COVER_BELOW_FILL", fill)
+    monkeypatch.setattr(base, "covered_rejection",
+                        lambda *a, **k: found.append(real(*a, **k)) or found[-1])
+    return found
+
+
+def test_union_samples_are_uniform_on_the_union(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`UnionSet.sample` draws from balls around its members' states (`covered_rejection`;
+    this union fills 13 % of its bounds, so it is made to): the share of samples in each
+    part of a union of two overlapping discs and a separate small one equals the part's
+    exact share of the area (within 4.5 standard deviations of a binomial count, 8000
+    samples)."""
     from koopreach import UnionSet
 
     a, b, c = Ball([0.0, 0.0], 0.5), Ball([0.5, 0.0], 0.5), Ball([3.0, 2.0], 0.2)
     U = UnionSet([a, b, c])
+    found = covered_spy(monkeypatch)
     X = U.sample(8000, seed=4)
+    assert found and found[0] is not None  # the balls, not the bounds, gave the samples
     assert U.contains(X).all()
     both = _lens(0.5, 0.5)
     area = 2 * np.pi * 0.25 - both + np.pi * 0.04
@@ -524,6 +539,21 @@ def test_union_samples_are_uniform_on_the_union() -> None:
         assert abs(share - exact) <= 4.5 * np.sqrt(exact * (1 - exact) / len(X))
     np.testing.assert_array_equal(U.sample(50, seed=4), U.sample(50, seed=4))
     assert U.sample(0).shape == (0, 2)
+
+
+def test_a_set_that_fills_its_bounds_samples_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Review: a shifted ball took 1 s from the balls against 2 ms from its bounds (and
+    `maximize_shifted` samples one per member): sets filling more than
+    `COVER_BELOW_FILL` of their bounds sample them directly, bit for bit."""
+    from koopreach import UnionSet
+    from koopreach.sets.shift import LevelShift
+
+    found = covered_spy(monkeypatch, fill=0.1)
+    for S in (LevelShift(Ball(np.zeros(4), 0.5), 0.1), UnionSet([Ball([0.0, 0.0], 1.0)])):
+        rng = np.random.default_rng(3)
+        rng.uniform(size=(1024, S.ndim))  # the pilot's draws
+        np.testing.assert_array_equal(S.sample(500, seed=3), Set.sample(S, 500, seed=rng))
+    assert not found
 
 
 def test_covered_rejection_falls_back_without_enough_candidates() -> None:

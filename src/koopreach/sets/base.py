@@ -31,7 +31,7 @@ from .._rows import row_norm
 from .._typing import FloatArray, SeedLike, check_count
 from ..config import defaults
 from .projection import HiddenMinimization
-from .sampling import COVER_CANDIDATES, covered_rejection, rejection
+from .sampling import COVER_BELOW_FILL, COVER_CANDIDATES, COVER_PILOT, covered_rejection, rejection
 from .support import Output, as_output, maximize_output
 
 __all__ = ["Set", "ProjectedSet"]
@@ -543,16 +543,23 @@ class Set(abc.ABC):
                         ) -> FloatArray:
         """`sample` by rejection from balls around ``candidates(COVER_CANDIDATES, rng)``.
 
-        States spread over the set (`covered_rejection`); by rejection in
-        `bounds` (this class's `sample`) where those balls cannot be made to
-        cover it.
+        Only where the set fills less than ``COVER_BELOW_FILL`` of its
+        `bounds` (a pilot of ``COVER_PILOT`` uniform draws there): a fuller
+        box is cheaper to sample directly (a shifted ball: 2 ms against 1 s).
+        By rejection in `bounds` (`Set.sample`) also where the balls cannot
+        be made to cover the set (`covered_rejection`).
         """
         n = check_count(n)
         if n == 0:
             return np.empty((0, self.ndim))
         rng = np.random.default_rng(seed)
-        found = covered_rejection(n, candidates(COVER_CANDIDATES, rng), self.contains,
-                                  self.bounds(), rng, repr(self))
+        lower, upper = (np.asarray(b, dtype=float) for b in self.bounds())
+        found = None
+        if np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) and np.mean(
+                self.contains(rng.uniform(lower, upper, (COVER_PILOT, self.ndim)))
+        ) < COVER_BELOW_FILL:
+            found = covered_rejection(n, candidates(COVER_CANDIDATES, rng), self.contains,
+                                      (lower, upper), rng, repr(self))
         return Set.sample(self, n, seed=rng) if found is None else found
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:

@@ -10,7 +10,8 @@ from scipy.spatial import cKDTree
 
 from .._typing import FloatArray
 
-__all__ = ["COVER_CANDIDATES", "covered_rejection", "rejection", "unit_ball", "unit_vectors"]
+__all__ = ["COVER_BELOW_FILL", "COVER_CANDIDATES", "COVER_PILOT", "covered_rejection",
+           "rejection", "unit_ball", "unit_vectors"]
 
 
 #: Smallest and largest batch of proposals in rejection sampling.
@@ -20,15 +21,20 @@ _MAX_BATCH = 2**18
 #: ``max(_MAX_DRAWS, _MAX_DRAWS_PER_POINT * n)`` would be needed.
 _MAX_DRAWS = 10**7
 _MAX_DRAWS_PER_POINT = 100
-#: Candidate states the samplers of unions and shifted sets give `covered_rejection`.
+#: Candidate states the samplers of unions and shifted sets give `covered_rejection`,
+#: which they use only when the set fills less than COVER_BELOW_FILL of its
+#: bounds, measured on COVER_PILOT uniform draws there.
 COVER_CANDIDATES = 2000
+COVER_BELOW_FILL = 0.1
+COVER_PILOT = 1024
 #: `covered_rejection`'s first ball radius, in median distances from a
-#: candidate to its nearest neighbour (whitened), and its growth per retry.
+#: candidate to its nearest neighbour (whitened); its growth per retry, and
+#: the number of tries (the first and `_COVER_TRIES − 1` restarts).
 _COVER_RADIUS = 4.5
 _COVER_GROWTH = 1.5
 _COVER_TRIES = 4
-#: An accepted state farther than this share of the radius from every
-#: candidate says the balls may cut the set: the radius grows, the draw restarts.
+#: An accepted state farther than this share of the radius from every net
+#: centre says the balls may cut the set: the radius grows, the draw restarts.
 _COVER_EDGE = 0.9
 
 
@@ -92,7 +98,7 @@ def covered_rejection(n: int, candidates: FloatArray, contains: Callable[[FloatA
     result is uniform on the set within `bounds` where the balls cover the
     set.  They may not: an accepted state farther than ``_COVER_EDGE·ρ``
     from every centre means the set reaches the balls' edge, so ρ grows by
-    ``_COVER_GROWTH`` and the draw starts over, at most ``_COVER_TRIES``
+    ``_COVER_GROWTH`` and the draw starts over, at most ``_COVER_TRIES − 1``
     times.  Like `bounds` itself, this is a sample's test: a sliver of the
     set that no accepted state reveals is missed.
 
@@ -135,7 +141,9 @@ def covered_rejection(n: int, candidates: FloatArray, contains: Callable[[FloatA
         return None
     lower, upper = bounds
     rho = _COVER_RADIUS * spacing
-    for _ in range(_COVER_TRIES):
+    for attempt in range(_COVER_TRIES):
+        if attempt:
+            rho *= _COVER_GROWTH
         net = cKDTree(_net(W, 0.5 * rho, rng))
 
         def propose(batch: int, net: cKDTree = net, rho: float = rho) -> FloatArray:
@@ -152,7 +160,7 @@ def covered_rejection(n: int, candidates: FloatArray, contains: Callable[[FloatA
         try:
             return rejection(n, ndim, propose, what)
         except _Uncovered:
-            rho *= _COVER_GROWTH
+            continue
         except RuntimeError:  # the balls hold the set too loosely: its bounds may not
             return None
     return None

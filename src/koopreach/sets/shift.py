@@ -98,7 +98,8 @@ class LevelShift(Set):
 
         By rejection from balls around the inner set's `Set.anchor_points`
         (`covered_rejection`: a reachable set fills about 1 % of its
-        bounds), or in `bounds` where those balls cannot be made to cover it.
+        bounds) where the set fills little of its `bounds`
+        (`Set._covered_sample`), else in `bounds`.
 
         Parameters
         ----------
@@ -110,6 +111,12 @@ class LevelShift(Set):
         Returns
         -------
         ndarray, shape (n, ndim)
+
+        Raises
+        ------
+        RuntimeError
+            If the set fills so little of its proposals that more than
+            ``max(1e7, 100 n)`` of them would be needed.
         """
         return self._covered_sample(n, seed, lambda k, rng: self.inner.anchor_points(k, seed=rng))
 

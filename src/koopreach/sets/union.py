@@ -136,10 +136,11 @@ class UnionSet(Set):
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states uniformly from the union.
 
-        By rejection from balls around `COVER_CANDIDATES` states spread over
-        the union (`covered_rejection`; `_candidates`), which cover a thin
-        union far more tightly than its `bounds`; by rejection in `bounds`
-        (`Set.sample`) where they cannot be made to cover it.
+        By rejection from balls around about `COVER_CANDIDATES` states spread
+        over the union (`covered_rejection`; `_candidates`), which cover a
+        thin union far more tightly than its `bounds`, where it fills little
+        of them (`Set._covered_sample`); else, or where the balls cannot be
+        made to cover it, by rejection in `bounds` (`Set.sample`).
 
         Parameters
         ----------
