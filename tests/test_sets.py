@@ -567,3 +567,23 @@ def test_covered_rejection_falls_back_without_enough_candidates() -> None:
                              "ball") is None
     X = UnionSet([ball])._candidates(10, rng)
     assert ball.contains(X).all() and len(X) >= 10
+
+
+def test_union_samples_of_members_of_very_different_sizes(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    """Review: with an equal share of candidates per member, a small member's dense ones
+    set the balls' spacing, too fine for a large one, and the union fell back to bounds
+    it fills to 1e-5 (RuntimeError, hopeless).  Candidates shared by the members'
+    bounds' volumes cover both: the small disc's share of the samples is its share of
+    the area (4.5 binomial standard deviations), and the far, tiny one samples at all."""
+    from koopreach import UnionSet
+
+    found = covered_spy(monkeypatch, fill=0.1)
+    near = UnionSet([Ball([0.0, 0.0], 1.0), Ball([30.0, 30.0], 0.1)])
+    X = near.sample(8000, seed=1)
+    exact = 0.01 / 1.01
+    share = near.members[1].contains(X).mean()
+    assert abs(share - exact) <= 4.5 * np.sqrt(exact * (1 - exact) / len(X))
+    far = UnionSet([Ball([0.0, 0.0], 1.0), Ball([300.0, 300.0], 0.01)])
+    assert far.contains(far.sample(2000, seed=1)).all()
+    assert len(found) == 2 and all(f is not None for f in found)
