@@ -340,3 +340,28 @@ def test_union_samples_stay_uniform_when_the_candidates_miss_part_of_it(reach, m
     truth = _exact_band()
     for got, want in zip(_polar(X), _polar(truth), strict=True):
         assert ks_2samp(got, want).pvalue > 1e-3
+
+
+@pytest.mark.parametrize("params", [{"w": W}, {"w": W_BOX, "a": A_BOX}], ids=["interval", "box"])
+def test_the_grid_search_interpolates_as_the_per_row_route(reach, params):
+    """Two routes to the interpolated pre-images at one parameter point: the grid search's
+    (`_at_point`: each row's member weights from a table per stencil, kept per point) and
+    the per-row one (`_at`: Lagrange weights per row), with some pre-images failed (NaN)
+    and a plan of mixed stencils: the same values to 1e-14, NaN on the same rows."""
+    import itertools
+
+    U = reach.forward(S0, T, params=params)
+    X = np.vstack([U.sample(300, seed=1), _near_boundary(U, n=300)])
+    P, ok = U.pullback(X)
+    P[1, ::7] = np.nan  # failed pre-images of one member: its stencils are untrusted
+    ok[1, ::7] = False
+    plan = U._plan(ok)
+    assert len(np.unique(plan[0])) > 1
+    finite = np.all(np.isfinite(P), axis=2)
+    P0 = np.where(finite[:, :, None], P, 0.0)
+    for point in itertools.product(*U._search_grid()):
+        point = np.array(point)
+        fast = U._at_point(P0, finite, plan, point)
+        slow = U._at(P, np.tile(point, (len(X), 1)), plan)[0]
+        np.testing.assert_array_equal(np.isnan(fast), np.isnan(slow))
+        np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-14, equal_nan=True)

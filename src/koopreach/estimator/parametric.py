@@ -166,6 +166,7 @@ class ParametricUnion(UnionSet):
         if self.t is None or self.direction is None:
             raise ValueError("members must be reachable sets of one direction and time")
         self._nodes = tuple(np.linspace(0.0, 1.0, g) for g in self.grid)
+        self._point_weights: dict[tuple[float, ...], FloatArray] = {}  # `_stencil_weights`
 
     def __repr__(self) -> str:
         return (f"ParametricUnion({self.direction}, t={self.t:g}, grid={self.grid}, "
@@ -293,8 +294,10 @@ class ParametricUnion(UnionSet):
         trusted = plan[1]
         cells = list(itertools.product(*(range(g - 1) for g in self.grid)))
         cell_best, cell_u = np.full((len(cells), N), np.inf), np.zeros((len(cells), N, k))
+        finite = np.all(np.isfinite(P), axis=2)  # (members, N)
+        P0 = np.where(finite[:, :, None], P, 0.0)
         for point in itertools.product(*self._search_grid()):
-            g = self._base_level(self._at_point(P, plan, np.array(point)))
+            g = self._base_level(self._at_point(P0, finite, plan, np.array(point)))
             for c in self._cells_of(np.array(point)):
                 better = trusted[c] & (g < cell_best[c])
                 cell_best[c, better], cell_u[c, better] = g[better], point
@@ -377,17 +380,31 @@ class ParametricUnion(UnionSet):
         per_cell = SUBDIVISIONS.get(len(self.grid), 1)
         return [np.linspace(0.0, 1.0, per_cell * (g - 1) + 1) for g in self.grid]
 
-    def _at_point(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray],
-                  point: FloatArray) -> FloatArray:
-        """`_at` for one unit point shared by every row: one stencil per choice of the plan."""
-        choice = plan[0][self._cell_index(point[None])[0]]
-        Y = np.empty(P.shape[1:])
-        for q in np.unique(choice):
-            sel = choice == q
-            idx, W = self._tensor(point[None], *STENCILS[q])
-            used = W[0] != 0  # exact zeros (at nodes) carry no weight, even against NaN
-            Y[sel] = np.tensordot(W[0][used], P[idx[0][used]][:, sel], axes=1)
+    def _at_point(self, P0: FloatArray, finite: NDArray[np.bool_],
+                  plan: tuple[np.ndarray, np.ndarray], point: FloatArray) -> FloatArray:
+        """`_at` for one unit point shared by every row, NaN where a used pre-image is not finite.
+
+        P0 holds the pre-images with the non-finite ones (``~finite``,
+        shape (members, N)) zeroed.  Each row's member weights are its
+        plan's stencil's at the point (`_stencil_weights`); exact zeros (at
+        nodes) carry no weight, even against NaN.
+        """
+        Wrow = self._stencil_weights(tuple(point))[plan[0][self._cell_index(point[None])[0]]]
+        Y = Wrow[:, 0, None] * P0[0]
+        for m in range(1, P0.shape[0]):
+            Y += Wrow[:, m, None] * P0[m]
+        Y[np.any((Wrow != 0) & ~finite.T, axis=1)] = np.nan
         return Y
+
+    def _stencil_weights(self, point: tuple[float, ...]) -> FloatArray:
+        """Member weights (len(STENCILS), members) of every stencil at one unit point (kept)."""
+        if point not in self._point_weights:
+            table = np.zeros((len(STENCILS), len(self.members)))
+            for q, stencil in enumerate(STENCILS):
+                idx, W = self._tensor(np.array([point]), *stencil)
+                table[q, idx[0]] = W[0]
+            self._point_weights[point] = table
+        return self._point_weights[point]
 
     def _solve(self, X: FloatArray
                ) -> tuple[FloatArray, np.ndarray, FloatArray, np.ndarray, np.ndarray]:
