@@ -6,7 +6,8 @@ with a `koopreach.Interval`).  Rows: one fit + a membership query of 2·10⁴
 states (the unit), the adaptive union (members and time), and the same
 union's membership query.  Agreement with a dense grid of 241 values of Ks1
 flowed accurately is measured on 2000 states near the union's boundary
-(``--agreement``, slower).
+(``--agreement``, slower).  Also printed: the best of five more queries of the
+same states, and ``sample_boundary(600)``.
 
     python benchmarks/bench_union.py [--agreement]
 """
@@ -44,10 +45,19 @@ def main() -> None:
     start = time.perf_counter()
     U.contains(X)
     t_query = time.perf_counter() - start
+    repeats = []
+    for _ in range(5):
+        start = time.perf_counter()
+        U.contains(X)
+        repeats.append(time.perf_counter() - start)
+    start = time.perf_counter()
+    U.sample_boundary(600, seed=1)
+    t_boundary = time.perf_counter() - start
     print(f"fit + query of 2e4 states: {unit:.2f} s (the unit)")
     print(f"union over Ks1 in [4000, 7000]: {U.diagnostics['n_members']} members, "
           f"{t_union:.2f} s = {t_union / unit:.1f}x the unit; its query of the same states "
-          f"{t_query:.2f} s; together {(t_union + t_query) / unit:.1f}x")
+          f"{t_query:.2f} s (best of 5 more: {min(repeats):.3f} s); together "
+          f"{(t_union + t_query) / unit:.1f}x; sample_boundary(600) {t_boundary:.2f} s")
     if args.agreement:
         B = U.sample_boundary(2000, seed=1)
         normal = U.gradient(B)
