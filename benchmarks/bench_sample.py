@@ -6,13 +6,14 @@ membership query of 2·10⁴ states (the unit), the Jacobian-weighted rejection
 from flow-map images (`ReachableSet.sample`), and the generic rejection in
 `bounds()` it replaced (`Set.sample`), timed on fewer states and scaled.
 
-Then two sets that sample by rejection from balls around states spread over
-them (`koopreach.sets.sampling.covered_rejection`), each beside the
-rejection in `bounds()` they used before: the forward union over
-``Ks1 ∈ [4000, 7000]`` N/m at 0.5 s (`ParametricUnion`; a second unit is the
-union's own build plus a query of the same 2·10⁴ states) and the calibrated
-forward set at 0.5 s (``guarantee=(1e-3, 1e-6)``; before, its `sample`
-raised TypeError, shadowed by an attribute).
+Then two more sets, each beside the rejection in `bounds()` it used before:
+the forward union over ``Ks1 ∈ [4000, 7000]`` N/m at 0.5 s
+(`ParametricUnion`, by rejection from balls around states spread over it,
+`koopreach.sets.sampling.covered_rejection`; a second unit is the union's own
+build plus a query of the same 2·10⁴ states) and the calibrated forward set
+at 0.5 s (``guarantee=(1e-3, 1e-6)``, through the images of its base set's
+shifted set, `ReachableSet.sample_shifted`; before, its `sample` raised
+TypeError, shadowed by an attribute).
 
     python benchmarks/bench_sample.py
 """

@@ -278,13 +278,14 @@ def test_bad_calibration_arguments(reach, calibrated):
 def test_a_calibrated_set_samples_and_projects(calibrated):
     """Its `sample` was shadowed by the attribute naming how the calibration drew
     (``C.sample == 'boundary'``: "'str' object is not callable" from `sample`,
-    `anchor_points` and projections).  Now `sampling` names that, and `sample` draws
-    from balls around the inner set's states: uniform like rejection in the bounds
-    (two-sample Kolmogorov–Smirnov per coordinate, p > 1e-3)."""
+    `anchor_points` and projections).  Now `sampling` names that, and `sample` pushes
+    the base set's shifted set forward (`ReachableSet.sample_shifted`): uniform like
+    rejection in the bounds (two-sample Kolmogorov–Smirnov per coordinate, p > 1e-3)."""
     C = calibrated
     assert C.sampling == "boundary" and C.calibration["sample"] == "boundary"
     X = C.sample(2000, seed=1)
     assert X.shape == (2000, 2) and C.contains(X).all()
+    np.testing.assert_array_equal(X, C.inner.sample_shifted(2000, C.margin, seed=1))
     Y = kr.Set.sample(C, 2000, seed=2)  # rejection in bounds: the reference
     for j in range(2):
         assert ks_2samp(X[:, j], Y[:, j]).pvalue > 1e-3

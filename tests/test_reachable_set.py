@@ -220,3 +220,25 @@ def test_contains_of_a_linear_system_is_exact(monkeypatch, guess):
     assert sum(polished) < 0.01 * len(near)
     np.testing.assert_array_equal(inside, S.contains(near @ expm(-A * t).T))
     assert (R.__dict__.get("_guess") is not None) == (guess == "pullback")
+
+
+@pytest.mark.parametrize("margin", [0.44, -0.36])
+def test_shifted_samples_of_a_linear_system_are_exact_images(margin):
+    """A linear system's ``{level <= margin}`` is e^{At} of the ball of radius
+    ``r·sqrt(1 + margin)``: its samples (`LevelShift.sample` through
+    `ReachableSet.sample_shifted`) mapped back by e^{-At} are uniform in that ball, radii
+    with CDF (ρ/r')² and angles uniform (Kolmogorov–Smirnov against both, p > 1e-3)."""
+    from scipy.linalg import expm
+    from scipy.stats import kstest
+
+    from koopreach.sets.shift import LevelShift
+
+    A = np.array([[0.0, 1.0], [-2.0, -0.5]])
+    S, t = kr.Ball([1.0, 0.5], 0.4), 0.7
+    R = kr.KoopmanReach(ct.nlsys(ct.ss(A, np.zeros((2, 1)), np.eye(2), 0))).forward(S, t)
+    X = LevelShift(R, margin).sample(3000, seed=2)
+    D = X @ expm(-A * t).T - S.center
+    rho = np.linalg.norm(D, axis=1) / (S.radius * np.sqrt(1.0 + margin))
+    assert rho.max() <= 1.0 + 1e-9
+    assert kstest(rho**2, "uniform").pvalue > 1e-3
+    assert kstest((np.arctan2(D[:, 1], D[:, 0]) + np.pi) / (2 * np.pi), "uniform").pvalue > 1e-3

@@ -420,12 +420,27 @@ class ReachableSet(Set):
         n = check_count(n)
         if self.method == "modes":
             return super().sample(n, seed=seed)
+        return self._image_sample(n, self.base_set, seed)
+
+    def sample_shifted(self, n: int, margin: float, seed: SeedLike = 0) -> FloatArray | None:
+        """States uniform in ``{level <= margin}``: images of the base set's ``{g <= margin}``.
+
+        As `sample`, from `LevelShift` ``(base_set, margin)``'s uniform
+        samples; None with ``method='modes'`` (its level is not a flow map's).
+        """
+        n = check_count(n)
+        if self.method == "modes":
+            return None
+        return self._image_sample(n, LevelShift(self.base_set, margin), seed)
+
+    def _image_sample(self, n: int, base: Set, seed: SeedLike) -> FloatArray:
+        """n states uniform in the image of `base` under the flow map (see `sample`)."""
         if n == 0:
             return np.empty((0, self.ndim))
         rng = np.random.default_rng(seed)
 
         def propose(m: int) -> tuple[FloatArray, FloatArray]:
-            X, ok = self.pushforward(self.base_set.sample(m, seed=rng))
+            X, ok = self.pushforward(base.sample(m, seed=rng))
             X = X[ok]
             _, ok2, J = self._fit.conjugacy.pullback(X, self.t, jacobian=True)
             with np.errstate(all="ignore"):

@@ -317,6 +317,14 @@ class Set(abc.ABC):
         """
         return None
 
+    def sample_shifted(self, n: int, margin: float, seed: SeedLike = 0) -> FloatArray | None:
+        """`sample` of ``{level <= margin}`` where the set knows an exact route, else None.
+
+        Reachable sets push their base set's ``{g <= margin}`` forward; the
+        default has no such route (`LevelShift.sample` then draws by itself).
+        """
+        return None
+
     def support_witness(self, c: ArrayLike | Callable[[FloatArray], ArrayLike]
                         ) -> tuple[float, FloatArray, dict[str, float]]:
         """The support in direction c, a state attaining it, and its parameter values.

@@ -96,10 +96,11 @@ class LevelShift(Set):
     def sample(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states uniformly from the set.
 
-        By rejection from balls around the inner set's `Set.anchor_points`
-        (`covered_rejection`: a reachable set fills about 1 % of its
-        bounds) where the set fills little of its `bounds`
-        (`Set._covered_sample`), else in `bounds`.
+        The inner set's exact route where it has one (`Set.sample_shifted`:
+        a reachable set pushes its base set's shifted set forward).  Else by
+        rejection from balls around the inner set's `Set.anchor_points`
+        (`covered_rejection`) where the set fills little of its `bounds`
+        (`Set._covered_sample`), or in `bounds`.
 
         Parameters
         ----------
@@ -118,6 +119,9 @@ class LevelShift(Set):
             If the set fills so little of its proposals that more than
             ``max(1e7, 100 n)`` of them would be needed.
         """
+        found = self.inner.sample_shifted(n, self.margin, seed=seed)
+        if found is not None:
+            return found
         return self._covered_sample(n, seed, lambda k, rng: self.inner.anchor_points(k, seed=rng))
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
