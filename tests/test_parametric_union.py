@@ -346,8 +346,10 @@ def test_union_samples_stay_uniform_when_the_candidates_miss_part_of_it(reach, m
 def test_the_grid_search_interpolates_as_the_per_row_route(reach, params):
     """Two routes to the interpolated pre-images at one parameter point: the grid search's
     (`_at_point`: each row's member weights from a table per stencil, kept per point) and
-    the per-row one (`_at`: Lagrange weights per row), with some pre-images failed (NaN)
-    and a plan of mixed stencils: the same values to 1e-14, NaN on the same rows."""
+    the per-row one (`_at`: Lagrange weights per row), with some pre-images failed (NaN
+    rows, as a failed solve leaves them) and a plan of mixed stencils: the same values to
+    1e-14, NaN on the same rows.  The table is cached, not pickled (review: pickles made
+    before it existed must still answer)."""
     import itertools
 
     U = reach.forward(S0, T, params=params)
@@ -365,3 +367,11 @@ def test_the_grid_search_interpolates_as_the_per_row_route(reach, params):
         slow = U._at(P, np.tile(point, (len(X), 1)), plan)[0]
         np.testing.assert_array_equal(np.isnan(fast), np.isnan(slow))
         np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-14, equal_nan=True)
+    import pickle
+
+    state = pickle.loads(pickle.dumps(U)).__dict__
+    assert U._point_weights and state["_point_weights"] == {}
+    del state["_point_weights"]  # as in a pickle made before the cache
+    old = type(U).__new__(type(U))
+    old.__setstate__(state)
+    np.testing.assert_array_equal(old.level(X), U.level(X))

@@ -563,27 +563,33 @@ def test_covered_rejection_falls_back_without_enough_candidates() -> None:
 
     rng = np.random.default_rng(0)
     ball = Ball([0.0, 0.0], 1.0)
-    assert covered_rejection(10, np.zeros((3, 2)), ball.contains, ball.bounds(), rng,
+    assert covered_rejection(10, [np.zeros((3, 2))], ball.contains, ball.bounds(), rng,
                              "ball") is None
-    X = UnionSet([ball])._candidates(10, rng)
+    assert covered_rejection(10, [ball.sample(50), np.ones((1, 2))], ball.contains,
+                             ball.bounds(), rng, "ball") is None  # a group without a spacing
+    [X] = UnionSet([ball])._candidates(10, rng)
     assert ball.contains(X).all() and len(X) >= 10
 
 
 def test_union_samples_of_members_of_very_different_sizes(monkeypatch: pytest.MonkeyPatch
                                                           ) -> None:
-    """Review: with an equal share of candidates per member, a small member's dense ones
-    set the balls' spacing, too fine for a large one, and the union fell back to bounds
-    it fills to 1e-5 (RuntimeError, hopeless).  Candidates shared by the members'
-    bounds' volumes cover both: the small disc's share of the samples is its share of
-    the area (4.5 binomial standard deviations), and the far, tiny one samples at all."""
-    from koopreach import UnionSet
+    """Review: with one ball radius for all candidates, a small member's dense ones set it,
+    too fine for a large member (a unit disc with a disc of radius 0.01 far away fell
+    back to bounds it fills to 1e-5: RuntimeError, hopeless), and a long thin diagonal
+    ellipse's did so for a disc far along its axis.  Each member's candidates now get
+    balls of their own radius: the small or far member's share of the samples is its
+    share of the area (4.5 binomial standard deviations), and the tiny one samples."""
+    from koopreach import Ellipsoid, UnionSet
 
     found = covered_spy(monkeypatch, fill=0.1)
-    near = UnionSet([Ball([0.0, 0.0], 1.0), Ball([30.0, 30.0], 0.1)])
-    X = near.sample(8000, seed=1)
-    exact = 0.01 / 1.01
-    share = near.members[1].contains(X).mean()
-    assert abs(share - exact) <= 4.5 * np.sqrt(exact * (1 - exact) / len(X))
+    R = np.array([[1.0, -1.0], [1.0, 1.0]]) / np.sqrt(2)
+    thin = Ellipsoid([0.0, 0.0], R @ np.diag([1 / 10**2, 1 / 0.01**2]) @ R.T)
+    for members, exact in [([Ball([0.0, 0.0], 1.0), Ball([30.0, 30.0], 0.1)], 0.01 / 1.01),
+                           ([thin, Ball([100.0, 100.0], 1.0)], 1 / 1.1)]:
+        U = UnionSet(members)
+        X = U.sample(8000, seed=1)
+        share = members[1].contains(X).mean()
+        assert abs(share - exact) <= 4.5 * np.sqrt(exact * (1 - exact) / len(X))
     far = UnionSet([Ball([0.0, 0.0], 1.0), Ball([300.0, 300.0], 0.01)])
     assert far.contains(far.sample(2000, seed=1)).all()
-    assert len(found) == 2 and all(f is not None for f in found)
+    assert len(found) == 3 and all(f is not None for f in found)

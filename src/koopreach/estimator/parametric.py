@@ -166,7 +166,7 @@ class ParametricUnion(UnionSet):
         if self.t is None or self.direction is None:
             raise ValueError("members must be reachable sets of one direction and time")
         self._nodes = tuple(np.linspace(0.0, 1.0, g) for g in self.grid)
-        self._point_weights: dict[tuple[float, ...], FloatArray] = {}  # `_stencil_weights`
+        self._point_weights: dict[tuple[float, ...], tuple[np.ndarray, FloatArray]] = {}
 
     def __repr__(self) -> str:
         return (f"ParametricUnion({self.direction}, t={self.t:g}, grid={self.grid}, "
@@ -389,22 +389,35 @@ class ParametricUnion(UnionSet):
         plan's stencil's at the point (`_stencil_weights`); exact zeros (at
         nodes) carry no weight, even against NaN.
         """
-        Wrow = self._stencil_weights(tuple(point))[plan[0][self._cell_index(point[None])[0]]]
-        Y = Wrow[:, 0, None] * P0[0]
-        for m in range(1, P0.shape[0]):
-            Y += Wrow[:, m, None] * P0[m]
-        Y[np.any((Wrow != 0) & ~finite.T, axis=1)] = np.nan
+        used, table = self._stencil_weights(tuple(point))
+        Wrow = table[plan[0][self._cell_index(point[None])[0]]]  # (N, used members)
+        Y = Wrow[:, 0, None] * P0[used[0]]
+        for j in range(1, used.size):
+            Y += Wrow[:, j, None] * P0[used[j]]
+        Y[np.any((Wrow != 0) & ~finite[used].T, axis=1)] = np.nan
         return Y
 
-    def _stencil_weights(self, point: tuple[float, ...]) -> FloatArray:
-        """Member weights (len(STENCILS), members) of every stencil at one unit point (kept)."""
+    def _stencil_weights(self, point: tuple[float, ...]) -> tuple[np.ndarray, FloatArray]:
+        """The members some stencil uses at one unit point, and their weights per stencil.
+
+        Shapes (p,) and (len(STENCILS), p), p the members with a nonzero
+        weight in any stencil (at most a few per axis, whatever the grid);
+        kept per point.
+        """
         if point not in self._point_weights:
             table = np.zeros((len(STENCILS), len(self.members)))
             for q, stencil in enumerate(STENCILS):
                 idx, W = self._tensor(np.array([point]), *stencil)
                 table[q, idx[0]] = W[0]
-            self._point_weights[point] = table
+            used = np.flatnonzero(np.any(table != 0, axis=0))
+            self._point_weights[point] = (used, table[:, used])
         return self._point_weights[point]
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_point_weights": {}}  # a cache: rebuilt on demand
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update({"_point_weights": {}, **state})  # older pickles have none
 
     def _solve(self, X: FloatArray
                ) -> tuple[FloatArray, np.ndarray, FloatArray, np.ndarray, np.ndarray]:
@@ -562,7 +575,7 @@ class ParametricUnion(UnionSet):
         """Base-set states X0 carried to this set's time at parameter points U (interpolated)."""
         return self._at(self._pushforward(X0), U)[0]
 
-    def _candidates(self, n: int, rng: np.random.Generator) -> FloatArray:
+    def _candidates(self, n: int, rng: np.random.Generator) -> list[FloatArray]:
         """n base-set states, half on its boundary, carried to time t at random parameters.
 
         Parameter points as in `sample_boundary`: uniform in the box, a
@@ -570,7 +583,7 @@ class ParametricUnion(UnionSet):
         """
         base = self.base_set
         X0 = np.vstack([base.sample_boundary(n // 2, seed=rng), base.sample(n - n // 2, seed=rng)])
-        return self._images(X0, self._parameter_points(n, rng))
+        return [self._images(X0, self._parameter_points(n, rng))]
 
     def _parameter_points(self, n: int, rng: np.random.Generator) -> FloatArray:
         """n unit parameter points, uniform, a quarter on the box's faces when k > 1."""

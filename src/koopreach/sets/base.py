@@ -547,9 +547,11 @@ class Set(abc.ABC):
         return rejection(n, self.ndim, propose, f"{self!r} in its bounds()")
 
     def _covered_sample(self, n: int, seed: SeedLike,
-                        candidates: Callable[[int, np.random.Generator], FloatArray]
+                        candidates: Callable[[int, np.random.Generator], list[FloatArray]]
                         ) -> FloatArray:
         """`sample` by rejection from balls around ``candidates(COVER_CANDIDATES, rng)``.
+
+        The candidates come in groups, each with balls of its own radius.
 
         Only where the set fills less than ``COVER_BELOW_FILL`` of its
         `bounds` (a pilot of ``COVER_PILOT`` uniform draws there): a fuller

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import scipy.linalg
@@ -81,7 +81,8 @@ def rejection(n: int, ndim: int, propose: Callable[[int], FloatArray], what: str
 
 
 
-def covered_rejection(n: int, candidates: FloatArray, contains: Callable[[FloatArray], np.ndarray],
+def covered_rejection(n: int, candidates: Sequence[FloatArray],
+                      contains: Callable[[FloatArray], np.ndarray],
                       bounds: tuple[FloatArray, FloatArray], rng: np.random.Generator,
                       what: str) -> FloatArray | None:
     """``n`` states uniform in a set, by rejection from balls around candidate states in it.
@@ -89,25 +90,30 @@ def covered_rejection(n: int, candidates: FloatArray, contains: Callable[[FloatA
     For a thin or curved set, its bounding box is mostly empty (99 % of the
     box of a union of the quarter car's forward sets over ``Ks1``), and
     rejection there costs a hundred queries per state.  Here proposals are
-    uniform in the union of balls of radius ρ around a net of the
-    candidates (no two centres within ρ/2; coordinates whitened by the
-    candidates' covariance): a ball drawn at random, a point uniform in it,
-    kept when it lies in `bounds` and then with probability ``1/c``, c the
-    balls that hold it (which makes the kept points uniform on the balls'
-    union within `bounds`); then kept where the set `contains` it.  The
-    result is uniform on the set within `bounds` where the balls cover the
-    set.  They may not: an accepted state farther than ``_COVER_EDGE·ρ``
-    from every centre means the set reaches the balls' edge, so ρ grows by
-    ``_COVER_GROWTH`` and the draw starts over, at most ``_COVER_TRIES − 1``
-    times.  Like `bounds` itself, this is a sample's test: a sliver of the
-    set that no accepted state reveals is missed.
+    uniform in a union of balls, in coordinates whitened by the candidates'
+    covariance: for each group of candidates (a union's member, say) balls
+    of one radius ρ_g, ``_COVER_RADIUS`` times the group's median spacing,
+    around a net of the group (no two centres within ρ_g/2), so that a
+    small member's dense candidates do not set a large one's radius.  A
+    centre is drawn with probability proportional to its ball's volume, a
+    point uniform in that ball, kept when it lies in `bounds` and then with
+    probability ``1/c``, c the balls that hold it (which makes the kept
+    points uniform on the balls' union within `bounds`); then kept where the
+    set `contains` it.  The result is uniform on the set within `bounds`
+    where the balls cover the set.  They may not: an accepted state farther
+    than ``_COVER_EDGE·ρ_g`` from every centre of every group g means the set
+    reaches the balls' edge, so every ρ_g grows by ``_COVER_GROWTH`` and the
+    draw starts over, at most ``_COVER_TRIES − 1`` times.  Like `bounds`
+    itself, this is a sample's test: a sliver of the set that no accepted
+    state reveals is missed.
 
     Parameters
     ----------
     n : int
         Number of states.
-    candidates : ndarray (K, ndim)
-        States in or near the set, spread over it (non-finite rows dropped).
+    candidates : sequence of ndarray (K_g, ndim)
+        Groups of states in or near the set, together spread over it
+        (non-finite rows dropped).
     contains : callable
         The set's membership test of rows (N, ndim).
     bounds : (lower, upper)
@@ -120,50 +126,74 @@ def covered_rejection(n: int, candidates: FloatArray, contains: Callable[[FloatA
     Returns
     -------
     ndarray (n, ndim) or None
-        None when the candidates cannot make balls (fewer than ``2(ndim + 1)``,
-        or degenerate), when the balls still reach the set's edge after the
-        last try, or when they would need more proposals than `rejection`
-        allows: the caller samples its bounds instead.
+        None when the candidates cannot make balls (fewer than ``2(ndim + 1)``
+        in all, a group of fewer than two distinct states, or degenerate),
+        when the balls still reach the set's edge after the last try, or when
+        they would need more proposals than `rejection` allows: the caller
+        samples its bounds instead.
     """
-    C = candidates[np.all(np.isfinite(candidates), axis=1)]
-    ndim = C.shape[1]
-    if C.shape[0] < 2 * (ndim + 1):
+    groups = [C[np.all(np.isfinite(C), axis=1)] for C in candidates]
+    allC = np.vstack(groups)
+    ndim = allC.shape[1]
+    if allC.shape[0] < 2 * (ndim + 1) or min(len(C) for C in groups) < 2:
         return None
-    centre = C.mean(axis=0)
-    cov = np.atleast_2d(np.cov(C.T))
+    centre = allC.mean(axis=0)
+    cov = np.atleast_2d(np.cov(allC.T))
     try:
         L = np.linalg.cholesky(cov + 1e-12 * np.trace(cov) * np.eye(ndim))
     except np.linalg.LinAlgError:
         return None
-    W = scipy.linalg.solve_triangular(L, (C - centre).T, lower=True).T
-    spacing = float(np.median(cKDTree(W).query(W, k=2)[0][:, 1]))
-    if not spacing > 0.0:
+    Ws = [scipy.linalg.solve_triangular(L, (C - centre).T, lower=True).T for C in groups]
+    rho = np.array([_COVER_RADIUS * float(np.median(cKDTree(W).query(W, k=2)[0][:, 1]))
+                    for W in Ws])
+    if not np.all(rho > 0.0):
         return None
-    lower, upper = bounds
-    rho = _COVER_RADIUS * spacing
     for attempt in range(_COVER_TRIES):
         if attempt:
-            rho *= _COVER_GROWTH
-        net = cKDTree(_net(W, 0.5 * rho, rng))
-
-        def propose(batch: int, net: cKDTree = net, rho: float = rho) -> FloatArray:
-            Z = net.data[rng.integers(net.n, size=batch)] + rho * unit_ball(rng, batch, ndim)
-            X = centre + Z @ L.T
-            keep = np.flatnonzero(np.all((X >= lower) & (X <= upper), axis=1))
-            count = np.maximum(net.query_ball_point(Z[keep], rho, return_length=True), 1)
-            keep = keep[rng.random(keep.size) * count < 1.0]
-            keep = keep[contains(X[keep])]
-            if keep.size and net.query(Z[keep])[0].max() > _COVER_EDGE * rho:
-                raise _Uncovered
-            return X[keep]
-
+            rho = rho * _COVER_GROWTH
+        nets = [cKDTree(_net(W, 0.5 * r, rng)) for W, r in zip(Ws, rho, strict=True)]
         try:
-            return rejection(n, ndim, propose, what)
+            return rejection(n, ndim, _ball_proposals(nets, rho, centre, L, bounds, contains,
+                                                      rng), what)
         except _Uncovered:
             continue
         except RuntimeError:  # the balls hold the set too loosely: its bounds may not
             return None
     return None
+
+
+def _ball_proposals(nets: list[cKDTree], rho: FloatArray, centre: FloatArray, L: FloatArray,
+                    bounds: tuple[FloatArray, FloatArray],
+                    contains: Callable[[FloatArray], np.ndarray], rng: np.random.Generator
+                    ) -> Callable[[int], FloatArray]:
+    """`covered_rejection`'s ``propose(batch)`` over the balls of radius rho[g] around nets[g]."""
+    ndim = centre.size
+    sizes = np.array([net.n for net in nets])
+    share = sizes * rho ** ndim  # each group's balls' total volume
+    share = share / share.sum()
+    lower, upper = bounds
+
+    def propose(batch: int) -> FloatArray:
+        g = rng.choice(len(nets), size=batch, p=share)
+        Z = np.empty((batch, ndim))
+        for k, net in enumerate(nets):
+            rows = np.flatnonzero(g == k)
+            Z[rows] = net.data[rng.integers(net.n, size=rows.size)] \
+                + rho[k] * unit_ball(rng, rows.size, ndim)
+        X = centre + Z @ L.T
+        keep = np.flatnonzero(np.all((X >= lower) & (X <= upper), axis=1))
+        count = sum(net.query_ball_point(Z[keep], r, return_length=True)
+                    for net, r in zip(nets, rho, strict=True))
+        keep = keep[rng.random(keep.size) * np.maximum(count, 1) < 1.0]
+        keep = keep[contains(X[keep])]
+        inner = np.zeros(keep.size, bool)
+        for net, r in zip(nets, rho, strict=True):
+            inner |= net.query(Z[keep])[0] <= _COVER_EDGE * r
+        if not inner.all():
+            raise _Uncovered
+        return X[keep]
+
+    return propose
 
 
 def _net(W: FloatArray, delta: float, rng: np.random.Generator) -> FloatArray:

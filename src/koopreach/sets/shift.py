@@ -122,7 +122,8 @@ class LevelShift(Set):
         found = self.inner.sample_shifted(n, self.margin, seed=seed)
         if found is not None:
             return found
-        return self._covered_sample(n, seed, lambda k, rng: self.inner.anchor_points(k, seed=rng))
+        return self._covered_sample(n, seed,
+                                    lambda k, rng: [self.inner.anchor_points(k, seed=rng)])
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states on the boundary ``S.level = margin``.

@@ -137,7 +137,8 @@ class UnionSet(Set):
         """Draw states uniformly from the union.
 
         By rejection from balls around about `COVER_CANDIDATES` states spread
-        over the union (`covered_rejection`; `_candidates`), which cover a
+        over the union, at least 64 per member (`covered_rejection`;
+        `_candidates`), which cover a
         thin union far more tightly than its `bounds`, where it fills little
         of them (`Set._covered_sample`); else, or where the balls cannot be
         made to cover it, by rejection in `bounds` (`Set.sample`).
@@ -161,22 +162,14 @@ class UnionSet(Set):
         """
         return self._covered_sample(n, seed, self._candidates)
 
-    def _candidates(self, n: int, rng: np.random.Generator) -> FloatArray:
-        """About n states in the union: each member's `anchor_points`, at least 64.
+    def _candidates(self, n: int, rng: np.random.Generator) -> list[FloatArray]:
+        """About n states in the union, one group per member: its `anchor_points`, at least 64.
 
-        Shared in proportion to the volumes of the members' `bounds`: with
-        equal shares a small member's dense states set the balls' spacing
-        (`covered_rejection`), too fine for a large one (review: a unit disc
-        with a disc of radius 0.01 far away fell back to bounds it fills to
-        1e-5, hopeless).
+        Equal shares: `covered_rejection` gives each group balls of its own
+        radius.
         """
-        boxes = (m.bounds() for m in self.members)
-        sizes = np.array([float(np.prod(hi - lo)) for lo, hi in boxes])
-        if not (np.all(np.isfinite(sizes)) and sizes.sum() > 0):
-            sizes = np.ones(len(self.members))
-        shares = np.maximum(64, np.ceil(n * sizes / sizes.sum())).astype(int)
-        return np.vstack([m.anchor_points(int(k), seed=rng)
-                          for m, k in zip(self.members, shares, strict=True)])
+        per_member = max(64, math.ceil(n / len(self.members)))
+        return [m.anchor_points(per_member, seed=rng) for m in self.members]
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw states on the union's boundary.
