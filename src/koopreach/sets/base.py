@@ -551,13 +551,13 @@ class Set(abc.ABC):
                         ) -> FloatArray:
         """`sample` by rejection from balls around ``candidates(COVER_CANDIDATES, rng)``.
 
-        The candidates come in groups, each with balls of its own radius.
-
-        Only where the set fills less than ``COVER_BELOW_FILL`` of its
-        `bounds` (a pilot of ``COVER_PILOT`` uniform draws there): a fuller
-        box is cheaper to sample directly (a shifted ball: 2 ms against 1 s).
-        By rejection in `bounds` (`Set.sample`) also where the balls cannot
-        be made to cover the set (`covered_rejection`).
+        The candidates come in groups, each with balls of its own radius
+        (`covered_rejection`).  Used only where the set fills less than
+        ``COVER_BELOW_FILL`` of its `bounds` (a pilot of ``COVER_PILOT``
+        uniform draws there): a fuller box is cheaper to sample directly (a
+        shifted ball: 2 ms against 1 s).  By rejection in `bounds`
+        (`Set.sample`) there, and where the balls cannot be made to cover
+        the set.
         """
         n = check_count(n)
         if n == 0:

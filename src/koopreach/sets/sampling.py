@@ -80,7 +80,6 @@ def rejection(n: int, ndim: int, propose: Callable[[int], FloatArray], what: str
     return np.concatenate(chunks)[:n]
 
 
-
 def covered_rejection(n: int, candidates: Sequence[FloatArray],
                       contains: Callable[[FloatArray], np.ndarray],
                       bounds: tuple[FloatArray, FloatArray], rng: np.random.Generator,

@@ -138,10 +138,10 @@ class UnionSet(Set):
 
         By rejection from balls around about `COVER_CANDIDATES` states spread
         over the union, at least 64 per member (`covered_rejection`;
-        `_candidates`), which cover a
-        thin union far more tightly than its `bounds`, where it fills little
-        of them (`Set._covered_sample`); else, or where the balls cannot be
-        made to cover it, by rejection in `bounds` (`Set.sample`).
+        `_candidates`), which cover a thin union far more tightly than its
+        `bounds`, where it fills little of them (`Set._covered_sample`);
+        else, or where the balls cannot be made to cover it, by rejection in
+        `bounds` (`Set.sample`).
 
         Parameters
         ----------
