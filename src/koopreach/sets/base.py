@@ -536,9 +536,7 @@ class Set(abc.ABC):
         """
         n = check_count(n)
         rng = np.random.default_rng(seed)
-        lower, upper = (np.asarray(b, dtype=float) for b in self.bounds())
-        if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))):
-            raise ValueError(f"bounds() must be finite to sample, got ({lower}, {upper})")
+        lower, upper = self._sampling_bounds()
 
         def propose(batch: int) -> FloatArray:
             X = rng.uniform(lower, upper, size=(batch, self.ndim))
@@ -563,14 +561,20 @@ class Set(abc.ABC):
         if n == 0:
             return np.empty((0, self.ndim))
         rng = np.random.default_rng(seed)
-        lower, upper = (np.asarray(b, dtype=float) for b in self.bounds())
+        lower, upper = self._sampling_bounds()
         found = None
-        if np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)) and np.mean(
-                self.contains(rng.uniform(lower, upper, (COVER_PILOT, self.ndim)))
-        ) < COVER_BELOW_FILL:
+        pilot = rng.uniform(lower, upper, (COVER_PILOT, self.ndim))
+        if np.mean(self.contains(pilot)) < COVER_BELOW_FILL:
             found = covered_rejection(n, candidates(COVER_CANDIDATES, rng), self.contains,
                                       (lower, upper), rng, repr(self))
         return Set.sample(self, n, seed=rng) if found is None else found
+
+    def _sampling_bounds(self) -> tuple[FloatArray, FloatArray]:
+        """`bounds` as float arrays; ValueError where they are not finite (nothing to sample)."""
+        lower, upper = (np.asarray(b, dtype=float) for b in self.bounds())
+        if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))):
+            raise ValueError(f"bounds() must be finite to sample, got ({lower}, {upper})")
+        return lower, upper
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Draw points on the boundary ``g = 0``.
