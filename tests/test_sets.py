@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from scipy.integrate import quad
 
 from koopreach import Ball, Box, Ellipsoid, LevelSet, Set
+from koopreach.sets.sampling import COVER_PILOT
 
 FAST = settings(max_examples=40, deadline=None)
 
@@ -574,7 +575,7 @@ def test_a_set_that_fills_its_bounds_samples_them(monkeypatch: pytest.MonkeyPatc
     found = covered_spy(monkeypatch, fill=0.1)
     for S in (LevelShift(Ball(np.zeros(4), 0.5), 0.1), UnionSet([Ball([0.0, 0.0], 1.0)])):
         rng = np.random.default_rng(3)
-        rng.uniform(size=(1024, S.ndim))  # the pilot's draws
+        rng.uniform(size=(COVER_PILOT, S.ndim))  # the pilot's draws
         np.testing.assert_array_equal(S.sample(500, seed=3), Set.sample(S, 500, seed=rng))
     assert not found
 

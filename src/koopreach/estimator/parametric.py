@@ -269,8 +269,8 @@ class ParametricUnion(UnionSet):
             g[finite] = self.base_set.level(Y[finite])
         return g
 
-    def _minimize(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray]
-                  ) -> tuple[FloatArray, FloatArray]:
+    def _minimize(self, P: FloatArray, plan: tuple[np.ndarray, np.ndarray],
+                  sign_only: bool = False) -> tuple[FloatArray, FloatArray]:
         """``min_u g(P(x, u))`` per row of the pre-images P, and the minimizing u (N, k).
 
         A grid search (`_search_grid`) keeps each cell's best point; then,
@@ -280,7 +280,8 @@ class ParametricUnion(UnionSet):
         most `CLOSE_LEVEL`), or the box around its corners' pre-images,
         widened by half its extent on each side (room for the cubic between
         them), meets the base set's bounds.  In other cells the level stays
-        far above the minimum.
+        far above the minimum.  With `sign_only` (membership), rows already
+        inside are not refined: the search only lowers their level.
 
         Only the cells the `plan` trusts for a row count: in a cell whose
         every stencil has a member's pre-image of the row outside that
@@ -305,7 +306,8 @@ class ParametricUnion(UnionSet):
         # Rows already well inside need no better level; for the others, the
         # trusted cells near their best and those the pre-images may pass through.
         close = cell_best <= np.minimum(best + REFINE_LEVEL, CLOSE_LEVEL)
-        near = (close | self._may_enter(P, cells)) & (best > -REFINE_LEVEL) & trusted
+        inside = 0.0 if sign_only else -REFINE_LEVEL
+        near = (close | self._may_enter(P, cells)) & (best > inside) & trusted
         pair_cell, pair_row = np.nonzero(near)
         U = cell_u[cell_best.argmin(axis=0), np.arange(N)]
         if not pair_row.size:
@@ -419,10 +421,11 @@ class ParametricUnion(UnionSet):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update({"_point_weights": {}, **state})  # older pickles have none
 
-    def _solve(self, X: FloatArray
+    def _solve(self, X: FloatArray, sign_only: bool = False
                ) -> tuple[FloatArray, np.ndarray, FloatArray, np.ndarray, np.ndarray]:
         """Level, trust flag and the stencil (members, weights) at the minimizing u of
-        every row of X, chunk by chunk."""
+        every row of X, chunk by chunk (levels at or below 0 only bounded, with
+        `sign_only`: `_minimize`)."""
         N, width = X.shape[0], 4 ** len(self.grid)
         g, trusted, held = np.empty(N), np.empty(N, bool), np.empty(N, bool)
         idx, W = np.empty((N, width), int), np.empty((N, width))
@@ -430,7 +433,7 @@ class ParametricUnion(UnionSet):
             sl = slice(a, a + CHUNK_ROWS)
             P, ok = self.pullback(X[sl])
             plan = self._plan(ok)
-            g[sl], U = self._minimize(P, plan)
+            g[sl], U = self._minimize(P, plan, sign_only)
             idx[sl], W[sl], trusted[sl] = self._stencil(U, plan)
             held[sl] = self._members_floor(P, ok, g[sl], idx[sl], W[sl], trusted[sl])
         return g, trusted, idx, W, held
@@ -478,14 +481,16 @@ class ParametricUnion(UnionSet):
     def contains(self, X: ArrayLike) -> NDArray[np.bool_]:
         """Test membership, ``level(x) <= 0``; see `Set.contains`.
 
-        Its warnings point at the caller's line, as `level`'s do.
+        Its warnings point at the caller's line, as `level`'s do.  States
+        the grid search already finds inside skip the local search, which
+        could only lower their level.
         """
-        return self._level(X) <= 0.0
+        return self._level(X, sign_only=True) <= 0.0
 
-    def _level(self, X: ArrayLike) -> FloatArray:
+    def _level(self, X: ArrayLike, sign_only: bool = False) -> FloatArray:
         """`level`, warning at the frame of the caller of `level` or `contains`."""
         X = self._check_points(X)
-        g, trusted, _, _, held = self._solve(X)
+        g, trusted, _, _, held = self._solve(X, sign_only)
         self._check_trust(X, g, trusted, held, stacklevel=4)
         return g
 

@@ -26,7 +26,7 @@ _MAX_DRAWS_PER_POINT = 100
 #: bounds, measured on COVER_PILOT uniform draws there.
 COVER_CANDIDATES = 2000
 COVER_BELOW_FILL = 0.1
-COVER_PILOT = 1024
+COVER_PILOT = 256
 #: `covered_rejection`'s ball radius, in median distances from a candidate to
 #: its nearest neighbour (whitened), and its edge: an accepted state farther
 #: than ``_COVER_EDGE`` radii from every centre makes a centre of a new layer
@@ -35,6 +35,9 @@ _COVER_RADIUS = 2.5
 _COVER_EDGE = 0.8
 _COVER_SCOUTS = 32
 _COVER_LAYERS = 40
+#: Each step of its intensity aims at this many times the states still wanted
+#: (a few too many are drawn; too few cost a small further step).
+_COVER_STEP = 1.03
 
 
 def unit_vectors(rng: np.random.Generator, n: int, ndim: int) -> FloatArray:
@@ -183,7 +186,7 @@ def covered_rejection(n: int, candidates: Sequence[FloatArray],
         rate = (count + 1) / (lam * total + 1)  # accepted per proposal, optimistic
         if drawn + (n - count) / rate > budget:
             return None
-        step = min(_MAX_BATCH, max(_MIN_BATCH, 1.1 * (n - count) / rate)) / total
+        step = min(_MAX_BATCH, max(_MIN_BATCH, _COVER_STEP * (n - count) / rate)) / total
         new = np.vstack([draw(k, step) for k in range(len(layers))])
         lam += step
         past = edge(new)
