@@ -320,25 +320,23 @@ def test_union_samples_are_uniform_on_the_exact_band(reach, monkeypatch):
 def test_union_samples_stay_uniform_when_the_candidates_miss_part_of_it(reach, monkeypatch,
                                                                           share):
     """Candidates from part of the parameter interval only: the union reaches past the
-    balls around them, which `covered_rejection` sees in its accepted states.  It adds
-    layers of balls around those states until none reaches past them: with 97 % of the
-    interval the samples come from the balls; with a third, the layers run out and the
-    samples come from the bounds.  Either way they stay uniform on the whole band (fails
-    if the layers are not drawn outside the earlier ones, at a lower intensity, or
-    without scouts: their flood then stops short of the band's end)."""
+    balls around them, which `covered_rejection` sees in its accepted states.  It widens
+    them (a net per try): with 97 % of the interval they come to cover the band; with a
+    third, three widenings do not, and the samples come from the bounds.  Either way
+    they stay uniform on the whole band."""
     import koopreach.sets.sampling as sampling
 
     U = reach.forward(S0, T, params={"w": W})
     real = type(U)._parameter_points
     monkeypatch.setattr(type(U), "_parameter_points",
                         lambda self, n, rng: real(self, n, rng) * share)
-    found, layers, Balls = covered_spy(monkeypatch), [], sampling._Balls
-    monkeypatch.setattr(sampling, "_Balls", lambda *a: layers.append(1) or Balls(*a))
+    found, nets, net = covered_spy(monkeypatch), [], sampling._net
+    monkeypatch.setattr(sampling, "_net", lambda *a: nets.append(1) or net(*a))
     X = U.sample(2000, seed=2)
     if share > 0.5:
-        assert found[0] is not None and len(layers) >= 2
+        assert found[0] is not None and len(nets) >= 2
     else:
-        assert found[0] is None and len(layers) == sampling._COVER_LAYERS
+        assert found[0] is None and len(nets) == sampling._COVER_TRIES
     truth = _exact_band()
     for got, want in zip(_polar(X), _polar(truth), strict=True):
         assert ks_2samp(got, want).pvalue > 1e-3

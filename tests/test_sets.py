@@ -542,23 +542,20 @@ def test_union_samples_are_uniform_on_the_union(monkeypatch: pytest.MonkeyPatch)
     assert U.sample(0).shape == (0, 2)
 
 
-def test_union_samples_flood_a_member_without_candidates(monkeypatch: pytest.MonkeyPatch
-                                                        ) -> None:
+def test_union_samples_of_a_member_without_candidates(monkeypatch: pytest.MonkeyPatch
+                                                      ) -> None:
     """Candidates from one of two overlapping discs only: the other's part beyond it lies
-    past the balls, and `covered_rejection` reaches it by layers of balls around the
-    accepted states past their edge, each drawn at the intensity reached so far.  The
-    share of samples there is its exact share of the area (4.5 binomial standard
-    deviations, 8000 samples): fails if a layer is drawn at half that intensity."""
-    import koopreach.sets.sampling as sampling
+    past the balls around them, which `covered_rejection` sees in its accepted states
+    (it widens them, or falls back to the bounds).  The share of samples there is its
+    exact share of the area (4.5 binomial standard deviations, 8000 samples)."""
     from koopreach import UnionSet
 
     a, b = Ball([0.0, 0.0], 0.5), Ball([0.6, 0.0], 0.5)
     U = UnionSet([a, b])
     monkeypatch.setattr(UnionSet, "_candidates", lambda self, n, rng: [a.sample(n, seed=rng)])
-    found, layers, Balls = covered_spy(monkeypatch), [], sampling._Balls
-    monkeypatch.setattr(sampling, "_Balls", lambda *args: layers.append(1) or Balls(*args))
+    found = covered_spy(monkeypatch)
     X = U.sample(8000, seed=5)
-    assert found[0] is not None and len(layers) >= 3 and U.contains(X).all()
+    assert len(found) == 1 and U.contains(X).all()
     area = 2 * np.pi * 0.25 - _lens(0.5, 0.6)
     exact = (np.pi * 0.25 - _lens(0.5, 0.6)) / area
     share = (b.contains(X) & ~a.contains(X)).mean()
@@ -587,9 +584,10 @@ def test_covered_rejection_falls_back_without_enough_candidates() -> None:
 
     rng = np.random.default_rng(0)
     ball = Ball([0.0, 0.0], 1.0)
-    assert covered_rejection(10, [np.zeros((3, 2))], ball.contains, ball.bounds(), rng) is None
+    assert covered_rejection(10, [np.zeros((3, 2))], ball.contains, ball.bounds(), rng,
+                             "ball") is None
     assert covered_rejection(10, [ball.sample(50), np.ones((1, 2))], ball.contains,
-                             ball.bounds(), rng) is None  # a group without a spacing
+                             ball.bounds(), rng, "ball") is None  # a group without a spacing
     [X] = UnionSet([ball])._candidates(10, rng)
     assert ball.contains(X).all() and len(X) >= 10
 

@@ -566,7 +566,7 @@ class Set(abc.ABC):
         pilot = rng.uniform(lower, upper, (COVER_PILOT, self.ndim))
         if np.mean(self.contains(pilot)) < COVER_BELOW_FILL:
             found = covered_rejection(n, candidates(COVER_CANDIDATES, rng), self.contains,
-                                      (lower, upper), rng)
+                                      (lower, upper), rng, repr(self))
         return Set.sample(self, n, seed=rng) if found is None else found
 
     def _sampling_bounds(self) -> tuple[FloatArray, FloatArray]:

@@ -27,17 +27,19 @@ _MAX_DRAWS_PER_POINT = 100
 COVER_CANDIDATES = 2000
 COVER_BELOW_FILL = 0.1
 COVER_PILOT = 256
-#: `covered_rejection`'s ball radius, in median distances from a candidate to
-#: its nearest neighbour (whitened), and its edge: an accepted state farther
-#: than ``_COVER_EDGE`` radii from every centre makes a centre of a new layer
-#: of balls, at most ``_COVER_LAYERS`` of them.
-_COVER_RADIUS = 2.5
-_COVER_EDGE = 0.8
-_COVER_SCOUTS = 32
-_COVER_LAYERS = 40
-#: Each step of its intensity aims at this many times the states still wanted
-#: (a few too many are drawn; too few cost a small further step).
-_COVER_STEP = 1.03
+#: `covered_rejection`'s first ball radius, in median distances from a
+#: candidate to its nearest neighbour (whitened); its growth per retry, and
+#: the number of tries (the first and `_COVER_TRIES − 1` restarts).
+_COVER_RADIUS = 4.5
+_COVER_GROWTH = 1.5
+_COVER_TRIES = 4
+#: An accepted state farther than this share of the radius from every net
+#: centre says the balls may cut the set: the radius grows, the draw restarts.
+_COVER_EDGE = 0.9
+
+
+class _Uncovered(Exception):
+    """An accepted state lies near the edge of the balls of `covered_rejection`."""
 
 
 def unit_vectors(rng: np.random.Generator, n: int, ndim: int) -> FloatArray:
@@ -80,34 +82,29 @@ def rejection(n: int, ndim: int, propose: Callable[[int], FloatArray], what: str
 
 def covered_rejection(n: int, candidates: Sequence[FloatArray],
                       contains: Callable[[FloatArray], np.ndarray],
-                      bounds: tuple[FloatArray, FloatArray], rng: np.random.Generator
-                      ) -> FloatArray | None:
+                      bounds: tuple[FloatArray, FloatArray], rng: np.random.Generator,
+                      what: str) -> FloatArray | None:
     """``n`` states uniform in a set, by rejection from balls around candidate states in it.
 
     For a thin or curved set, its bounding box is mostly empty (99 % of the
     box of a union of the quarter car's forward sets over ``Ks1``), and
-    rejection there costs a hundred queries per state.  Here proposals come
-    from balls around the candidates, in coordinates whitened by their
-    covariance: each group of candidates (a union's member, say) gets balls
+    rejection there costs a hundred queries per state.  Here proposals are
+    uniform in a union of balls, in coordinates whitened by the candidates'
+    covariance: for each group of candidates (a union's member, say) balls
     of one radius ρ_g, ``_COVER_RADIUS`` times the group's median spacing,
-    so that a small member's dense candidates do not set a large one's.
-
-    The proposals are a Poisson process of one intensity λ on the balls'
-    union: each ball B draws Poisson(λ|B|) points uniform in it, and a point
-    is kept only by the ball nearest to it in the distance ``‖z − c‖/ρ``,
-    which holds it whenever any ball does.  Thinned by `bounds` and by the
-    set's `contains`, they are a Poisson process of intensity λ on the set
-    within the balls: given their number, independent and uniform there.
-    λ grows in steps until ``n`` are kept; ``n`` of them, at random, are
-    returned.
-
-    The balls may not cover the set.  An accepted state farther than
-    ``_COVER_EDGE·ρ`` from every centre says the set reaches past them: such
-    states become the centres of a new layer of balls, which draws at the λ
-    reached so far and keeps only points outside the earlier layers (so the
-    intensity stays λ on the grown union), at most ``_COVER_LAYERS`` times.
-    Like `bounds` itself, this is a sample's test: a part of the set that no
-    accepted state reveals is missed.
+    around a net of the group (no two centres within ρ_g/2), so that a
+    small member's dense candidates do not set a large one's radius.  A
+    centre is drawn with probability proportional to its ball's volume, a
+    point uniform in that ball, kept when it lies in `bounds` and then with
+    probability ``1/c``, c the balls that hold it (which makes the kept
+    points uniform on the balls' union within `bounds`); then kept where the
+    set `contains` it.  The result is uniform on the set within `bounds`
+    where the balls cover the set.  They may not: an accepted state farther
+    than ``_COVER_EDGE·ρ_g`` from every centre of every group g means the set
+    reaches the balls' edge, so every ρ_g grows by ``_COVER_GROWTH`` and the
+    draw starts over, at most ``_COVER_TRIES − 1`` times.  Like `bounds`
+    itself, this is a sample's test: a sliver of the set that no accepted
+    state reveals is missed.
 
     Parameters
     ----------
@@ -122,15 +119,17 @@ def covered_rejection(n: int, candidates: Sequence[FloatArray],
         The set's box (`Set.bounds`).
     rng : numpy.random.Generator
         The draws.
+    what : str
+        The set, for `rejection`'s error.
 
     Returns
     -------
     ndarray (n, ndim) or None
         None when the candidates cannot make balls (fewer than ``2(ndim + 1)``
         in all, a group of fewer than two distinct states, or degenerate),
-        when the set still reaches past the last layer, or when the balls
-        would need more proposals than `rejection` allows: the caller samples
-        its bounds instead.
+        when the balls still reach the set's edge after the last try, or when
+        they would need more proposals than `rejection` allows: the caller
+        samples its bounds instead.
     """
     groups = [C[np.all(np.isfinite(C), axis=1)] for C in candidates]
     allC = np.vstack(groups)
@@ -148,99 +147,61 @@ def covered_rejection(n: int, candidates: Sequence[FloatArray],
                     for W in Ws])
     if not np.all(rho > 0.0):
         return None
-    lower, upper = bounds
-    layers = [_Balls(Ws, rho)]
-    kept: list[FloatArray] = [np.empty((0, ndim))]
-    budget = max(_MAX_DRAWS, _MAX_DRAWS_PER_POINT * n)
-    lam = drawn = count = 0
-
-    def draw(k: int, intensity: float, scout: float = 1.0) -> FloatArray:
-        """Layer k's accepted states (whitened) at ``scout·intensity``, outside the earlier
-        layers; each kept with probability 1/scout (a Poisson process of `intensity`)."""
-        nonlocal drawn, count
-        proposals = rng.poisson(scout * intensity * layers[k].volume)
-        drawn += proposals
-        Z = layers[k].propose(rng, proposals)
-        for earlier in layers[:k]:
-            Z = Z[earlier.distance(Z)[0] > 1.0]
-        X = centre + Z @ L.T
-        inside = np.flatnonzero(np.all((X >= lower) & (X <= upper), axis=1))
-        inside = inside[contains(X[inside])]
-        keep = inside[rng.random(inside.size) * scout < 1.0]
-        kept.append(X[keep])
-        count += keep.size
-        return Z[inside]
-
-    def edge(Z: FloatArray) -> dict[int, FloatArray]:
-        """States of Z past ``_COVER_EDGE`` radii from every centre, by their nearest group."""
-        r, g = np.full(Z.shape[0], np.inf), np.zeros(Z.shape[0], int)
-        for balls in layers:
-            rb, gb = balls.distance(Z)
-            closer = rb < r
-            r[closer], g[closer] = rb[closer], gb[closer]
-        far = r > _COVER_EDGE
-        return {k: Z[far & (g == k)] for k in np.unique(g[far])}
-
-    while count < n:
-        total = sum(balls.volume for balls in layers)
-        rate = (count + 1) / (lam * total + 1)  # accepted per proposal, optimistic
-        if drawn + (n - count) / rate > budget:
+    for attempt in range(_COVER_TRIES):
+        if attempt:
+            rho = rho * _COVER_GROWTH
+        nets = [cKDTree(_net(W, 0.5 * r, rng)) for W, r in zip(Ws, rho, strict=True)]
+        try:
+            return rejection(n, ndim, _ball_proposals(nets, rho, centre, L, bounds, contains,
+                                                      rng), what)
+        except _Uncovered:
+            continue
+        except RuntimeError:  # the balls hold the set too loosely: its bounds may not
             return None
-        step = min(_MAX_BATCH, max(_MIN_BATCH, _COVER_STEP * (n - count) / rate)) / total
-        new = np.vstack([draw(k, step) for k in range(len(layers))])
-        lam += step
-        past = edge(new)
-        while past:
-            if len(layers) + len(past) > _COVER_LAYERS:
-                return None
-            found = []
-            for g, Z in past.items():  # a layer per group, scouted at its balls' size
-                layers.append(_Balls([Z if k == g else Z[:0] for k in range(len(Ws))], rho))
-                scout = max(1.0, _COVER_SCOUTS / (lam * rho[g] ** ndim))
-                found.append(draw(len(layers) - 1, lam, scout))
-            past = edge(np.vstack(found))
-    X = np.concatenate(kept)
-    return X[rng.permutation(X.shape[0])[:n]]
+    return None
 
 
-class _Balls:
-    """One layer of `covered_rejection`'s balls: centres per group, one radius per group."""
+def _ball_proposals(nets: list[cKDTree], rho: FloatArray, centre: FloatArray, L: FloatArray,
+                    bounds: tuple[FloatArray, FloatArray],
+                    contains: Callable[[FloatArray], np.ndarray], rng: np.random.Generator
+                    ) -> Callable[[int], FloatArray]:
+    """`covered_rejection`'s ``propose(batch)`` over the balls of radius rho[g] around nets[g]."""
+    ndim = centre.size
+    sizes = np.array([net.n for net in nets])
+    share = sizes * rho ** ndim  # each group's balls' total volume
+    share = share / share.sum()
+    lower, upper = bounds
 
-    def __init__(self, centres: Sequence[FloatArray], rho: FloatArray) -> None:
-        self.trees = [cKDTree(C) for C in centres]
-        self.rho = rho
-        self.share = np.array([len(C) for C in centres]) * rho ** centres[0].shape[1]
-        self.volume = float(self.share.sum())  # in units of the unit ball's volume
-        self.share = self.share / self.volume
-
-    def distance(self, Z: FloatArray) -> tuple[FloatArray, np.ndarray]:
-        """Each row's least ``‖z − c‖/ρ`` over the centres (inf past 1) and its group."""
-        r, g, _ = self._nearest(Z)
-        return r, g
-
-    def _nearest(self, Z: FloatArray) -> tuple[FloatArray, np.ndarray, np.ndarray]:
-        """`distance`, with the index of the nearest centre in its group."""
-        r = np.full((len(self.trees), Z.shape[0]), np.inf)
-        j = np.zeros((len(self.trees), Z.shape[0]), int)
-        for k, tree in enumerate(self.trees):
-            if tree.n and Z.shape[0]:
-                d, j[k] = tree.query(Z, distance_upper_bound=self.rho[k] * (1 + 1e-12))
-                r[k] = d / self.rho[k]
-        g = r.argmin(axis=0)
-        rows = np.arange(Z.shape[0])
-        return r[g, rows], g, j[g, rows]
-
-    def propose(self, rng: np.random.Generator, count: int) -> FloatArray:
-        """`count` draws from the balls by volume, each kept by its nearest ball only:
-        uniform on their union."""
-        ndim = self.trees[0].m
-        g = rng.choice(len(self.trees), size=count, p=self.share)
-        i = np.zeros(count, int)
-        Z = np.empty((count, ndim))
-        for k, tree in enumerate(self.trees):
+    def propose(batch: int) -> FloatArray:
+        g = rng.choice(len(nets), size=batch, p=share)
+        Z = np.empty((batch, ndim))
+        for k, net in enumerate(nets):
             rows = np.flatnonzero(g == k)
-            if rows.size:
-                i[rows] = rng.integers(tree.n, size=rows.size)
-                Z[rows] = tree.data[i[rows]] + self.rho[k] * unit_ball(rng, rows.size, ndim)
-        _, near, j = self._nearest(Z)
-        return Z[(near == g) & (j == i)]
+            Z[rows] = net.data[rng.integers(net.n, size=rows.size)] \
+                + rho[k] * unit_ball(rng, rows.size, ndim)
+        X = centre + Z @ L.T
+        keep = np.flatnonzero(np.all((X >= lower) & (X <= upper), axis=1))
+        count = sum(net.query_ball_point(Z[keep], r, return_length=True)
+                    for net, r in zip(nets, rho, strict=True))
+        keep = keep[rng.random(keep.size) * np.maximum(count, 1) < 1.0]
+        keep = keep[contains(X[keep])]
+        inner = np.zeros(keep.size, bool)
+        for net, r in zip(nets, rho, strict=True):
+            inner |= net.query(Z[keep])[0] <= _COVER_EDGE * r
+        if not inner.all():
+            raise _Uncovered
+        return X[keep]
+
+    return propose
+
+
+def _net(W: FloatArray, delta: float, rng: np.random.Generator) -> FloatArray:
+    """A subset of the rows of W, no two within `delta`, every row within `delta` of one."""
+    tree = cKDTree(W)
+    covered = np.zeros(W.shape[0], bool)
+    taken = []
+    for i in rng.permutation(W.shape[0]):
+        if not covered[i]:
+            taken.append(i)
+            covered[tree.query_ball_point(W[i], delta)] = True
+    return W[taken]
