@@ -375,3 +375,24 @@ def test_the_grid_search_interpolates_as_the_per_row_route(reach, params):
     old = type(U).__new__(type(U))
     old.__setstate__(state)
     np.testing.assert_array_equal(old.level(X), U.level(X))
+
+
+@pytest.mark.parametrize("params", [{"w": W}, {"w": W_BOX, "a": A_BOX}], ids=["interval", "box"])
+def test_membership_skips_the_search_only_where_it_cannot_change_the_answer(reach, params,
+                                                                           monkeypatch):
+    """Two routes to membership: `contains` (the local search skipped for states the grid
+    search already finds inside) and ``level <= 0`` (every state near the set refined):
+    the same answers on states near the union's boundary, while the first refines
+    fewer (fails if the skip changes an answer here, or never happens).  On this union
+    the grid search alone already decides these answers: a skip of states up to 0.25
+    above the level 0 passes too, so the safety of the threshold 0 rests on the
+    search only lowering levels."""
+    U = reach.forward(S0, T, params=params)
+    X = _near_boundary(U, n=600)
+    searched, real = [], type(U)._local_search
+    monkeypatch.setattr(type(U), "_local_search",
+                        lambda self, P, *a: searched.append(P.shape[1]) or real(self, P, *a))
+    inside = U.contains(X)
+    by_contains, searched[:] = sum(searched), []
+    np.testing.assert_array_equal(inside, U.level(X) <= 0.0)
+    assert 0.2 < inside.mean() < 0.8 and by_contains < sum(searched)
