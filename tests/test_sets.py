@@ -562,6 +562,29 @@ def test_union_samples_of_a_member_without_candidates(monkeypatch: pytest.Monkey
     assert abs(share - exact) <= 4.5 * np.sqrt(exact * (1 - exact) / len(X))
 
 
+def test_union_samples_of_intervals_keep_their_exact_lengths(monkeypatch: pytest.MonkeyPatch
+                                                              ) -> None:
+    """Review (of a sampler tried and reverted): balls of a few spacings cover only part of
+    a 1-D interval between candidates (82 % at 2.5 spacings), and a union of intervals
+    then lost a sixth of its gaps' samples (z = 6).  Here each member's share of 8000
+    samples of three intervals (two overlapping, one tiny and far) is its exact share
+    of the length, within 4.5 binomial standard deviations, whichever route gave them
+    (the balls were tried: as the draw goes, they cover the intervals, or reach their
+    edge and the bounds are sampled)."""
+    from koopreach import UnionSet
+
+    members = [Ball([0.0], 1.0), Ball([1.5], 0.5), Ball([10.0], 0.01)]
+    U = UnionSet(members)
+    found = covered_spy(monkeypatch)
+    X = U.sample(8000, seed=6)
+    assert len(found) == 1 and U.contains(X).all()
+    length = 3.0 + 0.02
+    for part, exact in [(members[0].contains(X), 2.0 / length),
+                        (members[1].contains(X) & ~members[0].contains(X), 1.0 / length),
+                        (members[2].contains(X), 0.02 / length)]:
+        assert abs(part.mean() - exact) <= 4.5 * np.sqrt(exact * (1 - exact) / len(X))
+
+
 def test_a_set_that_fills_its_bounds_samples_them(monkeypatch: pytest.MonkeyPatch) -> None:
     """Review: a shifted ball took 1 s from the balls against 2 ms from its bounds (and
     `maximize_shifted` samples one per member): sets filling more than
