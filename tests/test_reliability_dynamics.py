@@ -156,6 +156,27 @@ def test_vector_field_bad_time():
         vector_field(kr.quarter_car(), t=np.nan)
 
 
+def test_vector_field_refuses_parameters_the_system_does_not_declare():
+    car = kr.quarter_car()
+    with pytest.raises(ValueError, match="unknown parameter 'Kss' for system 'quarter_car'"):
+        vector_field(car, params={"Kss": 1.0})
+    # An interconnection declares its subsystems' parameters ...
+    loop = ct.interconnect([car, ct.nlsys(None, lambda t, x, u, p: p["k"] * u,
+                                          inputs=1, outputs=1, params={"k": 1.0},
+                                          name="gain")],
+                           inplist=["gain.u[0]"], inputs=1,
+                           outlist=[f"quarter_car.{y}" for y in car.output_labels], outputs=4,
+                           connections=[["quarter_car.r", "gain.y[0]"]])
+    F = vector_field(loop, params={"Ks1": 6000.0, "k": 0.5})
+    assert F.params == {"Ks1": 6000.0, "k": 0.5}
+    with pytest.raises(ValueError, match="unknown parameter 'Kss'"):
+        vector_field(loop, params={"Kss": 1.0})
+    # ... and a system that declares none reads any, as python-control does.
+    free = ct.nlsys(lambda t, x, u, p: -p.get("a", 1.0) * x, None, states=1, inputs=0,
+                    outputs=1)
+    assert vector_field(free, params={"a": 2.0})(np.array([[1.0]]))[0, 0] == -2.0
+
+
 def test_fitted_koopman_reach_pickles(fit_counter):
     # Issue 9 item 14: the fitted estimator (its vector fields, and the linearization_
     # StateSpace) pickles; the copy answers bit for bit as the original.

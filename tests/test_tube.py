@@ -171,6 +171,8 @@ def test_state_space_system():
     ({"sys": ct.nlsys(lambda t, x, u, p: x, None, states=4, inputs=1, dt=0.1)}, ValueError,
      "continuous"),
     ({"rtol": 1e-3}, TypeError, "rtol"),
+    # python-control would ignore a misspelt name and simulate the defaults.
+    ({"params": {"Kss": 5000.0}}, ValueError, "unknown parameter 'Kss'.*quarter_car"),
 ])
 def test_bad_arguments(kwargs, exc, match):
     args = {"sys": quarter_car(), "initial_set": CAR_SET, "timepts": T, "n": 4, **kwargs}

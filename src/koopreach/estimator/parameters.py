@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Interval", "known_params", "params_key", "reach_spec", "split_params"]
+__all__ = ["Interval", "params_key", "reach_spec", "split_params"]
 
 
 
@@ -119,14 +119,6 @@ def reach_spec(reach: Any) -> dict[str, Any]:
         Constructor argument names and values.
     """
     return reach.get_params()
-
-
-def known_params(sys: Any) -> set[str]:
-    """Parameter names a python-control system declares, its subsystems' included."""
-    names = set(getattr(sys, "params", {}) or {})
-    for sub in getattr(sys, "syslist", []):
-        names |= known_params(sub)
-    return names
 
 
 def params_key(params: Mapping[str, Any]) -> tuple:

@@ -28,10 +28,11 @@ from ..config import fit_settings
 from ..koopman.basis import Basis, LegendreBasis
 from ..koopman.eigenfunctions import check_solver
 from ..sets.base import Set
+from ..systems.dynamics import check_param_names
 from .fitting import Fit, FitOptions, fit_tube, untrusted_message
 from .guarantee import apply_guarantee, check_guarantee
 from .model import Model, make_model
-from .parameters import Interval, known_params, params_key
+from .parameters import Interval, params_key
 from .reachable_set import ReachableSet
 from .union import build_union
 
@@ -195,12 +196,7 @@ class KoopmanReach:
             raise TypeError(f"params must be a dict of parameter values, got "
                             f"{type(params).__name__}")
         merged = {**self.params, **(params or {})}
-        declared = known_params(self.sys)
-        # As python-control: a system that declares no parameters reads any.
-        unknown = sorted(set(merged) - declared) if declared else []
-        if unknown:
-            raise ValueError(f"unknown parameter {unknown[0]!r} for system {self.sys.name!r}; "
-                             f"known: {sorted(declared)}")
+        check_param_names(self.sys, merged)
         for name, value in merged.items():
             if isinstance(value, Interval):
                 continue

@@ -34,7 +34,7 @@ import numpy as np
 
 from ..config import defaults
 
-__all__ = ["VectorField", "vector_field"]
+__all__ = ["VectorField", "check_param_names", "known_params", "vector_field"]
 
 #: ``fn(t, X, U) -> Y`` on batches: t (s), X (nstates, N), U (ninputs, N), Y (k, N).
 BatchFn = Callable[[float, np.ndarray, np.ndarray], np.ndarray]
@@ -392,6 +392,29 @@ class VectorField:
         return None
 
 
+def known_params(sys: ct.InputOutputSystem) -> set[str]:
+    """Parameter names a python-control system declares, its subsystems' included."""
+    names = set(getattr(sys, "params", {}) or {})
+    for sub in getattr(sys, "syslist", []):
+        names |= known_params(sub)
+    return names
+
+
+def check_param_names(sys: ct.InputOutputSystem, params: Mapping) -> None:
+    """Raise ValueError if `params` names a parameter `sys` does not declare.
+
+    As python-control reads them, a system that declares no parameters
+    (``sys.params`` empty in it and its subsystems) accepts any name.  It
+    would silently ignore a misspelt one; koopreach refuses it, so that a
+    typo does not give the default parameters' answer.
+    """
+    declared = known_params(sys)
+    unknown = sorted(set(params) - declared) if declared else []
+    if unknown:
+        raise ValueError(f"unknown parameter {unknown[0]!r} for system {sys.name!r}; "
+                         f"known: {sorted(declared)}")
+
+
 def vector_field(sys: ct.NonlinearIOSystem, u: np.ndarray | None = None,
                  params: Mapping | None = None, t: float = 0.0, *,
                  require_autonomous: bool = False) -> VectorField:
@@ -423,7 +446,9 @@ def vector_field(sys: ct.NonlinearIOSystem, u: np.ndarray | None = None,
         If `sys` is not a `control.NonlinearIOSystem`.
     ValueError
         If `sys` is discrete time, `u` has the wrong size, `t` is not finite,
-        or `require_autonomous` is set and f depends on t.
+        `params` names a parameter `sys` does not declare
+        (`check_param_names`), or `require_autonomous` is set and f depends
+        on t.
     """
     if not isinstance(sys, ct.NonlinearIOSystem):
         raise TypeError(
@@ -436,6 +461,7 @@ def vector_field(sys: ct.NonlinearIOSystem, u: np.ndarray | None = None,
     if not np.isfinite(t):
         raise ValueError(f"t must be a finite time (s), got {t!r}")
     params = dict(params or {})
+    check_param_names(sys, params)
     node = _node(sys, params, float(t))
     F = VectorField(sys, u, params, node.broadcasts, float(t), node.rhs, node.out)
     if require_autonomous:
