@@ -77,8 +77,17 @@ def test_bad_arguments_name_themselves():
         kr.KoopmanReach(qc, xeq=[np.nan, 0, 0, 0]).forward(PAPER_BALL, 0.1)
     with pytest.raises(ValueError, match="region has dimension 2"):
         kr.KoopmanReach(qc, region=kr.Box([-1, -1], [1, 1]))
-    with pytest.raises(ValueError, match="seed must be an integer"):
-        kr.KoopmanReach(qc, seed=None)
+    for seed in (None, -1, 1.5, True):
+        with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+            kr.KoopmanReach(qc, seed=seed)
+    # Before: numpy's "expected non-negative integer", naming neither.
+    S = kr.Ball([0.1, 0.0], 0.1)
+    for draw in (lambda: S.sample(5, seed=-1), lambda: S.sample_boundary(5, seed=-1),
+                 lambda: kr.simulate_tube(ct.nlsys(lambda t, x, u, p: -x, None, states=2,
+                                                   inputs=0), S, [0.0, 1.0], n=5, seed=-1)):
+        with pytest.raises(ValueError, match=r"seed must be None, a non-negative integer or a "
+                                             r"numpy.random.Generator, got -1"):
+            draw()
     # Before: "1" was read as 1 s and True as 1 s.
     for t in ("1", True, ["0.5"], [0.5, True]):
         with pytest.raises(ValueError, match="t must be a non-negative time"):

@@ -9,12 +9,37 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["FloatArray", "SeedLike", "as_vector", "check_count", "check_sign", "check_times",
-           "readonly"]
+__all__ = ["FloatArray", "SeedLike", "as_rng", "as_vector", "check_count", "check_sign",
+           "check_times", "readonly"]
 
 FloatArray = NDArray[np.float64]
 #: Anything `numpy.random.default_rng` accepts; a Generator is used as is.
 SeedLike = int | np.random.Generator | None
+
+
+def as_rng(seed: object, name: str = "seed") -> np.random.Generator:
+    """`numpy.random.default_rng` of `seed`, or ValueError naming `name` and the value.
+
+    Parameters
+    ----------
+    seed : None, int >= 0, numpy.random.Generator, or what else `default_rng` takes
+        A Generator is used as is (its stream goes on).  ``bool`` is refused.
+    name : str
+        The argument's name, for the message.
+
+    Returns
+    -------
+    numpy.random.Generator
+    """
+    if isinstance(seed, np.random.Generator):
+        return seed
+    if not isinstance(seed, bool | np.bool_):
+        try:
+            return np.random.default_rng(seed)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            pass
+    raise ValueError(f"{name} must be None, a non-negative integer or a "
+                     f"numpy.random.Generator, got {seed!r}")
 
 
 def check_count(n: object, name: str = "n", least: int = 0) -> int:

@@ -22,6 +22,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._typing import as_rng
 from ..estimator.parameters import Interval
 from ..estimator.reachable_set import ReachableSet
 from ..koopman.flow import flow
@@ -228,7 +229,7 @@ class BumpEvents:
         ndarray, shape (n, d)
             Heights (m) and durations L/v (s); or (h, L, v) with a wheelbase.
         """
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         P = rng.uniform(self.ranges[:, 0], self.ranges[:, 1], size=(int(n), 3))
         return P if self.wheelbase is not None else np.column_stack([P[:, 0], P[:, 1] / P[:, 2]])
 

@@ -515,8 +515,8 @@ def calibrate(reach: Any, sets: Set | Sequence[Set], *, epsilon: float, delta: f
         raise ValueError(f"sample must be one of {SAMPLES}, got {sample!r}")
     k = _check_discard(discard)
     seed = reach.seed if seed is None else seed
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
-        raise ValueError(f"seed must be an integer, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     single = isinstance(sets, Set)
     group = [sets] if single else list(sets)
     if not group:

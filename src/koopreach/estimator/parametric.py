@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._typing import FloatArray, SeedLike, check_count
+from .._typing import FloatArray, SeedLike, as_rng, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
 from ..sets.base import Set
@@ -628,7 +628,7 @@ class ParametricUnion(UnionSet):
             If ten rounds of candidates do not give `n` boundary states.
         """
         n = check_count(n)
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         k = len(self.grid)
         base = self.base_set
         kept, count, batch = [np.empty((0, self.ndim))], 0, max(64, 2 * n)

@@ -92,7 +92,8 @@ class KoopmanReach:
     n_trajectories : int, optional
         Data trajectories per fit (default from the basis size).
     seed : int
-        Seed of the data sampling (an integer, so that fits are reproducible).
+        Seed of the data sampling (a non-negative integer, so that fits are
+        reproducible).
 
     Attributes
     ----------
@@ -151,8 +152,9 @@ class KoopmanReach:
         if region is not None and region.ndim != sys.nstates:
             raise ValueError(f"region has dimension {region.ndim}, the system {sys.nstates} "
                              "states")
-        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
-            raise ValueError(f"seed must be an integer (fits are reproducible), got {seed!r}")
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer (fits are reproducible), "
+                             f"got {seed!r}")
         self.sys = sys
         self.xeq = xeq
         self.ueq = ueq

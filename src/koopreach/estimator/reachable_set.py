@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
 from .._blas import one_blas_thread
-from .._typing import FloatArray, SeedLike, check_count
+from .._typing import FloatArray, SeedLike, as_rng, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
 from ..koopman.conjugacy import CHUNK_ROWS, Pullback, Settle
@@ -437,7 +437,7 @@ class ReachableSet(Set):
         """n states uniform in the image of `base` under the flow map (see `sample`)."""
         if n == 0:
             return np.empty((0, self.ndim))
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
 
         def propose(m: int) -> tuple[FloatArray, FloatArray]:
             X, ok = self.pushforward(base.sample(m, seed=rng))
@@ -471,7 +471,7 @@ class ReachableSet(Set):
 
     def anchor_points(self, n: int, seed: SeedLike = 0) -> FloatArray:
         """Images of interior and boundary samples of the base set (rows that failed dropped)."""
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         base = self.base_set
         X0 = np.vstack([base.sample(n - n // 2, seed=rng), base.sample_boundary(n // 2, seed=rng)])
         X, ok = self.pushforward(X0)

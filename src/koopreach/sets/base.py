@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._rows import row_norm
-from .._typing import FloatArray, SeedLike, check_count
+from .._typing import FloatArray, SeedLike, as_rng, check_count
 from ..config import defaults
 from .projection import HiddenMinimization
 from .sampling import COVER_BELOW_FILL, COVER_CANDIDATES, COVER_PILOT, covered_rejection, rejection
@@ -499,7 +499,7 @@ class Set(abc.ABC):
             In the product of the coordinates' units.
         """
         n = check_count(n, "n", 1)
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         lower, upper = (np.asarray(b, dtype=float) for b in self.bounds())
         box = float(np.prod(upper - lower))
         inside = 0
@@ -535,7 +535,7 @@ class Set(abc.ABC):
             ``max(1e7, 100 n)`` proposals would be needed.
         """
         n = check_count(n)
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         lower, upper = self._sampling_bounds()
 
         def propose(batch: int) -> FloatArray:
@@ -560,7 +560,7 @@ class Set(abc.ABC):
         n = check_count(n)
         if n == 0:
             return np.empty((0, self.ndim))
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         lower, upper = self._sampling_bounds()
         found = None
         pilot = rng.uniform(lower, upper, (COVER_PILOT, self.ndim))
@@ -606,7 +606,7 @@ class Set(abc.ABC):
             If the projection keeps failing, or `sample` does.
         """
         n = check_count(n)
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         chunks = [np.empty((0, self.ndim))]
         count = 0
         for _ in range(_NEWTON_ROUNDS):

@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
 
 from .._rows import row_norm, row_sumsq
-from .._typing import FloatArray, SeedLike, as_vector, check_count, readonly
+from .._typing import FloatArray, SeedLike, as_rng, as_vector, check_count, readonly
 from .base import Set
 from .sampling import rejection, unit_ball, unit_vectors
 from .support import Output
@@ -162,7 +162,7 @@ class Ball(_ArrayFields, Set):
         ndarray, shape (n, ndim)
             The points.
         """
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         return self.center + self.radius * unit_ball(rng, check_count(n), self.ndim)
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
@@ -180,7 +180,7 @@ class Ball(_ArrayFields, Set):
         ndarray, shape (n, ndim)
             The points.
         """
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         return self.center + self.radius * unit_vectors(rng, check_count(n), self.ndim)
 
 
@@ -302,7 +302,7 @@ class Box(_ArrayFields, Set):
         ndarray, shape (n, ndim)
             The points.
         """
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         return rng.uniform(self.lower, self.upper, size=(check_count(n), self.ndim))
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
@@ -325,7 +325,7 @@ class Box(_ArrayFields, Set):
             The points.
         """
         n = check_count(n)
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         widths = self.upper - self.lower
         areas = np.array([np.prod(np.delete(widths, i)) for i in range(self.ndim)])
         axis = rng.choice(self.ndim, size=n, p=areas / areas.sum())
@@ -446,7 +446,7 @@ class Ellipsoid(_ArrayFields, Set):
         ndarray, shape (n, ndim)
             The points.
         """
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         return self._from_unit(unit_ball(rng, check_count(n), self.ndim))
 
     def sample_boundary(self, n: int, seed: SeedLike = 0) -> FloatArray:
@@ -473,7 +473,7 @@ class Ellipsoid(_ArrayFields, Set):
             If ``M`` is so ill-conditioned that the rejection is hopeless.
         """
         n = check_count(n)
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         stretch_max = np.linalg.norm(self._chol, 2)
 
         def propose(batch: int) -> FloatArray:

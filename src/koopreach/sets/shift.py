@@ -13,7 +13,7 @@ import numbers
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._typing import FloatArray, SeedLike, check_count
+from .._typing import FloatArray, SeedLike, as_rng, check_count
 from .base import Set
 from .support import Output, maximize_output
 
@@ -150,7 +150,7 @@ class LevelShift(Set):
             If ten rounds do not give n states.
         """
         n = check_count(n)
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         chunks, count = [np.empty((0, self.ndim))], 0
         for _ in range(10):
             if count >= n:

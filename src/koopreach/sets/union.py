@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._typing import FloatArray, SeedLike, check_count
+from .._typing import FloatArray, SeedLike, as_rng, check_count
 from .base import Set
 from .shift import LevelShift
 from .support import Output, as_output
@@ -197,7 +197,7 @@ class UnionSet(Set):
             If ten rounds of candidates do not give `n` boundary states.
         """
         n = check_count(n)
-        rng = np.random.default_rng(seed)
+        rng = as_rng(seed)
         per_member = max(64, math.ceil(2 * n / len(self.members)))
         kept = [np.empty((0, self.ndim))]
         count = drawn = 0
