@@ -307,6 +307,9 @@ def test_single_point_and_bad_shapes(s: Set) -> None:
         for method in (s.level, s.gradient, s.contains):
             with pytest.raises(ValueError, match=r"X must have shape .*got \("):
                 method(bad)
+    for method in (s.level, s.gradient, s.contains):  # before: numpy's message alone
+        with pytest.raises(ValueError, match="X must be an array of numbers, got 'ab'"):
+            method("ab")
 
 
 @pytest.mark.parametrize("s", SETS, ids=IDS)

@@ -158,9 +158,12 @@ class Set(abc.ABC):
         Raises
         ------
         ValueError
-            If ``X`` has another shape.
+            If ``X`` has another shape or is not numeric.
         """
-        X = np.asarray(X, dtype=float)
+        try:
+            X = np.asarray(X, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"X must be an array of numbers, got {X!r:.80}: {exc}") from None
         if X.ndim == 1 and X.shape[0] == self.ndim:
             return X.reshape(1, self.ndim)
         if X.ndim != 2 or X.shape[1] != self.ndim:
