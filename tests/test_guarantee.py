@@ -256,8 +256,11 @@ def test_bad_calibration_arguments(reach, calibrated):
         kr.calibrate(reach, R, epsilon=EPS, delta=DELTA, discard=-1)
     with pytest.raises(ValueError, match="guarantee epsilon"):
         kr.calibrate(reach, R, epsilon=2.0, delta=DELTA)
-    with pytest.raises(ValueError, match="seed must be"):
-        kr.calibrate(reach, R, epsilon=EPS, delta=DELTA, seed=0.5)
+    for seed in (0.5, -1, True):  # before: -1 reached numpy, which named neither
+        with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+            kr.calibrate(reach, R, epsilon=EPS, delta=DELTA, seed=seed)
+    with pytest.raises(ValueError, match="seed must be an integer >= 0, got -1"):
+        calibrated.truly_reachable(calibrated.n_samples + 1, seed=-1)
     with pytest.raises(TypeError, match="KoopmanReach"):
         kr.calibrate(object(), R, epsilon=EPS, delta=DELTA)
     with pytest.raises(TypeError, match="can only calibrate reachable sets"):

@@ -171,10 +171,26 @@ def test_vector_field_refuses_parameters_the_system_does_not_declare():
     assert F.params == {"Ks1": 6000.0, "k": 0.5}
     with pytest.raises(ValueError, match="unknown parameter 'Kss'"):
         vector_field(loop, params={"Kss": 1.0})
-    # ... and a system that declares none reads any, as python-control does.
+    # ... and a system that declares none reads any, as python-control does,
+    # also inside an interconnection (python-control passes every parameter
+    # to every subsystem): a skyhook controller reading an undeclared gain.
     free = ct.nlsys(lambda t, x, u, p: -p.get("a", 1.0) * x, None, states=1, inputs=0,
                     outputs=1)
     assert vector_field(free, params={"a": 2.0})(np.array([[1.0]]))[0, 0] == -2.0
+    active = kr.quarter_car(active=True)
+    sky = ct.nlsys(None, lambda t, x, u, p: -p.get("c_sky", 1500.0) * np.asarray(u)[:1],
+                   inputs=["chassis_vel"], outputs=["F"], name="skyhook")
+    loop = ct.interconnect([active, sky], inputs=["r"], outputs=active.output_labels)
+    X = np.array([[0.05], [0.3], [0.0], [0.0]])
+    F = vector_field(loop, params={"c_sky": 6000.0})(X)
+    assert F[1, 0] != vector_field(loop)(X)[1, 0]  # the gain reaches the controller
+    np.testing.assert_allclose(F[:, 0], loop.updfcn(0.0, X[:, 0], [0.0], {"c_sky": 6000.0}))
+    # A state-space part reads no parameter: the names stay checked.
+    lag = ct.ss([[-10.0]], [[10.0]], [[1.0]], [[0.0]], inputs=["chassis_vel"],
+                outputs=["F"], name="lag")
+    lagged = ct.interconnect([active, lag], inputs=["r"], outputs=active.output_labels)
+    with pytest.raises(ValueError, match="unknown parameter 'c_sky'"):
+        vector_field(lagged, params={"c_sky": 1.0})
 
 
 def test_fitted_koopman_reach_pickles(fit_counter):

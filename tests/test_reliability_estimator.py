@@ -78,8 +78,12 @@ def test_bad_arguments_name_themselves():
     with pytest.raises(ValueError, match="region has dimension 2"):
         kr.KoopmanReach(qc, region=kr.Box([-1, -1], [1, 1]))
     for seed in (None, -1, 1.5, True):
-        with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+        with pytest.raises(ValueError, match="seed must be an integer >= 0"):
             kr.KoopmanReach(qc, seed=seed)
+    reach = kr.KoopmanReach(qc)
+    reach.seed = -1  # a setting reassigned after construction is checked at the fit
+    with pytest.raises(ValueError, match="seed must be an integer >= 0, got -1"):
+        reach.forward(PAPER_BALL, 0.1)
     # Before: numpy's "expected non-negative integer", naming neither.
     S = kr.Ball([0.1, 0.0], 0.1)
     for draw in (lambda: S.sample(5, seed=-1), lambda: S.sample_boundary(5, seed=-1),

@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 
-from koopreach import Ball, Box, Ellipsoid, LevelSet, Set
+import koopreach as kr
+from koopreach import Ball, Box, Ellipsoid, LevelSet, LevelShift, Set, UnionSet
 from koopreach.sets.sampling import COVER_PILOT
 
 FAST = settings(max_examples=40, deadline=None)
@@ -307,9 +308,14 @@ def test_single_point_and_bad_shapes(s: Set) -> None:
         for method in (s.level, s.gradient, s.contains):
             with pytest.raises(ValueError, match=r"X must have shape .*got \("):
                 method(bad)
+    x = s.sample(1)[0]
     for method in (s.level, s.gradient, s.contains):  # before: numpy's message alone
         with pytest.raises(ValueError, match="X must be an array of numbers, got 'ab'"):
             method("ab")
+        # Before: read as numbers by numpy.
+        for bad in ([str(v) for v in x], [True] * s.ndim):
+            with pytest.raises(ValueError, match="X must be an array of numbers"):
+                method(bad)
 
 
 @pytest.mark.parametrize("s", SETS, ids=IDS)
@@ -318,6 +324,32 @@ def test_bad_sample_counts(s: Set, n: object) -> None:
     for draw in (s.sample, s.sample_boundary):
         with pytest.raises(ValueError, match="n must"):
             draw(n)
+
+
+@pytest.mark.parametrize("seed", [-1, True, 1.5, "3"])
+def test_bad_seeds_name_themselves(seed: object) -> None:
+    # Before: numpy's "expected non-negative integer" (or a TypeError), naming neither.
+    a, b = Ball([0.0, 0.0], 1.0), Ball([1.5, 0.0], 1.0)
+    sets = [*SETS, UnionSet([a, b]), LevelShift(a, 0.1)]
+    draws = [f for s in sets for f in (lambda s=s: s.sample(5, seed=seed),
+                                        lambda s=s: s.sample_boundary(5, seed=seed))]
+    # The Monte Carlo volume (balls, boxes and ellipsoids know theirs exactly).
+    draws += [lambda s=s: s.volume(100, seed=seed) for s in sets
+              if type(s).volume is Set.volume]
+    draws += [lambda: kr.ProjectedSet(Ball([0.0, 0.0, 0.0], 1.0), [0, 1], seed=seed),
+              lambda: kr.BumpEvents(kr.BumpRoad(), kr.Interval(0.0, 0.08), 0.5, 10.0
+                                    ).sample(5, seed=seed)]
+    for draw in draws:
+        with pytest.raises(ValueError, match="seed must be None, a non-negative integer or "
+                                             "a numpy.random.Generator, got"):
+            draw()
+
+
+def test_seeds_numpy_takes_are_taken() -> None:
+    ball = Ball([0.0, 0.0], 1.0)
+    same = ball.sample(5, seed=3)
+    for seed in (np.int64(3), np.random.SeedSequence(3), np.random.default_rng(3)):
+        np.testing.assert_array_equal(ball.sample(5, seed=seed), same)
 
 
 @pytest.mark.parametrize(("kwargs", "name"), [

@@ -13,7 +13,7 @@ __all__ = ["FloatArray", "SeedLike", "as_rng", "as_vector", "check_count", "chec
            "check_times", "readonly"]
 
 FloatArray = NDArray[np.float64]
-#: Anything `numpy.random.default_rng` accepts; a Generator is used as is.
+#: Anything `numpy.random.default_rng` accepts but a bool (`as_rng`); a Generator is used as is.
 SeedLike = int | np.random.Generator | None
 
 

@@ -99,7 +99,8 @@ def simulate_tube(sys: ct.NonlinearIOSystem, initial_set: SampleableSet,
         If `n` is not positive, `timepts` is not a strictly increasing 1-D
         array of finite times starting at 0, `direction` is unknown, the
         dimension of `initial_set` differs from ``sys.nstates``, `inputs` has
-        the wrong size, the response would take more than
+        the wrong size, `params` names a parameter `sys` does not read
+        (`koopreach.systems.dynamics.check_param_names`), the response would take more than
         ``flow.max_output_bytes`` of `koopreach.config`, or the vector field is not
         finite on a visited state.
     koopreach.koopman.flow.IntegrationError

@@ -56,7 +56,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.stats import binom
 
-from .._typing import FloatArray
+from .._typing import FloatArray, check_count
 from .._warnings import AccuracyWarning
 from ..koopman.flow import flow
 from ..sets.base import Set
@@ -449,7 +449,7 @@ class CalibratedSet(LevelShift):
         d = self.draws
         if m <= self.n_samples:
             return Draws(d.initial[:m], d.theta[:m], d.states[:, :m])
-        rng = np.random.default_rng([self.seed, STREAM, 1 + seed])
+        rng = np.random.default_rng([self.seed, STREAM, 1 + check_count(seed, "seed")])
         more = self.truth.draw(m - self.n_samples, self.sampling, np.array([self.t]), rng)
         return Draws(np.vstack([d.initial, more.initial]), np.vstack([d.theta, more.theta]),
                      np.concatenate([d.states, more.states], axis=1))
@@ -515,8 +515,7 @@ def calibrate(reach: Any, sets: Set | Sequence[Set], *, epsilon: float, delta: f
         raise ValueError(f"sample must be one of {SAMPLES}, got {sample!r}")
     k = _check_discard(discard)
     seed = reach.seed if seed is None else seed
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = check_count(seed, "seed")
     single = isinstance(sets, Set)
     group = [sets] if single else list(sets)
     if not group:

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._blas import one_blas_thread
-from .._typing import FloatArray, check_sign, check_times
+from .._typing import FloatArray, check_count, check_sign, check_times
 from .._warnings import AccuracyWarning
 from ..config import fit_settings
 from ..koopman.basis import Basis, LegendreBasis
@@ -152,9 +152,7 @@ class KoopmanReach:
         if region is not None and region.ndim != sys.nstates:
             raise ValueError(f"region has dimension {region.ndim}, the system {sys.nstates} "
                              "states")
-        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer (fits are reproducible), "
-                             f"got {seed!r}")
+        check_count(seed, "seed")  # an integer, so that fits are reproducible
         self.sys = sys
         self.xeq = xeq
         self.ueq = ueq
@@ -244,9 +242,10 @@ class KoopmanReach:
 
     # -- fitting ---------------------------------------------------------------
     def _options(self) -> FitOptions:
+        # Settings may be reassigned after construction (``reach.seed = 3``).
         return FitOptions(self.basis, self.degree, self.region, self.method, self.order,
                           self.solver, float(self.tol), self.max_segments, self.n_trajectories,
-                          self.seed)
+                          check_count(self.seed, "seed"))
 
     def fit(self, initial_set: Set, t: float | Sequence[float], direction: str = "forward",
             params: Mapping[str, float] | None = None, progress: bool = True
@@ -464,3 +463,4 @@ class _AggregatedWarnings(warnings.catch_warnings):
                 f"{min(len(messages), _SHOWN)}:\n- " + "\n- ".join(messages[:_SHOWN]))
             # __exit__, _query, forward (or fit), the caller.
             warnings.warn(text, AccuracyWarning, stacklevel=4)
+

@@ -160,8 +160,13 @@ class Set(abc.ABC):
         ValueError
             If ``X`` has another shape or is not numeric.
         """
+        raw = np.asarray(X)
+        # numpy would read "0.1" and True as numbers; koopreach refuses them
+        # (as it refuses t="1").
+        if raw.dtype.kind in "bUS":
+            raise ValueError(f"X must be an array of numbers, got {X!r:.80} ({raw.dtype})")
         try:
-            X = np.asarray(X, dtype=float)
+            X = raw.astype(float, copy=False)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"X must be an array of numbers, got {X!r:.80}: {exc}") from None
         if X.ndim == 1 and X.shape[0] == self.ndim:

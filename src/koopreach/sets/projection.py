@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import RegularGridInterpolator
 from scipy.spatial import cKDTree
 
-from .._typing import FloatArray, SeedLike, check_count
+from .._typing import FloatArray, SeedLike, as_rng, check_count
 from .._warnings import AccuracyWarning
 from ..config import defaults
 
@@ -80,6 +80,7 @@ class HiddenMinimization:
                              f"and {n_starts}")
         self._n_anchors = int(n_anchors)
         self._n_starts = int(n_starts)
+        as_rng(seed)  # checked now; the anchors are drawn at the first query
         self._seed = seed
         lo, hi = (np.asarray(b, dtype=float) for b in set.bounds())
         self._lower, self._upper = lo, hi
@@ -356,7 +357,7 @@ class HiddenMinimization:
     def _anchors(self) -> tuple[cKDTree, FloatArray]:
         """KD-tree of the anchors' kept coordinates (scaled) and their hidden ones."""
         S, n = self._set, self._n_anchors
-        rng = np.random.default_rng(self._seed)
+        rng = as_rng(self._seed)
         X = S.anchor_points(n, seed=rng)
         X = X[np.all(np.isfinite(X), axis=1)]
         if X.shape[0] == 0:

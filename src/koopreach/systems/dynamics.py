@@ -392,24 +392,38 @@ class VectorField:
         return None
 
 
-def known_params(sys: ct.InputOutputSystem) -> set[str]:
-    """Parameter names a python-control system declares, its subsystems' included."""
-    names = set(getattr(sys, "params", {}) or {})
-    for sub in getattr(sys, "syslist", []):
-        names |= known_params(sub)
-    return names
+def known_params(sys: ct.InputOutputSystem) -> set[str] | None:
+    """Parameter names `sys` reads, its subsystems' included; None if it may read any.
+
+    python-control passes every parameter to every subsystem of an
+    interconnection, and a system that declares no parameters (``params``
+    empty) may read any name its functions ask for; a `control.StateSpace`
+    reads none.
+    """
+    subsystems = getattr(sys, "syslist", None)
+    if subsystems is not None:
+        names = set(getattr(sys, "params", {}) or {})
+        for sub in subsystems:
+            more = known_params(sub)
+            if more is None:
+                return None
+            names |= more
+        return names
+    if isinstance(sys, ct.StateSpace):
+        return set()
+    return set(sys.params) if getattr(sys, "params", None) else None
 
 
 def check_param_names(sys: ct.InputOutputSystem, params: Mapping) -> None:
-    """Raise ValueError if `params` names a parameter `sys` does not declare.
+    """Raise ValueError if `params` names a parameter `sys` cannot read (`known_params`).
 
-    As python-control reads them, a system that declares no parameters
-    (``sys.params`` empty in it and its subsystems) accepts any name.  It
-    would silently ignore a misspelt one; koopreach refuses it, so that a
-    typo does not give the default parameters' answer.
+    python-control would silently ignore a misspelt name; koopreach refuses
+    it, so that a typo does not give the default parameters' answer.  A
+    system with a part that declares no parameters accepts any name, as
+    python-control does.
     """
     declared = known_params(sys)
-    unknown = sorted(set(params) - declared) if declared else []
+    unknown = [] if declared is None else sorted(set(params) - declared)
     if unknown:
         raise ValueError(f"unknown parameter {unknown[0]!r} for system {sys.name!r}; "
                          f"known: {sorted(declared)}")
