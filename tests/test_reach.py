@@ -116,6 +116,33 @@ def test_duffing_agreement(direction):
     assert min(agree) >= 0.99, agree
 
 
+def _quadratic3(t, x, u, params):
+    return np.stack([-x[0] + 0.5 * x[1] ** 2, -2.0 * x[1] + x[0] * x[2],
+                     -3.0 * x[2] + 0.2 * x[0] ** 2])
+
+
+def test_a_tighter_tol_buys_the_shell_agreement_it_promises():
+    """A held-out 3-state system whose default fit sits between tol and the warning.
+
+    docs/limitations.md: a boundary error ε misclassifies about ε/0.1 of a ±5 %
+    shell; the default stops below tol = 2.5e-4 (about 0.25 %, no warning),
+    ``tol=1e-4`` must reach 99.9 %.
+    """
+    sys = ct.nlsys(_quadratic3, None, states=3, inputs=0, name="quadratic3")
+    S = kr.Ball([1.0, -1.0, 1.0], 0.6)
+    default = kr.KoopmanReach(sys)
+    loose = default.forward(S, 1.5)
+    tight = kr.KoopmanReach(sys, tol=1e-4)
+    R = tight.forward(S, 1.5)
+    assert tight.boundary_error_ < 1e-4 <= default.boundary_error_ < default.tol
+    X0, inside = shell(S.center, 0.6, 20000)
+    Y = accurate_flow(vector_field(sys), X0, [1.5])[-1]
+    agree = [float(np.mean(A.contains(Y) == inside)) for A in (loose, R)]
+    # The default's error as its boundary error predicts (0.22 %), the tight one's within 0.1 %.
+    assert agree[0] >= 1.0 - 2.0 * default.boundary_error_ / 0.1, agree
+    assert agree[1] >= 0.999, agree
+
+
 def test_closed_loop_agreement():
     """ct.interconnect of the active quarter car and a skyhook/position feedback."""
     sys = closed_loop()
