@@ -143,6 +143,33 @@ class _WarningBall(kr.Ball):
         return super().level(X)
 
 
+class _Slopeless(kr.Set):
+    """The unit ball of R^8 whose gradient is NaN where x[2] > 0.3 (a level, no slope)."""
+
+    ndim = 8
+
+    def level(self, X):
+        X = self._check_points(X)
+        return np.sum(X * X, axis=1) - 1.0
+
+    def gradient(self, X):
+        X = self._check_points(X)
+        return np.where(X[:, 2:3] > 0.3, np.nan, 2.0 * X)
+
+    def bounds(self):
+        return -np.ones(8), np.ones(8)
+
+
+def test_a_gradient_without_value_stops_the_search_there():
+    # Before: numpy's LinAlgError from the Newton step of a NaN Hessian model
+    # (six hidden coordinates; a review's untrusted half-car set crashed so).
+    P = ProjectedSet(_Slopeless(), [0, 1])
+    (curve,) = P.contour(30)
+    np.testing.assert_allclose(np.linalg.norm(curve, axis=1), 1.0, atol=2e-3)
+    np.testing.assert_array_equal(P.contains([[0.0, 0.0], [0.9, 0.0], [1.1, 0.0]]),
+                                  [True, True, False])
+
+
 def test_warnings_of_trial_states_are_silenced_and_of_minimizers_raised():
     # Anchors and steps visit x[1] up to 1, but the minimizer has x[1] = 0.
     quiet = _WarningBall([0.0, 0.0, 0.0], 1.0).projection((0,))

@@ -464,6 +464,12 @@ class HiddenMinimization:
             need = i[np.isnan(Gz[i, 0])]
             if need.size:
                 Gz[need] = self._quiet("gradient", self._assemble(P[need], Z[need]))[:, hid]
+            # A point whose gradient (or, below, Hessian model) is not finite
+            # has no descent direction: it stays where it is (e.g. next to
+            # where a reachable set's level is NaN, beyond its fitted region).
+            finite = np.all(np.isfinite(Gz[i]), axis=1)
+            active[i[~finite]] = False
+            i = i[finite]
             Graw = Gz[i]
             stepped = np.isfinite(Z_prev[i, 0])  # rows with a previous step
             H[i[stepped]] = _bfgs(H[i[stepped]], Z[i[stepped]] - Z_prev[i[stepped]],
@@ -486,6 +492,9 @@ class HiddenMinimization:
                 D = (Gs[:, hid].reshape(-1, m, m) - Graw[new][:, None, :]) / (sgn * h)[:, :, None]
                 H[j] = 0.5 * (D + np.swapaxes(D, 1, 2))
                 fresh[j] = True
+                finite = np.all(np.isfinite(H[i]), axis=(1, 2))
+                active[i[~finite]] = False
+                i, Graw, G, held = i[finite], Graw[finite], G[finite], held[finite]
             d = _newton_direction(H[i], G, held)
             go = ~(-np.sum(G * d, axis=1) <= _DECREMENT_TOL)  # the decrement with this H
             active[i[~go]] = False
