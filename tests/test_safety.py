@@ -187,6 +187,10 @@ def test_design_sweep_bad_inputs(car):
         kr.design_sweep(car, S0, 0.5, bounds, {"Ks1": []})
     with pytest.raises(ValueError, match="must be Interval"):
         kr.design_sweep(car, S0, 0.5, bounds, {"Ks1": [5000.0]}, uncertain={"Kt": 1e5})
+    # Before: the interval silently overrode the design value the point reports.
+    with pytest.raises(ValueError, match="parameter 'Ks1' is both designed"):
+        kr.design_sweep(car, S0, 0.5, bounds, {"Ks1": [5000.0]},
+                        uncertain={"Ks1": kr.Interval(4000.0, 6000.0)}, progress=False)
     with pytest.raises(ValueError, match="direction must be"):
         kr.design_sweep(car, S0, 0.5, bounds, {"Ks1": [5000.0]}, direction="up")
     with pytest.raises(ValueError, match="unknown parameter 'Kss'"):

@@ -460,8 +460,9 @@ def design_sweep(sys: ct.NonlinearIOSystem, initial_set: Set, t: float | Sequenc
     TypeError
         If `reach_options` has an unknown keyword or `design` is not a mapping.
     ValueError
-        If a grid is empty, a value in `uncertain` is not an `Interval`, or a
-        parameter name or other argument is invalid.
+        If a grid is empty, a value in `uncertain` is not an `Interval`, a
+        parameter is both in `design` and in `uncertain`, or a parameter
+        name or other argument is invalid.
     """
     if not isinstance(design, Mapping) or not design:
         raise TypeError("design must be a non-empty dict of parameter grids")
@@ -471,6 +472,11 @@ def design_sweep(sys: ct.NonlinearIOSystem, initial_set: Set, t: float | Sequenc
     fixed, uncertain = split_params(uncertain)
     if fixed:
         raise ValueError(f"uncertain values must be Interval, got {fixed!r}")
+    both = sorted(set(grids) & set(uncertain))
+    if both:
+        # The interval would override the design value (and the point report it).
+        raise ValueError(f"parameter {both[0]!r} is both designed ({grids[both[0]]}) and "
+                         f"uncertain ({uncertain[both[0]]!r}); give it in one of them")
     reach_options = dict(reach_options or {})
     KoopmanReach(sys, **reach_options)  # validates the options here
     sign = check_sign(direction)
