@@ -103,6 +103,21 @@ def test_bad_event_sets(road):
         kr.BumpEvents("road", 0.05, 0.6, 10.0)
 
 
+def test_events_and_generator_must_share_the_poles(road, events):
+    # Before: the envelope of another bump than the reported one (a review: a
+    # peak road height of 0.052 m for h = 0.05 m, tyre load 1.02 -> 1.12).
+    sys, t = kr.road_car(road), np.linspace(0.0, 0.2, 11)
+    for call in (lambda: kr.monte_carlo_envelope(sys, events, t, n=10, params={"p1": -12.0}),
+                 lambda: kr.reach_envelope(sys, events, t, params={"p1": -12.0})):
+        with pytest.raises(ValueError, match=r"poles \(-12.0, -120.0, -600.0\) 1/s"):
+            call()
+    other = kr.road_car(kr.BumpRoad(poles=(-20.0, -120.0, -600.0)))
+    with pytest.raises(ValueError, match="one kr.BumpRoad"):
+        kr.monte_carlo_envelope(other, events, t, n=10)
+    same = kr.monte_carlo_envelope(sys, events, t, n=10, params={"p1": -24.0, "C": 300.0})
+    assert np.all(np.isfinite(same.upper))
+
+
 @pytest.mark.parametrize("poles", [(-1.0, -2.0), (-24.0, 120.0, -600.0), (-24.0, -30.0, -600.0),
                                    (-24.0, -120.0, np.inf)])
 def test_bad_poles(poles):

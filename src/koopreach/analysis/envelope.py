@@ -42,7 +42,7 @@ from ..estimator.reach import KoopmanReach
 from ..estimator.reachable_set import ReachableSet
 from ..sets.convex import Box
 from ..systems.dynamics import vector_field
-from ..systems.road import RoadOutput, road_outputs
+from ..systems.road import POLE_NAMES, RoadOutput, road_outputs
 from .events import BumpEvents, _times
 
 __all__ = ["Envelope", "smallest_design", "monte_carlo_envelope", "reach_envelope"]
@@ -145,8 +145,14 @@ class Envelope:
         return {"error": err, "inside": inside}
 
 
-def _check_events(sys: ct.NonlinearIOSystem, events: BumpEvents) -> None:
-    """Refuse events that do not match the composed system of `koopreach.road_car`."""
+def _check_events(sys: ct.NonlinearIOSystem, events: BumpEvents,
+                  params: Mapping[str, float] | None) -> None:
+    """Refuse events that do not match the composed system of `koopreach.road_car`.
+
+    The events' initial states put each bump into its road generator for the
+    poles of ``events.road``: a generator with other poles (its own, or
+    overridden by `params`) would play another bump than the one reported.
+    """
     if events.ndim != sys.nstates:
         raise ValueError(f"events have {events.ndim} states, sys {sys.nstates}")
     parts = getattr(sys, "syslist", None)
@@ -165,6 +171,15 @@ def _check_events(sys: ct.NonlinearIOSystem, events: BumpEvents) -> None:
             and not math.isclose(events.wheelbase, p["a"] + p["b"], rel_tol=1e-9):
         raise ValueError(f"wheelbase={events.wheelbase!r} m differs from the car's a + b = "
                          f"{p['a'] + p['b']:g} m")
+    for gen in parts[1:]:
+        if not set(POLE_NAMES) <= gen.params.keys():
+            continue  # not a koopreach road generator
+        poles = tuple(float({**gen.params, **(params or {})}[name]) for name in POLE_NAMES)
+        if poles != tuple(events.road.poles):
+            raise ValueError(f"the road generator {gen.name!r} has poles {poles} 1/s (with "
+                             f"params={dict(params or {})!r}), but the events' bumps are set "
+                             f"up for their road's poles {events.road.poles} 1/s; make the car "
+                             "and the events from one kr.BumpRoad(poles=...) instead")
 
 
 def _outputs(sys: ct.NonlinearIOSystem, outputs: Sequence[RoadOutput] | None,
@@ -431,7 +446,7 @@ def reach_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents, t: float | Seq
         If the events do not match `sys` or an argument is invalid.
     """
     ts = _times(t)
-    _check_events(sys, events)
+    _check_events(sys, events, params)
     grid_shape = _grid_shape(events, n_grid)
     if not isinstance(n_check, int) or n_check < 5:
         raise ValueError(f"n_check must be an integer >= 5, got {n_check!r}")
@@ -526,7 +541,7 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
     ts = _times(t)
     if ts[0] != 0.0:
         raise ValueError(f"t must start at 0, got {ts[0]!r}")
-    _check_events(sys, events)
+    _check_events(sys, events, params)
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if not isinstance(batch, int) or batch < 1:

@@ -61,7 +61,7 @@ GRAVITY = 9.80665
 #: Shape directions tabulated between the shortest and the longest pulse.
 _N_TABLE = 801
 #: Parameter names of the generator's poles.
-_POLE_NAMES = ("p1", "p2", "p3")
+POLE_NAMES = ("p1", "p2", "p3")
 #: Smallest ratio between consecutive poles (distinct, well separated modes).
 _POLE_SEPARATION = 1.5
 
@@ -70,7 +70,7 @@ def _road_update(t: float, z: FloatArray, u: FloatArray, params: Mapping[str, fl
                  ) -> FloatArray:
     """``dz/dt = diag(p) z`` for one state (3,) or a batch (3, N) (m/s)."""
     z = np.asarray(z, dtype=float)
-    p = np.array([params[k] for k in _POLE_NAMES])
+    p = np.array([params[k] for k in POLE_NAMES])
     return p.reshape((3,) + (1,) * (z.ndim - 1)) * z
 
 
@@ -207,7 +207,7 @@ class BumpRoad:
         """
         return ct.nlsys(_road_update, _road_output, inputs=0, outputs=["r"],
                         states=[f"z{i + 1}" for i in range(self.nstates)],
-                        params=dict(zip(_POLE_NAMES, self.poles, strict=True)),
+                        params=dict(zip(POLE_NAMES, self.poles, strict=True)),
                         name=self.name if name is None else name)
 
     def check(self, h: ArrayLike, L: ArrayLike, v: ArrayLike) -> tuple[FloatArray, ...]:
