@@ -69,6 +69,12 @@ def test_sets_defined_by_code_refuse_to_save(tmp_path):
     np.savez(tmp_path / "plain.npz", a=np.zeros(2))
     with pytest.raises(ValueError, match="not a koopreach set file"):
         kr.load(tmp_path / "plain.npz")
+    # Before: numpy's messages about pickled data or .npy files.
+    (tmp_path / "text.npz").write_text("not an archive")
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    for path in (tmp_path / "text.npz", tmp_path / "array.npy"):
+        with pytest.raises(ValueError, match="is not a koopreach set file"):
+            kr.load(path)
 
 
 def test_another_basis_family_round_trips(tmp_path):

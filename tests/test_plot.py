@@ -252,6 +252,7 @@ def test_tube_as_array_without_cyan(quarter_car):
     ({"state_labels": ["a", "b"]}, ValueError, "state_labels"),
     ({"tube": np.zeros((3, 5, 2))}, ValueError, "tube"),
     ({"ax": "axes"}, TypeError, "ax"),
+    ({"n_cyan": -1}, ValueError, "n_cyan must be an integer >= 0, got -1"),
 ])
 def test_invalid_arguments(linear, kwargs, error, match):
     _, _, sets = linear

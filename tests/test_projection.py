@@ -66,6 +66,8 @@ def test_invalid_arguments():
         kr.Ball(CENTER, RADIUS).projection((0,)).contour()
     with pytest.raises(ValueError, match="resolution"):
         disc.contour(resolution=3)
+    with pytest.raises(ValueError, match="resolution must be an integer >= 0, got 1.5"):
+        disc.contour(resolution=1.5)  # before: "n must be ..."
 
 
 def test_projection_method_and_attributes():

@@ -4,6 +4,7 @@ import control as ct
 import numpy as np
 import pytest
 
+import koopreach as kr
 from koopreach.systems.dynamics import vector_field
 from koopreach.systems.parameters import check_values
 from koopreach.systems.quarter_car import DEFAULT_PARAMS, STATE_NAMES, quarter_car
@@ -166,6 +167,17 @@ def test_eigenvalues_table2_and_paper_discrepancies():
 def test_bad_params(params, match):
     with pytest.raises(ValueError, match=match):
         quarter_car(params=params)
+
+
+@pytest.mark.parametrize("make", [quarter_car, kr.half_car])
+def test_bad_variant_arguments(make):
+    # Before: any truthy value added the actuator inputs; a non-string name
+    # raised python-control's message, naming neither.
+    for active in ("yes", 1, None):
+        with pytest.raises(TypeError, match=f"active must be True or False, got {active!r}"):
+            make(active=active)
+    with pytest.raises(TypeError, match="name must be a string, got 3"):
+        make(name=3)
 
 
 def test_run_time_params_are_checked_on_every_call():

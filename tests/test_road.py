@@ -116,6 +116,9 @@ def test_events_and_generator_must_share_the_poles(road, events):
         kr.monte_carlo_envelope(other, events, t, n=10)
     same = kr.monte_carlo_envelope(sys, events, t, n=10, params={"p1": -24.0, "C": 300.0})
     assert np.all(np.isfinite(same.upper))
+    for name, bad in (("rtol", -1.0), ("atol", 0.0), ("rtol", "1e-8")):  # scipy only clamped
+        with pytest.raises(ValueError, match=f"{name} must be a positive number"):
+            kr.monte_carlo_envelope(sys, events, t, n=10, **{name: bad})
 
 
 @pytest.mark.parametrize("poles", [(-1.0, -2.0), (-24.0, 120.0, -600.0), (-24.0, -30.0, -600.0),

@@ -107,8 +107,9 @@ def test_bound_validation():
         kr.Bound([[1, 0]], 1.0)
     with pytest.raises(ValueError, match="finite 1-D"):
         kr.Bound([], 1.0)
-    with pytest.raises(ValueError, match="upper must be finite"):
-        kr.Bound([1.0], np.inf)
+    for upper in (np.inf, "x", True):  # before, "x" gave numpy's message alone
+        with pytest.raises(ValueError, match="upper must be a finite number"):
+            kr.Bound([1.0], upper)
     with pytest.raises(ValueError, match="limit must be positive"):
         kr.Bound.symmetric([1.0], -0.1)
 

@@ -176,7 +176,7 @@ def reachable_set_plot(sets: Set | Sequence[Set], dims: Sequence[int] = (0, 1),
     labels = _set_labels(sets, labels)
     states, times, names = _tube_states(tube, ndim)
     axis_labels = _axis_labels(state_labels, sets, names, ndim)
-    n_cyan = check_count(n_cyan)
+    n_cyan = check_count(n_cyan, "n_cyan")
 
     with plt.rc_context(rcParams):
         fig, ax, own_axes = _get_axes(ax)

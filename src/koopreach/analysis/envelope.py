@@ -546,6 +546,11 @@ def monte_carlo_envelope(sys: ct.NonlinearIOSystem, events: BumpEvents,
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if not isinstance(batch, int) or batch < 1:
         raise ValueError(f"batch must be a positive integer, got {batch!r}")
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        # scipy would only clamp a bad tolerance, with a UserWarning.
+        if isinstance(tol, bool) or not isinstance(tol, numbers.Real) \
+                or not (0 < tol < math.inf):
+            raise ValueError(f"{name} must be a positive number, got {tol!r}")
     outs = _outputs(sys, outputs, params)
     field_ = vector_field(sys, params=params)
     if coords is None:

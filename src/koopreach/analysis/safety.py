@@ -228,8 +228,12 @@ class Bound:
         c = np.array(self.c, dtype=float) if np.ndim(self.c) == 1 else None
         if c is None or c.size == 0 or not np.all(np.isfinite(c)):
             raise ValueError(f"Bound c must be a non-empty finite 1-D array, got {self.c!r}")
-        if not math.isfinite(float(self.upper)):
-            raise ValueError(f"Bound upper must be finite, got {self.upper!r}")
+        try:
+            finite = math.isfinite(float(self.upper))
+        except (TypeError, ValueError):
+            finite = False
+        if not finite or isinstance(self.upper, bool | str):
+            raise ValueError(f"Bound upper must be a finite number, got {self.upper!r}")
         object.__setattr__(self, "c", tuple(c.tolist()))
         object.__setattr__(self, "upper", float(self.upper))
 

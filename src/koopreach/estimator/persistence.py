@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from typing import Any
 
 import numpy as np
@@ -56,7 +57,14 @@ def load(path: str | os.PathLike) -> Any:
     ValueError
         If the file is not a koopreach set file of this format.
     """
-    with np.load(path, allow_pickle=False) as data:
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except (ValueError, zipfile.BadZipFile, EOFError) as exc:  # numpy's message names neither
+        raise ValueError(f"{os.fspath(path)!r} is not a koopreach set file ({exc})") from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise ValueError(f"{os.fspath(path)!r} is not a koopreach set file (an .npy array, "
+                         "not an .npz archive)")
+    with archive as data:
         if "meta" not in data.files:
             raise ValueError(f"{os.fspath(path)!r} is not a koopreach set file (no 'meta')")
         meta = json.loads(str(data["meta"]))

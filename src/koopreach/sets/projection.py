@@ -229,7 +229,7 @@ class HiddenMinimization:
         if self.ndim != 2:
             raise ValueError(f"contour needs a 2-D projection, got dims={self._dims}")
         nu, nv = (resolution, resolution) if np.ndim(resolution) == 0 else resolution
-        nu, nv = check_count(nu), check_count(nv)
+        nu, nv = check_count(nu, "resolution"), check_count(nv, "resolution")
         if min(nu, nv) < 4:
             raise ValueError(f"resolution must be at least 4, got {resolution!r}")
         if not margin >= 0:

@@ -50,7 +50,7 @@ from types import MappingProxyType
 import control as ct
 import numpy as np
 
-from .parameters import check_params, check_values, stack_rows
+from .parameters import check_params, check_values, check_variant, stack_rows
 
 __all__ = ["DEFAULT_PARAMS", "STATE_NAMES", "half_car"]
 
@@ -149,8 +149,11 @@ def half_car(params: Mapping[str, float] | None = None, active: bool = False,
     ValueError
         If a parameter name is unknown, a mass, the inertia or a lever arm is
         not positive, or any value is negative or not finite.
+    TypeError
+        If `active` is not a bool or `name` not a string.
     """
     merged = check_params(params, DEFAULT_PARAMS, _POSITIVE, "half-car")
+    check_variant(active, name)
     inputs = ["rf", "rr", "Ff", "Fr"] if active else ["rf", "rr"]
     return ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
                     states=list(STATE_NAMES), params=merged, name=name)

@@ -10,7 +10,7 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["check_params", "check_values", "stack_rows"]
+__all__ = ["check_params", "check_values", "check_variant", "stack_rows"]
 
 
 def check_values(params: Mapping[str, object], names: Mapping[str, float],
@@ -122,3 +122,15 @@ def check_params(params: Mapping[str, object] | None, defaults: Mapping[str, flo
             raise ValueError(f"parameter {name} of a {model} model must be one number, got "
                              f"{params[name]!r}; pass values per state as a query's params=")
     return checked
+
+
+def check_variant(active: object, name: object) -> None:
+    """Raise TypeError unless a component's `active` is a bool and its `name` a string.
+
+    (Any truthy value would otherwise add the actuator inputs, and
+    python-control's own error for a non-string name names neither.)
+    """
+    if not isinstance(active, bool | np.bool_):
+        raise TypeError(f"active must be True or False, got {active!r}")
+    if not isinstance(name, str):
+        raise TypeError(f"name must be a string, got {name!r}")

@@ -64,7 +64,7 @@ from types import MappingProxyType
 import control as ct
 import numpy as np
 
-from .parameters import check_params, check_values, stack_rows
+from .parameters import check_params, check_values, check_variant, stack_rows
 
 __all__ = ["DEFAULT_PARAMS", "STATE_DESCRIPTIONS", "STATE_NAMES", "STATE_UNITS", "quarter_car"]
 
@@ -161,8 +161,11 @@ def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
     ValueError
         If a parameter name is unknown, a mass is not positive, or any value
         is negative or not finite.
+    TypeError
+        If `active` is not a bool or `name` not a string.
     """
     merged = check_params(params, DEFAULT_PARAMS, _MASSES, "quarter-car")
+    check_variant(active, name)
     inputs = ["r", "F"] if active else ["r"]
     sys = ct.nlsys(_updfcn, None, inputs=inputs, outputs=list(STATE_NAMES),
                    states=list(STATE_NAMES), params=merged, name=name)
