@@ -146,9 +146,12 @@ class _WarningBall(kr.Ball):
 
 
 class _Slopeless(kr.Set):
-    """The unit ball of R^8 whose gradient is NaN where x[2] > 0.3 (a level, no slope)."""
+    """The unit ball of R^8 whose gradient is NaN where x[2] > `edge` (a level, no slope)."""
 
     ndim = 8
+
+    def __init__(self, edge: float = 0.3, anchors: np.ndarray | None = None) -> None:
+        self.edge, self.anchors = edge, anchors
 
     def level(self, X):
         X = self._check_points(X)
@@ -156,10 +159,13 @@ class _Slopeless(kr.Set):
 
     def gradient(self, X):
         X = self._check_points(X)
-        return np.where(X[:, 2:3] > 0.3, np.nan, 2.0 * X)
+        return np.where(X[:, 2:3] > self.edge, np.nan, 2.0 * X)
 
     def bounds(self):
         return -np.ones(8), np.ones(8)
+
+    def anchor_points(self, n, seed=0):
+        return super().anchor_points(n, seed) if self.anchors is None else self.anchors
 
 
 def test_a_gradient_without_value_stops_the_search_there():
@@ -170,6 +176,28 @@ def test_a_gradient_without_value_stops_the_search_there():
     np.testing.assert_allclose(np.linalg.norm(curve, axis=1), 1.0, atol=2e-3)
     np.testing.assert_array_equal(P.contains([[0.0, 0.0], [0.9, 0.0], [1.1, 0.0]]),
                                   [True, True, False])
+
+
+def test_a_hessian_model_without_value_takes_a_gradient_step():
+    # Starts on the edge of the slopeless part: the gradient is known there,
+    # its forward differences are not.  Before: stopped at the start (levels
+    # -0.87 and -0.37 for the true minima -1 and -0.5), or numpy's LinAlgError.
+    start = np.zeros((1, 8))
+    start[0, 2:4] = 0.3, 0.2
+    P = ProjectedSet(_Slopeless(anchors=start), [0, 1])
+    np.testing.assert_allclose(P.level([[0.0, 0.0], [0.5, 0.5]]), [-1.0, -0.5], atol=1e-9)
+
+
+def test_a_search_stopped_without_slope_warns_where_it_answers_outside():
+    # Most starts lie where the gradient is NaN, and those points stop there:
+    # points of the unit disc answered outside, which must not be silent.
+    P = ProjectedSet(_Slopeless(edge=0.05), [0, 1])
+    angle = np.linspace(0.0, 2.0 * np.pi, 200, endpoint=False)
+    points = 0.97 * np.column_stack([np.cos(angle), np.sin(angle)])
+    with pytest.warns(kr.AccuracyWarning, match="stopped where the set's gradient is not "
+                                                "finite"):
+        inside = P.contains(points)
+    assert not inside.all()  # the search's limit this test is about
 
 
 def test_warnings_of_trial_states_are_silenced_and_of_minimizers_raised():

@@ -114,6 +114,14 @@ def test_events_and_generator_must_share_the_poles(road, events):
     other = kr.road_car(kr.BumpRoad(poles=(-20.0, -120.0, -600.0)))
     with pytest.raises(ValueError, match="one kr.BumpRoad"):
         kr.monte_carlo_envelope(other, events, t, n=10)
+    # A user's composition whose own params override the generator's poles
+    # (python-control passes them to every subsystem).
+    car, gen = kr.quarter_car(), road.system()
+    user = ct.interconnect([car, gen], connections=[[f"{car.name}.r", f"{gen.name}.r"]],
+                           outlist=[f"{car.name}.{y}" for y in car.output_labels],
+                           outputs=list(car.output_labels), params={"p1": -12.0})
+    with pytest.raises(ValueError, match=r"poles \(-12.0, -120.0, -600.0\) 1/s"):
+        kr.monte_carlo_envelope(user, events, t, n=10)
     same = kr.monte_carlo_envelope(sys, events, t, n=10, params={"p1": -24.0, "C": 300.0})
     assert np.all(np.isfinite(same.upper))
     for name, bad in (("rtol", -1.0), ("atol", 0.0), ("rtol", "1e-8")):  # scipy only clamped

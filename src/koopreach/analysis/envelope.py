@@ -174,10 +174,13 @@ def _check_events(sys: ct.NonlinearIOSystem, events: BumpEvents,
     for gen in parts[1:]:
         if not set(POLE_NAMES) <= gen.params.keys():
             continue  # not a koopreach road generator
-        poles = tuple(float({**gen.params, **(params or {})}[name]) for name in POLE_NAMES)
+        # As the simulation reads them: the generator's own, the composition's, the call's.
+        merged = {**gen.params, **(sys.params or {}), **(params or {})}
+        poles = tuple(float(merged[name]) for name in POLE_NAMES)
         if poles != tuple(events.road.poles):
-            raise ValueError(f"the road generator {gen.name!r} has poles {poles} 1/s (with "
-                             f"params={dict(params or {})!r}), but the events' bumps are set "
+            raise ValueError(f"the road generator {gen.name!r} has poles {poles} 1/s (with the "
+                             f"system's and params={dict(params or {})!r}), but the events' "
+                             "bumps are set "
                              f"up for their road's poles {events.road.poles} 1/s; make the car "
                              "and the events from one kr.BumpRoad(poles=...) instead")
 

@@ -457,6 +457,7 @@ class HiddenMinimization:
         active = np.isfinite(g) if target is None else np.isfinite(g) & (g > target)
         h = _HESSIAN_STEP * width
         Gz = np.full((N, m), np.nan)  # ∇_z g at Z where known (from the line search)
+        slopeless = np.zeros(N, bool)  # stopped where the gradient is not finite
         for _ in range(_MAX_ITER):
             i = np.flatnonzero(active)
             if i.size == 0:
@@ -464,11 +465,11 @@ class HiddenMinimization:
             need = i[np.isnan(Gz[i, 0])]
             if need.size:
                 Gz[need] = self._quiet("gradient", self._assemble(P[need], Z[need]))[:, hid]
-            # A point whose gradient (or, below, Hessian model) is not finite
-            # has no descent direction: it stays where it is (e.g. next to
-            # where a reachable set's level is NaN, beyond its fitted region).
+            # A point whose gradient is not finite has no descent direction: it
+            # stays where it is, and is warned about below if it is outside.
             finite = np.all(np.isfinite(Gz[i]), axis=1)
             active[i[~finite]] = False
+            slopeless[i[~finite]] = True
             i = i[finite]
             Graw = Gz[i]
             stepped = np.isfinite(Z_prev[i, 0])  # rows with a previous step
@@ -492,9 +493,12 @@ class HiddenMinimization:
                 D = (Gs[:, hid].reshape(-1, m, m) - Graw[new][:, None, :]) / (sgn * h)[:, :, None]
                 H[j] = 0.5 * (D + np.swapaxes(D, 1, 2))
                 fresh[j] = True
-                finite = np.all(np.isfinite(H[i]), axis=(1, 2))
-                active[i[~finite]] = False
-                i, Graw, G, held = i[finite], Graw[finite], G[finite], held[finite]
+                # No curvature where the differenced gradients are not finite:
+                # a steepest-descent step of half the smallest box side, which
+                # the line search shortens (a failed one stops the point).
+                bad = new[~np.all(np.isfinite(H[j]), axis=(1, 2))]
+                scale = np.linalg.norm(G[bad], axis=1) / (0.5 * width.min()) + 1e-300
+                H[i[bad]] = scale[:, None, None] * np.eye(m)
             d = _newton_direction(H[i], G, held)
             go = ~(-np.sum(G * d, axis=1) <= _DECREMENT_TOL)  # the decrement with this H
             active[i[~go]] = False
@@ -518,6 +522,12 @@ class HiddenMinimization:
         near = np.flatnonzero(g <= defaults["projection.trust_level"])
         if near.size:
             g[near] = self._set.level(self._assemble(P[near], Z[near]))
+        stopped = int(np.count_nonzero(slopeless & (g > 0)))
+        if stopped:
+            warnings.warn(f"{stopped} of {N} points of {self!r} are answered outside from a "
+                          "search over the hidden coordinates that stopped where the set's "
+                          "gradient is not finite: their levels are upper bounds of the "
+                          "minimum, and some may be inside", AccuracyWarning, stacklevel=3)
         return g, Z, H
 
     def _line_search(self, P: FloatArray, Z: FloatArray, g: FloatArray, Gz: FloatArray,
