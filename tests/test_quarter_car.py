@@ -178,6 +178,7 @@ def test_bad_variant_arguments(make):
             make(active=active)
     with pytest.raises(TypeError, match="name must be a string, got 3"):
         make(name=3)
+    assert make(name=None).name.startswith("sys[")  # python-control names it
 
 
 def test_run_time_params_are_checked_on_every_call():

@@ -150,7 +150,7 @@ def half_car(params: Mapping[str, float] | None = None, active: bool = False,
         If a parameter name is unknown, a mass, the inertia or a lever arm is
         not positive, or any value is negative or not finite.
     TypeError
-        If `active` is not a bool or `name` not a string.
+        If `active` is not a bool or `name` not a string (or None).
     """
     merged = check_params(params, DEFAULT_PARAMS, _POSITIVE, "half-car")
     check_variant(active, name)

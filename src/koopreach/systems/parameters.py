@@ -125,12 +125,12 @@ def check_params(params: Mapping[str, object] | None, defaults: Mapping[str, flo
 
 
 def check_variant(active: object, name: object) -> None:
-    """Raise TypeError unless a component's `active` is a bool and its `name` a string.
+    """Raise TypeError unless a component's `active` is a bool and its `name` a string or None.
 
     (Any truthy value would otherwise add the actuator inputs, and
     python-control's own error for a non-string name names neither.)
     """
     if not isinstance(active, bool | np.bool_):
         raise TypeError(f"active must be True or False, got {active!r}")
-    if not isinstance(name, str):
+    if name is not None and not isinstance(name, str):  # None: python-control names it
         raise TypeError(f"name must be a string, got {name!r}")

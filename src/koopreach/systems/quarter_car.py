@@ -162,7 +162,7 @@ def quarter_car(params: Mapping[str, float] | None = None, active: bool = False,
         If a parameter name is unknown, a mass is not positive, or any value
         is negative or not finite.
     TypeError
-        If `active` is not a bool or `name` not a string.
+        If `active` is not a bool or `name` not a string (or None).
     """
     merged = check_params(params, DEFAULT_PARAMS, _MASSES, "quarter-car")
     check_variant(active, name)
