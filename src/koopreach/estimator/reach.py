@@ -463,4 +463,3 @@ class _AggregatedWarnings(warnings.catch_warnings):
                 f"{min(len(messages), _SHOWN)}:\n- " + "\n- ".join(messages[:_SHOWN]))
             # __exit__, _query, forward (or fit), the caller.
             warnings.warn(text, AccuracyWarning, stacklevel=4)
-
