@@ -180,9 +180,9 @@ def _check_events(sys: ct.NonlinearIOSystem, events: BumpEvents,
         if poles != tuple(events.road.poles):
             raise ValueError(f"the road generator {gen.name!r} has poles {poles} 1/s (with the "
                              f"system's and params={dict(params or {})!r}), but the events' "
-                             "bumps are set "
-                             f"up for their road's poles {events.road.poles} 1/s; make the car "
-                             "and the events from one kr.BumpRoad(poles=...) instead")
+                             f"bumps are set up for their road's poles {events.road.poles} 1/s; "
+                             "make the car and the events from one kr.BumpRoad(poles=...) "
+                             "instead")
 
 
 def _outputs(sys: ct.NonlinearIOSystem, outputs: Sequence[RoadOutput] | None,
